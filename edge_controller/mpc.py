@@ -1,0 +1,483 @@
+"""Nonlinear MPC for the paper's 8-state quadrotor model, with a deadline-aware fallback policy.
+
+Cost (paper), inputs u_0..u_{N-1}, predicted states x_1..x_N, u_{-1} = the input applied last:
+
+    J = sum_{j=1..N} |x_d,j - x_j|^2_Qx + |u_d - u_{j-1}|^2_Qu + |u_{j-1} - u_{j-2}|^2_Qdu
+        + |x_d,N - x_N|^2_Qf                      (Qf optional, default none)
+
+with u_d = [g, 0, 0] and forward-Euler prediction of step ``dt_pred_s``.
+
+Solvers:
+
+* ``"rti_hpipm"`` (default): Gauss-Newton real-time iteration. The input-rate term couples
+  neighbouring stages, so the previous input is carried as three extra states (8 -> 11) and the
+  problem keeps the banded OCP structure HPIPM needs. One CasADi Function builds the QP (in the
+  step dw around the warm start) from (w, x0, u_prev, x_ref); HPIPM solves it through
+  ``casadi.conic``. The cost is exactly quadratic in w, so its Hessian is the constant GN Hessian;
+  only the dynamics are linearised each step.
+* ``"opti_ipopt"``: the reference, casadi.Opti + ipopt solved to convergence, warm-started.
+
+Fallback (issue text): warm start from the shifted previous solution; if a solve fails or runs past
+its deadline, send the next input of the previous plan, never a NaN, and count it. When no plan is
+left, send hover u_d.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi
+import numpy as np
+
+from edge_controller.model import NU, NX, ModelParams, euler_step_casadi
+
+SOLVERS = ("rti_hpipm", "opti_ipopt")
+HORIZON_RANGE = (20, 100)
+_NZ = NX + NU  # augmented state of the RTI: [x, u_{k-1}]
+_HPIPM_INF = 1e4  # HPIPM boxes for "unbounded": 1e8 made HPIPM hit its iteration limit every QP
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """Tuning and solver settings. Weights are diagonals (order as the state/input vectors)."""
+
+    horizon: int = 40  # N, number of prediction steps, 20..100
+    dt_pred_s: float = 0.05  # prediction (Euler) step, s; N=40 looks 2.0 s ahead
+    # Stage state weights on [px, py, pz, vx, vy, vz, roll, pitch]: 1/m^2, s^2/m^2, 1/rad^2.
+    q_x: tuple[float, ...] = (60.0, 60.0, 80.0, 8.0, 8.0, 10.0, 1.0, 1.0)
+    # Weights on u - u_d, [T, roll_d, pitch_d]: s^4/m^2, 1/rad^2. Small: u_d is not a target.
+    q_u: tuple[float, ...] = (0.05, 1.0, 1.0)
+    # Weights on the input change per prediction step, same units as q_u.
+    q_du: tuple[float, ...] = (0.2, 6.0, 6.0)
+    # Optional terminal state weight: None, 8 diagonal weights, or an 8x8 (numpy) matrix.
+    q_f: tuple[float, ...] | np.ndarray | None = None
+    thrust_min_mps2: float = 2.0  # lower bound on mass-normalised thrust, m/s^2
+    thrust_max_mps2: float = 18.0  # upper bound on mass-normalised thrust, m/s^2
+    max_tilt_rad: float = 0.5  # bound on |roll_d| and |pitch_d|, rad
+    solver: str = "rti_hpipm"  # one of SOLVERS
+    deadline_s: float | None = None  # solve wall-time budget, s; None = no deadline
+    # Control period, s: how far to shift the warm start and to walk the plan per step.
+    # None means "equal to dt_pred_s" (shift one whole prediction stage).
+    control_period_s: float | None = None
+    sqp_iterations: int = 1  # Gauss-Newton iterations per step for rti_hpipm (1 = RTI)
+    qp_max_iter: int = 50  # HPIPM interior-point iteration limit per QP
+
+    def __post_init__(self) -> None:
+        lo, hi = HORIZON_RANGE
+        if not isinstance(self.horizon, int) or not lo <= self.horizon <= hi:
+            raise ValueError(f"horizon must be an int in [{lo}, {hi}], got {self.horizon!r}")
+        if not self.dt_pred_s > 0.0:
+            raise ValueError(f"dt_pred_s must be > 0, got {self.dt_pred_s!r}")
+        for name, n in (("q_x", NX), ("q_u", NU), ("q_du", NU)):
+            _check_weights(name, getattr(self, name), n)
+        if self.q_f is not None:
+            qf = np.asarray(self.q_f, dtype=float)
+            if qf.shape == (NX,):
+                _check_weights("q_f", qf, NX)
+            elif qf.shape != (NX, NX) or not np.all(np.isfinite(qf)):
+                raise ValueError(f"q_f must be None, {NX} weights or a finite {NX}x{NX} matrix")
+        if not self.thrust_min_mps2 < self.thrust_max_mps2:
+            raise ValueError("thrust_min_mps2 must be < thrust_max_mps2")
+        if not 0.0 < self.max_tilt_rad < math.pi / 2:
+            raise ValueError(f"max_tilt_rad must be in (0, pi/2), got {self.max_tilt_rad!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.deadline_s is not None and not self.deadline_s > 0.0:
+            raise ValueError(f"deadline_s must be None or > 0, got {self.deadline_s!r}")
+        if self.control_period_s is not None and not self.control_period_s > 0.0:
+            raise ValueError(f"control_period_s must be None or > 0, got {self.control_period_s!r}")
+        if not isinstance(self.sqp_iterations, int) or self.sqp_iterations < 1:
+            raise ValueError(f"sqp_iterations must be an int >= 1, got {self.sqp_iterations!r}")
+        if not isinstance(self.qp_max_iter, int) or self.qp_max_iter < 1:
+            raise ValueError(f"qp_max_iter must be an int >= 1, got {self.qp_max_iter!r}")
+
+    @property
+    def horizon_s(self) -> float:
+        """How far the prediction looks ahead, s."""
+        return self.horizon * self.dt_pred_s
+
+    @property
+    def period_s(self) -> float:
+        """The control period used for shifting, s."""
+        return self.dt_pred_s if self.control_period_s is None else self.control_period_s
+
+
+def _check_weights(name: str, values, n: int) -> None:
+    arr = np.asarray(values, dtype=float)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0.0):
+        raise ValueError(f"{name} must be {n} finite non-negative weights, got {values!r}")
+
+
+@dataclass
+class MpcResult:
+    """What one control step returns."""
+
+    u: np.ndarray  # (3,) the input to send now; always finite
+    u_plan: np.ndarray  # (N, 3) the plan in use, starting with u
+    x_plan: np.ndarray  # (N+1, 8) its predicted states, x_plan[0] the current (planned) state
+    source: str  # "solve" | "fallback_plan" | "fallback_hover"
+    status: str  # the solver's status text (or the exception / deadline reason)
+    success: bool  # True when the solve succeeded within its deadline
+    solve_time_s: float  # wall time of the solver call(s), s (time.perf_counter)
+    iterations: int  # solver iterations (QP interior-point iterations for rti_hpipm)
+
+
+@dataclass
+class _SolveOut:
+    """A solver's raw answer on one problem."""
+
+    x_plan: np.ndarray  # (N+1, 8)
+    u_plan: np.ndarray  # (N, 3)
+    status: str
+    success: bool
+    iterations: int
+
+
+def weight_matrices(
+    settings: MpcSettings,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """(Qx 8x8, Qu 3x3, Qdu 3x3, Qf 8x8 or None) from the settings' weights."""
+    qf = None
+    if settings.q_f is not None:
+        qf_arr = np.asarray(settings.q_f, dtype=float)
+        qf = np.diag(qf_arr) if qf_arr.ndim == 1 else 0.5 * (qf_arr + qf_arr.T)
+    return (
+        np.diag(np.asarray(settings.q_x, dtype=float)),
+        np.diag(np.asarray(settings.q_u, dtype=float)),
+        np.diag(np.asarray(settings.q_du, dtype=float)),
+        qf,
+    )
+
+
+def shift_plan(
+    x_plan: np.ndarray, u_plan: np.ndarray, stages: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The plan moved ``stages`` (may be fractional) prediction steps forward, ends held.
+
+    Used both for the warm start and for reading "the next input" after a fallback; linear
+    interpolation between stages lets the control period differ from the prediction step.
+    """
+    n = u_plan.shape[0]
+
+    def _interp(a: np.ndarray, last: int) -> np.ndarray:
+        t = np.minimum(np.arange(a.shape[0]) + stages, last)
+        i0 = np.floor(t).astype(int)
+        i1 = np.minimum(i0 + 1, last)
+        frac = (t - i0)[:, None]
+        return (1.0 - frac) * a[i0] + frac * a[i1]
+
+    return _interp(x_plan, n), _interp(u_plan, n - 1)
+
+
+class _RtiHpipm:
+    """Gauss-Newton real-time iteration; the QP is built by one CasADi Function, solved by HPIPM.
+
+    Decision vector w = [z_0, u_0, z_1, u_1, ..., z_N], z_k = [x_k, u_{k-1}] (11), u_k (3).
+    Dynamics gaps per stage: [F(x_k, u_k); u_k] - z_{k+1} = 0; z_0 fixed to [x0, u_prev] by its
+    bounds. No general constraints (ng = 0): the input limits are HPIPM boxes.
+    """
+
+    def __init__(self, model: ModelParams, settings: MpcSettings) -> None:
+        n = settings.horizon
+        self.n = n
+        self.nw = (n + 1) * _NZ + n * NU
+        self.iterations = settings.sqp_iterations
+        qx, qu, qdu, qf = weight_matrices(settings)
+        f_step = euler_step_casadi(model, settings.dt_pred_s)
+        z = casadi.SX.sym("z", _NZ)
+        u = casadi.SX.sym("u", NU)
+        f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
+
+        w = casadi.SX.sym("w", self.nw)
+        x0 = casadi.SX.sym("x0", NX)
+        u_prev = casadi.SX.sym("u_prev", NU)
+        x_ref = casadi.SX.sym("x_ref", NX, n)  # column j-1 is the reference for x_j
+        stage = casadi.reshape(casadi.vertcat(w, casadi.SX.zeros(NU)), _NZ + NU, n + 1)
+        zs = stage[:_NZ, :]  # (11, N+1)
+        us = stage[_NZ:, :n]  # (3, N)
+        gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us) - zs[:, 1:])
+
+        u_d = casadi.DM(model.hover_input())
+        cost = 0
+        for j in range(1, n + 1):
+            ex = x_ref[:, j - 1] - zs[:NX, j]
+            eu = u_d - us[:, j - 1]
+            edu = us[:, j - 1] - zs[NX:, j - 1]
+            cost += casadi.bilin(qx, ex, ex) + casadi.bilin(qu, eu, eu)
+            cost += casadi.bilin(qdu, edu, edu)
+        if qf is not None:
+            ex = x_ref[:, n - 1] - zs[:NX, n]
+            cost += casadi.bilin(casadi.DM(qf), ex, ex)
+        hess, grad = casadi.hessian(cost, w)
+        jac = casadi.jacobian(gaps, w)
+
+        lbw = np.full((n + 1, _NZ + NU), -np.inf)
+        ubw = np.full((n + 1, _NZ + NU), np.inf)
+        lbw[:, _NZ:] = [settings.thrust_min_mps2, -settings.max_tilt_rad, -settings.max_tilt_rad]
+        ubw[:, _NZ:] = [settings.thrust_max_mps2, settings.max_tilt_rad, settings.max_tilt_rad]
+        lbw_v = casadi.DM(lbw.ravel()[: self.nw])
+        ubw_v = casadi.DM(ubw.ravel()[: self.nw])
+        z0 = casadi.vertcat(x0, u_prev)
+        lbx = casadi.vertcat(z0 - w[:_NZ], lbw_v[_NZ:] - w[_NZ:])
+        ubx = casadi.vertcat(z0 - w[:_NZ], ubw_v[_NZ:] - w[_NZ:])
+        # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, lbx <= dw <= ubx.
+        self.qp_data = casadi.Function(
+            "rti_qp_data",
+            [w, x0, u_prev, x_ref],
+            [hess, grad, jac, -gaps, lbx, ubx],
+            ["w", "x0", "u_prev", "x_ref"],
+            ["h", "g", "a", "b", "lbx", "ubx"],
+        )
+        self.qp = casadi.conic(
+            "rti_qp",
+            "hpipm",
+            {"h": hess.sparsity(), "a": jac.sparsity()},
+            {
+                "N": n,
+                "nx": [_NZ] * (n + 1),
+                "nu": [NU] * n + [0],
+                "ng": [0] * (n + 1),
+                "inf": _HPIPM_INF,
+                "hpipm": {"mode": "speed", "iter_max": settings.qp_max_iter},
+                "error_on_fail": False,
+            },
+        )
+
+    def pack(self, x_plan: np.ndarray, u_plan: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Plan -> decision vector w (the augmented states carry the previous inputs)."""
+        stage = np.zeros((self.n + 1, _NZ + NU))
+        stage[:, :NX] = x_plan
+        stage[0, NX:_NZ] = u_prev
+        stage[1:, NX:_NZ] = u_plan
+        stage[:-1, _NZ:] = u_plan
+        return stage.ravel()[: self.nw]
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Decision vector w -> (x_plan (N+1, 8), u_plan (N, 3))."""
+        stage = np.append(w, np.zeros(NU)).reshape(self.n + 1, _NZ + NU)
+        return stage[:, :NX].copy(), stage[:-1, _NZ:].copy()
+
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> _SolveOut:
+        w = self.pack(x_guess, u_guess, u_prev)
+        w[:NX] = x0
+        x_ref_t = x_ref.T
+        iters = 0
+        status, success = "", True
+        for _ in range(self.iterations):
+            h, g, a, b, lbx, ubx = self.qp_data(w, x0, u_prev, x_ref_t)
+            sol = self.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
+            stats = self.qp.stats()
+            iters += int(stats.get("iter_count", 0))
+            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
+            success = success and bool(stats.get("success", False))
+            w = w + np.asarray(sol["x"]).ravel()
+        x_plan, u_plan = self.unpack(w)
+        return _SolveOut(x_plan, u_plan, status, success, iters)
+
+
+class _OptiIpopt:
+    """The reference: casadi.Opti + ipopt on the same problem, solved to convergence."""
+
+    def __init__(self, model: ModelParams, settings: MpcSettings) -> None:
+        n = settings.horizon
+        qx, qu, qdu, qf = weight_matrices(settings)
+        f_step = euler_step_casadi(model, settings.dt_pred_s)
+        opti = casadi.Opti()
+        xs = opti.variable(NX, n + 1)
+        us = opti.variable(NU, n)
+        self.p_x0 = opti.parameter(NX)
+        self.p_u_prev = opti.parameter(NU)
+        self.p_x_ref = opti.parameter(NX, n)
+        u_d = casadi.DM(model.hover_input())
+        opti.subject_to(xs[:, 0] == self.p_x0)
+        cost = 0
+        for k in range(n):
+            opti.subject_to(xs[:, k + 1] == f_step(xs[:, k], us[:, k]))
+            before = self.p_u_prev if k == 0 else us[:, k - 1]
+            ex = self.p_x_ref[:, k] - xs[:, k + 1]
+            eu = u_d - us[:, k]
+            edu = us[:, k] - before
+            cost += casadi.bilin(qx, ex, ex) + casadi.bilin(qu, eu, eu)
+            cost += casadi.bilin(qdu, edu, edu)
+        if qf is not None:
+            ex = self.p_x_ref[:, n - 1] - xs[:, n]
+            cost += casadi.bilin(casadi.DM(qf), ex, ex)
+        opti.minimize(cost)
+        tilt = settings.max_tilt_rad
+        opti.subject_to(opti.bounded(settings.thrust_min_mps2, us[0, :], settings.thrust_max_mps2))
+        opti.subject_to(opti.bounded(-tilt, us[1:, :], tilt))
+        opti.solver(
+            "ipopt",
+            {"print_time": False, "error_on_fail": False},
+            {"print_level": 0, "sb": "yes", "tol": 1e-10},
+        )
+        self.opti, self.xs, self.us = opti, xs, us
+
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> _SolveOut:
+        opti = self.opti
+        opti.set_value(self.p_x0, x0)
+        opti.set_value(self.p_u_prev, u_prev)
+        opti.set_value(self.p_x_ref, x_ref.T)
+        guess_x = np.array(x_guess, dtype=float)
+        guess_x[0] = x0
+        opti.set_initial(self.xs, guess_x.T)
+        opti.set_initial(self.us, u_guess.T)
+        sol = opti.solve()
+        stats = sol.stats()
+        x_plan = np.atleast_2d(np.asarray(sol.value(self.xs))).reshape(NX, -1).T
+        u_plan = np.atleast_2d(np.asarray(sol.value(self.us))).reshape(NU, -1).T
+        return _SolveOut(
+            x_plan,
+            u_plan,
+            str(stats.get("return_status", "")),
+            bool(stats.get("success", False)),
+            int(stats.get("iter_count", 0)),
+        )
+
+
+def _make_solver(model: ModelParams, settings: MpcSettings):
+    if settings.solver == "rti_hpipm":
+        return _RtiHpipm(model, settings)
+    return _OptiIpopt(model, settings)
+
+
+@dataclass
+class _Plan:
+    """The plan in use and how many control periods ago it was made."""
+
+    x: np.ndarray  # (N+1, 8)
+    u: np.ndarray  # (N, 3)
+    age: int = 0  # control steps since the solve that produced it
+
+
+@dataclass
+class Mpc:
+    """One MPC instance: call ``step`` once per control period with the measured state."""
+
+    model: ModelParams
+    settings: MpcSettings
+    misses: int = field(default=0, init=False)  # solves discarded for passing the deadline
+    failures: int = field(default=0, init=False)  # solves that failed or gave non-finite output
+
+    def __post_init__(self) -> None:
+        self._solver = _make_solver(self.model, self.settings)
+        self._u_hover = self.model.hover_input()
+        self._plan: _Plan | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.settings.horizon
+
+    def reset(self) -> None:
+        """Forget the plan and the counters (e.g. when the vehicle re-arms)."""
+        self._plan = None
+        self.misses = 0
+        self.failures = 0
+
+    def warmup(self) -> None:
+        """One throw-away solve at hover: the first solve pays for allocation (50-700 ms)."""
+        n = self.settings.horizon
+        x0 = np.zeros(NX)
+        self._solver.solve(
+            x0,
+            np.zeros((n, NX)),
+            self._u_hover,
+            np.zeros((n + 1, NX)),
+            np.tile(self._u_hover, (n, 1)),
+        )
+
+    def _guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self.settings.horizon
+        if self._plan is None:
+            return np.tile(x0, (n + 1, 1)), np.tile(self._u_hover, (n, 1))
+        stages = (self._plan.age + 1) * self.settings.period_s / self.settings.dt_pred_s
+        return shift_plan(self._plan.x, self._plan.u, stages)
+
+    def step(self, x0: np.ndarray, x_ref: np.ndarray, u_prev: np.ndarray) -> MpcResult:
+        """Solve for the input to send now; on failure or deadline miss, fall back (see module).
+
+        x0: measured state (8,); x_ref: (N, 8) references for x_1..x_N (one per dt_pred_s);
+        u_prev: the input applied last (3,). Non-finite or mis-shaped arguments are a caller bug
+        and raise ValueError before anything is solved.
+        """
+        n = self.settings.horizon
+        x0 = _checked("x0", x0, (NX,))
+        x_ref = _checked("x_ref", x_ref, (n, NX))
+        u_prev = _checked("u_prev", u_prev, (NU,))
+
+        x_guess, u_guess = self._guess(x0)
+        t0 = time.perf_counter()
+        try:
+            out: _SolveOut | None = self._solver.solve(x0, x_ref, u_prev, x_guess, u_guess)
+            error = ""
+        except Exception as exc:  # any solver error means "use the fallback"
+            out, error = None, f"exception: {exc!r}"
+        solve_time = time.perf_counter() - t0
+
+        if out is None or not out.success:
+            self.failures += 1
+            status = error or (out.status if out is not None else "")
+            return self._fallback(x0, status, solve_time, out.iterations if out else 0)
+        if not (np.all(np.isfinite(out.u_plan)) and np.all(np.isfinite(out.x_plan))):
+            self.failures += 1
+            return self._fallback(x0, f"non-finite output ({out.status})", solve_time, 0)
+        deadline = self.settings.deadline_s
+        if deadline is not None and solve_time > deadline:
+            self.misses += 1
+            status = f"deadline miss {solve_time * 1e3:.3f} ms > {deadline * 1e3:.3f} ms"
+            return self._fallback(x0, status, solve_time, out.iterations)
+
+        self._plan = _Plan(out.x_plan, out.u_plan)
+        return MpcResult(
+            u=out.u_plan[0].copy(),
+            u_plan=out.u_plan,
+            x_plan=out.x_plan,
+            source="solve",
+            status=out.status,
+            success=True,
+            solve_time_s=solve_time,
+            iterations=out.iterations,
+        )
+
+    def _fallback(self, x0: np.ndarray, status: str, solve_time: float, iters: int) -> MpcResult:
+        """Next input of the previous plan if any is left, otherwise hover."""
+        n = self.settings.horizon
+        plan = self._plan
+        if plan is not None:
+            plan.age += 1
+            index = int(math.floor(plan.age * self.settings.period_s / self.settings.dt_pred_s))
+            if index < n:
+                u_plan = np.vstack([plan.u[index:], np.tile(self._u_hover, (index, 1))])
+                x_plan = np.vstack([plan.x[index:], np.tile(plan.x[-1], (index, 1))])
+                return MpcResult(
+                    u_plan[0].copy(),
+                    u_plan,
+                    x_plan,
+                    "fallback_plan",
+                    status,
+                    False,
+                    solve_time,
+                    iters,
+                )
+            self._plan = None
+        return MpcResult(
+            self._u_hover.copy(),
+            np.tile(self._u_hover, (n, 1)),
+            np.tile(x0, (n + 1, 1)),
+            "fallback_hover",
+            status,
+            False,
+            solve_time,
+            iters,
+        )
+
+
+def _checked(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values: {arr!r}")
+    return arr

@@ -1,0 +1,318 @@
+"""The edge controller process: mission runner + NMPC behind a MAVLink endpoint.
+
+Control path per period: latest state (already received and stamped by the kernel) -> model
+frame -> reference over the horizon -> NMPC step -> SET_ATTITUDE_TARGET. Logging is a queue put;
+nothing on this path waits on the disk or the bus.
+
+Clocks: `*_ns` without a prefix are this process's CLOCK_MONOTONIC; `t_vehicle_s` and
+`time_boot_ms` are the vehicle's clock. Mission time is `t_vehicle_s - t0_vehicle_s`, so the
+report can rebuild the reference from the vehicle's own log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge_controller.clock_sync import ClockSync
+from edge_controller.missions import Mission, MissionConfig
+from edge_controller.mpc import Mpc
+from edge_controller.settings import ControllerConfig
+from mavlink_bridge import frames
+from mavlink_bridge.endpoint import MavEndpoint
+from mavlink_bridge.messages import (
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    Attitude,
+    CommandAck,
+    CommandLong,
+    Heartbeat,
+    Inbound,
+    LocalPositionNed,
+    MavResult,
+    SetAttitudeTarget,
+    StatusText,
+    Timesync,
+)
+from runlog.writer import McapLog, NullLog
+
+log = logging.getLogger("edgempc.edge")
+
+
+class EdgeError(RuntimeError):
+    """The edge cannot fly: no vehicle, no clock sync, arming refused... (message says which)."""
+
+
+@dataclass
+class EdgeResult:
+    completed: bool  # the whole mission flown, landed and disarmed
+    reason: str
+    commands_sent: int = 0
+    stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
+    overruns: int = 0  # periods that started late by more than one period
+    t0_vehicle_s: float | None = None
+    mission_cut_s: float | None = None
+
+
+class EdgeNode:
+    def __init__(
+        self,
+        cfg: ControllerConfig,
+        mission_cfg: MissionConfig,
+        endpoint: MavEndpoint,
+        run_log: McapLog | NullLog | None = None,
+        cut_s: float | None = None,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.mission_cfg = mission_cfg
+        self.ep = endpoint
+        self.log = run_log or NullLog()
+        self.cut_s = cut_s
+        self.progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.period_ns = int(round(1e9 / cfg.rate_hz))
+        mpc_settings = cfg.mpc
+        if mpc_settings.deadline_s is None:
+            mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
+        self.mpc = Mpc(cfg.model, mpc_settings)
+        self.sync = ClockSync()
+        self.pos: Inbound | None = None
+        self.att: Inbound | None = None
+        self.heartbeat: Heartbeat | None = None
+        self.acks: list[CommandAck] = []
+        self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
+        self._stop = threading.Event()
+        self._u_prev = cfg.model.hover_input()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ---- inbound -------------------------------------------------------------------------
+    def _pump(self, timeout_s: float) -> None:
+        for inbound in self.ep.poll(max(0.0, timeout_s)):
+            if inbound.sysid != self.cfg.target_system:
+                continue
+            msg = inbound.msg
+            match msg:
+                case LocalPositionNed():
+                    self.pos = inbound
+                    self._log_state(inbound)
+                case Attitude():
+                    self.att = inbound
+                case Heartbeat():
+                    self.heartbeat = msg
+                case Timesync():
+                    sample = self.sync.on_reply(msg, inbound.t_rx_ns)
+                    if sample is not None:
+                        self.log.log(
+                            "/edge/timesync",
+                            {"rtt_ms": sample.rtt_ns / 1e6, "offset_ms": sample.offset_ns / 1e6},
+                            publish_time_ns=inbound.t_rx_ns,
+                        )
+                case CommandAck():
+                    self.acks.append(msg)
+                case StatusText():
+                    self.progress(f"vehicle: {msg.text}")
+                    self.log.log("/edge/statustext", {"severity": msg.severity, "text": msg.text}, inbound.t_rx_ns)
+
+    def _pump_until(self, deadline_ns: int) -> None:
+        while not self._stop.is_set():
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            self._pump(remaining / 1e9)
+
+    def _log_state(self, inbound: Inbound) -> None:
+        msg = inbound.msg
+        assert isinstance(msg, LocalPositionNed)
+        d1_ms = None
+        if self.sync.synced:
+            d1_ms = (inbound.t_rx_ns - self.sync.to_edge_ns(msg.time_boot_ms / 1000)) / 1e6
+        self.log.log(
+            "/edge/state",
+            {
+                "time_boot_ms": msg.time_boot_ms,
+                "t_rx_ns": inbound.t_rx_ns,
+                "pos_ned_m": msg.pos_ned_m,
+                "vel_ned_mps": msg.vel_ned_mps,
+                "d1_ms": d1_ms,
+            },
+            publish_time_ns=inbound.t_rx_ns,
+        )
+
+    # ---- set-up steps --------------------------------------------------------------------
+    def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while not ready():
+            if self._stop.is_set():
+                raise EdgeError(f"stopped while waiting for {what}")
+            if time.monotonic_ns() > deadline:
+                raise EdgeError(f"no {what} from system {self.cfg.target_system} within {timeout_s} s")
+            self._pump(0.05)
+
+    def _sync_clock(self) -> None:
+        for _ in range(10):
+            self.ep.send(self.sync.request(time.monotonic_ns()))
+            self._pump_until(time.monotonic_ns() + 20_000_000)
+        self._wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)
+
+    def _command(self, command: int, params: tuple[float, ...], what: str, tries: int = 5) -> None:
+        msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
+        for attempt in range(tries):
+            self.acks.clear()
+            self.ep.send(dataclasses.replace(msg, confirmation=attempt))
+            deadline = time.monotonic_ns() + 500_000_000
+            while time.monotonic_ns() < deadline and not self._stop.is_set():
+                self._pump(0.05)
+                for ack in self.acks:
+                    if ack.command != command:
+                        continue
+                    if ack.result == MavResult.ACCEPTED:
+                        return
+                    raise EdgeError(f"{what} refused by the vehicle: {MavResult(ack.result).name}")
+        raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries")
+
+    # ---- the flight ----------------------------------------------------------------------
+    def run(self) -> EdgeResult:
+        try:
+            self._fly()
+        except EdgeError as exc:
+            self.result.reason = str(exc)
+            self.progress(f"edge: {exc}")
+        finally:
+            self.log.log(
+                "/edge/result",
+                dataclasses.asdict(self.result) | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures},
+                publish_time_ns=time.monotonic_ns(),
+            )
+        return self.result
+
+    def _fly(self) -> None:
+        self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
+        self.mpc.warmup()
+        self.progress("edge: waiting for the vehicle's HEARTBEAT")
+        self._wait_for("HEARTBEAT", lambda: self.heartbeat is not None, self.cfg.heartbeat_timeout_s)
+        self._sync_clock()
+        self._wait_for("LOCAL_POSITION_NED and ATTITUDE", lambda: self.pos is not None and self.att is not None, 3.0)
+        self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming")
+        self.progress("edge: armed; taking off")
+        pos = self.pos.msg
+        start_m = frames.ned_to_model_vec(pos.pos_ned_m)
+        mission = Mission(self.mission_cfg, start_m, cut_s=self.cut_s)
+        t0 = pos.time_boot_ms / 1000.0
+        self.result.t0_vehicle_s = t0
+        self.log.log(
+            "/edge/mission",
+            {"event": "start", "t0_vehicle_s": t0, "start_m": start_m, "cut_s": self.cut_s,
+             "t_traj_start_s": mission.t_traj_start_s, "t_traj_end_s": mission.t_traj_end_s,
+             "t_land_end_s": mission.t_land_end_s},
+            publish_time_ns=time.monotonic_ns(),
+        )  # fmt: skip
+        landed = self._control_loop(mission, t0)
+        if self._stop.is_set():
+            self.result.reason = "stopped by signal"
+            return
+        if not landed:
+            self.result.reason = "did not land in time"
+            return
+        self._settle_and_disarm()
+        self.result.completed = True
+        self.result.reason = "mission complete"
+        self.progress("edge: landed and disarmed")
+
+    def _control_loop(self, mission: Mission, t0: float) -> bool:
+        n = self.mpc.settings.horizon
+        offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, n + 1)
+        next_tick = time.monotonic_ns()
+        next_sync = next_tick
+        phase = None
+        give_up_s = mission.t_land_end_s + 10.0
+        while not self._stop.is_set():
+            self._pump_until(next_tick)
+            now = time.monotonic_ns()
+            if now - next_tick > self.period_ns:  # we fell behind: skip, do not burst
+                self.result.overruns += 1
+                next_tick = now
+            next_tick += self.period_ns
+            if now >= next_sync:
+                self.ep.send(self.sync.request(now))
+                next_sync = now + int(1e9 / self.cfg.timesync_rate_hz)
+            pos_in, att_in = self.pos, self.att
+            if now - pos_in.t_rx_ns > self.cfg.state_timeout_s * 1e9:
+                self.result.stale_skips += 1
+                continue
+            pos, att = pos_in.msg, att_in.msg
+            t_state_s = pos.time_boot_ms / 1000.0
+            t_m = t_state_s - t0
+            new_phase = mission.phase_at(t_m)
+            if new_phase != phase:
+                phase = new_phase
+                self.progress(f"edge: t={t_m:6.1f} s  {phase}")
+                self.log.log(
+                    "/edge/mission",
+                    {"event": "phase", "phase": phase, "t_mission_s": t_m, "t_vehicle_s": t_state_s},
+                    publish_time_ns=now,
+                )
+            height_m = -pos.pos_ned_m[2] - mission.start_m[2]
+            if t_m >= mission.t_land_end_s - 1.0 and height_m < self.cfg.landed_height_m and abs(pos.vel_ned_mps[2]) < 0.15:
+                return True
+            if t_m > give_up_s:
+                return False
+            x0 = frames.ned_state_to_model(
+                np.asarray(pos.pos_ned_m), np.asarray(pos.vel_ned_mps), att.roll_rad, att.pitch_rad
+            )
+            x_ref = mission.state_reference(t_m + offsets_s)
+            res = self.mpc.step(x0, x_ref, self._u_prev)
+            q, thrust = frames.model_input_to_attitude_target(res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad)
+            self.ep.send(
+                SetAttitudeTarget(
+                    time_boot_ms=pos.time_boot_ms,
+                    q_ned=tuple(q),
+                    thrust_norm=thrust,
+                    target_system=self.cfg.target_system,
+                    target_component=self.cfg.target_component,
+                )
+            )
+            t_send = time.monotonic_ns()
+            self.result.commands_sent += 1
+            # What the vehicle will really get: thrust clipped to the wire's 0..1.
+            self._u_prev = np.array([frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]])
+            self.log.log(
+                "/edge/command",
+                {
+                    "time_boot_ms": pos.time_boot_ms,
+                    "t_mission_s": t_m,
+                    "phase": phase,
+                    "u": res.u,
+                    "thrust_norm": thrust,
+                    "q_ned": q,
+                    "x0": x0,
+                    "x_ref0": x_ref[0],
+                    "source": res.source,
+                    "status": res.status,
+                    "success": res.success,
+                    "iterations": res.iterations,
+                    "solve_ms": res.solve_time_s * 1e3,
+                    "d2_ms": (t_send - pos_in.t_rx_ns) / 1e6,
+                    "t_send_ns": t_send,
+                },
+                publish_time_ns=t_send,
+            )
+        return False
+
+    def _settle_and_disarm(self) -> None:
+        """Motors to idle on the ground, then disarm (the vehicle refuses a disarm in the air)."""
+        level_q = tuple(frames.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
+        end = time.monotonic_ns() + 300_000_000
+        while time.monotonic_ns() < end and not self._stop.is_set():
+            stamp = self.pos.msg.time_boot_ms if self.pos else 0
+            self.ep.send(SetAttitudeTarget(stamp, level_q, 0.0, target_system=self.cfg.target_system, target_component=self.cfg.target_component))
+            self._pump_until(time.monotonic_ns() + self.period_ns)
+        self._command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming")
+

@@ -1,0 +1,39 @@
+"""Settings of the edge controller process (configs/controller.toml)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from configs.loader import check_range
+from edge_controller.model import ModelParams
+from edge_controller.mpc import MpcSettings
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 50.0  # control rate: one solve and one SET_ATTITUDE_TARGET per period
+    # The normalised thrust the edge believes hovers the vehicle (maps T in m/s^2 to 0..1).
+    hover_thrust: float = 0.5
+    yaw_ned_rad: float = 0.0  # heading commanded with every attitude target (model has no yaw)
+    system_id: int = 255  # our MAVLink system id (a ground/edge station)
+    component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+    target_system: int = 1  # the vehicle we fly
+    target_component: int = 1
+    heartbeat_timeout_s: float = 20.0  # give up if the vehicle is not heard within this
+    state_timeout_s: float = 0.3  # a state older than this is not flown on (the vehicle holds)
+    timesync_rate_hz: float = 2.0  # TIMESYNC requests during flight
+    landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
+    model: ModelParams = field(default_factory=ModelParams)
+    mpc: MpcSettings = field(default_factory=MpcSettings)
+
+    def __post_init__(self) -> None:
+        check_range("rate_hz", self.rate_hz, 20.0, 100.0, "Hz")
+        check_range("hover_thrust", self.hover_thrust, 0.1, 0.9)
+        check_range("system_id", self.system_id, 1, 255)
+        check_range("component_id", self.component_id, 0, 255)
+        check_range("target_system", self.target_system, 1, 255)
+        check_range("target_component", self.target_component, 0, 255)
+        check_range("heartbeat_timeout_s", self.heartbeat_timeout_s, 0.5, 600.0, "s")
+        check_range("state_timeout_s", self.state_timeout_s, 0.02, 5.0, "s")
+        check_range("timesync_rate_hz", self.timesync_rate_hz, 0.1, 50.0, "Hz")
+        check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")

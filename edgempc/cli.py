@@ -1,0 +1,152 @@
+"""`edgempc` command line: fly, vehicle, edge, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from configs.loader import ConfigError
+
+EXIT_CONFIG = 2
+EXIT_FLIGHT = 3
+
+
+def _add_edge_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", default="circle", help="mission name in configs/missions or a TOML path")
+    p.add_argument("--horizon", type=int, help="NMPC horizon N (20..100)")
+    p.add_argument("--rate", type=float, help="control rate in Hz (20..100)")
+    p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
+    p.add_argument("--duration", type=float, help="cut the trajectory phase to this many seconds")
+    p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="edgempc", description=__doc__)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    fly = sub.add_parser("fly", help="fly a mission: vehicle + edge over UDP on loopback, then report")
+    _add_edge_args(fly)
+    fly.add_argument("--out", help="run folder (default runs/<time>_<mission>_N<h>_<rate>hz)")
+    fly.add_argument("--vehicle-config", help="vehicle TOML (default configs/vehicle.toml)")
+    fly.add_argument("--failsafe-config", help="failsafe TOML (default configs/failsafe.toml)")
+    fly.add_argument("--seed", type=int, help="seed for wind and sensor noise")
+    fly.add_argument("--port", type=int, default=0, help="UDP port of the edge (default: a free one)")
+
+    veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
+    veh.add_argument("--connect", default="udpout:127.0.0.1:14540", help="pymavlink-style connection")
+    veh.add_argument("--vehicle-config")
+    veh.add_argument("--failsafe-config")
+    veh.add_argument("--seed", type=int)
+    veh.add_argument("--out", help="folder for vehicle.mcap (default: no log)")
+    veh.add_argument("--max-sim-s", type=float, help="stop after this much sim time")
+
+    edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
+    edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
+    _add_edge_args(edge)
+    edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
+
+    rep = sub.add_parser("report", help="summary.json, tables and figures for a run folder")
+    rep.add_argument("run", help="run folder with vehicle.mcap and edge.mcap")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        match args.cmd:
+            case "fly":
+                from edgempc.fly import fly
+
+                return fly(args)
+            case "vehicle":
+                return _vehicle(args)
+            case "edge":
+                return _edge(args)
+            case "report":
+                from edgempc.report import write_report
+
+                summary = write_report(Path(args.run))
+                print(json.dumps(summary, indent=2))
+                return 0
+    except ConfigError as exc:
+        print(f"edgempc: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ConnectionError as exc:
+        print(f"edgempc: connection error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    return 1
+
+
+def _vehicle(args: argparse.Namespace) -> int:
+    from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
+    from mavlink_bridge.endpoint import MavEndpoint
+    from runlog.writer import McapLog
+    from vehicle_sim.server import VehicleServer, serve
+
+    cfg = vehicle_config(args.vehicle_config, args.seed)
+    fs_cfg = failsafe_config(args.failsafe_config)
+    ep = MavEndpoint.connect(args.connect, cfg.system_id, cfg.component_id)
+    run_log = None
+    if args.out:
+        run_log = McapLog(
+            Path(args.out) / "vehicle.mcap",
+            metadata={
+                "vehicle_config": as_metadata(cfg),
+                "failsafe_config": as_metadata(fs_cfg),
+                "run": {"connect": args.connect, "seed": str(cfg.seed), "argv": " ".join(sys.argv)},
+                "versions": versions(),
+            },
+        )
+    server = VehicleServer(cfg, fs_cfg, ep, run_log)
+    serve(server, max_sim_s=args.max_sim_s)
+    ep.close()
+    return 0
+
+
+def _edge(args: argparse.Namespace) -> int:
+    from edge_controller.missions import load_mission
+    from edge_controller.node import EdgeNode
+    from edgempc.settings_io import as_metadata, controller_config, versions
+    from mavlink_bridge.endpoint import MavEndpoint
+    from runlog.writer import McapLog
+
+    cfg = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
+    mission = load_mission(args.mission)
+    ep = MavEndpoint.connect(args.connect, cfg.system_id, cfg.component_id)
+    run_log = None
+    if args.out:
+        run_log = McapLog(
+            Path(args.out) / "edge.mcap",
+            metadata={
+                "controller_config": as_metadata(cfg),
+                "mission": as_metadata(mission),
+                "run": {"connect": args.connect, "duration_cut_s": str(args.duration), "argv": " ".join(sys.argv)},
+                "versions": versions(),
+            },
+        )
+    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration)
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        node.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    result = node.run()
+    if run_log is not None:
+        run_log.close()
+    ep.close()
+    return 0 if result.completed else EXIT_FLIGHT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""`edgempc fly`: the embedded default. Both processes on loopback, real UDP, real time, a report.
+
+The vehicle and the edge run as two child processes, exactly as `edgempc vehicle` and
+`edgempc edge` would on two hosts; this module only starts them, waits, stops them and reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from edge_controller.missions import load_mission
+from edgempc.settings_io import controller_config, failsafe_config, vehicle_config
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def default_run_dir(mission: str, horizon: int, rate_hz: float) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}_{Path(mission).stem}_N{horizon}_{rate_hz:g}hz"
+
+
+def _opt(flag: str, value: object) -> list[str]:
+    return [] if value is None else [flag, str(value)]
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def fly(args: argparse.Namespace) -> int:
+    # Validate everything here first: a typo should fail before any process starts.
+    ctrl = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
+    vehicle_config(args.vehicle_config, args.seed)
+    failsafe_config(args.failsafe_config)
+    load_mission(args.mission)
+
+    run_dir = Path(args.out) if args.out else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    port = args.port or free_udp_port()
+    py = [sys.executable, "-m", "edgempc.cli"]
+    vehicle_cmd = py + ["vehicle", "--connect", f"udpout:127.0.0.1:{port}", "--out", str(run_dir)]
+    vehicle_cmd += _opt("--vehicle-config", args.vehicle_config) + _opt("--failsafe-config", args.failsafe_config)
+    vehicle_cmd += _opt("--seed", args.seed)
+    edge_cmd = py + ["edge", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(run_dir), "--mission", args.mission]
+    edge_cmd += _opt("--horizon", args.horizon) + _opt("--rate", args.rate) + _opt("--solver", args.solver)
+    edge_cmd += _opt("--duration", args.duration) + _opt("--controller-config", args.controller_config)
+
+    print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
+    with (run_dir / "vehicle.log").open("w") as vlog:
+        # The edge binds first so the vehicle's first heartbeat is not lost to a closed port.
+        edge = subprocess.Popen(edge_cmd)
+        time.sleep(0.3)
+        vehicle = subprocess.Popen(vehicle_cmd, stderr=vlog)
+        interrupted = False
+        try:
+            edge_rc = edge.wait()
+        except KeyboardInterrupt:
+            interrupted = True
+            edge_rc = _stop(edge)
+        _stop(vehicle)
+
+    from edgempc.report import write_report
+
+    summary = write_report(run_dir)
+    t = summary.get("tracking", {})
+    print(
+        f"edgempc fly: {summary['mission']} completed={summary['completed']} "
+        f"rms={t.get('rms_m', float('nan')):.3f} m max={t.get('max_m', float('nan')):.3f} m "
+        f"solve p50={summary['solve_ms']['p50']:.2f} ms p99={summary['solve_ms']['p99']:.2f} ms",
+        file=sys.stderr,
+    )
+    print(f"report: {run_dir / 'report.md'}")
+    if interrupted:
+        return 130
+    return 0 if edge_rc == 0 else edge_rc

@@ -1,0 +1,184 @@
+"""`edgempc report RUN`: summary.json, report.md and figures from a run's two MCAP logs.
+
+Tracking error is measured on the vehicle's clock: the true position from vehicle.mcap against
+the mission reference rebuilt from edge.mcap (mission settings and its start time t0_vehicle_s),
+during the trajectory phase only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from configs.loader import from_dict
+from edge_controller.missions import Mission, MissionConfig
+from mavlink_bridge import frames
+from runlog.reader import LogError, RunLog, read_log
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    a = np.asarray(values, dtype=float)
+    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def _meta_json(log: RunLog, name: str) -> dict[str, Any]:
+    entry = log.metadata.get(name)
+    if entry is None or "json" not in entry:
+        raise LogError(f"{log.path}: metadata {name!r} is missing: not an edgempc edge log?")
+    return json.loads(entry["json"])
+
+
+def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Tracking figures and the aligned series (for plots)."""
+    mission_cfg = from_dict(MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata")
+    starts = [m for m in edge.topic("/edge/mission") if m.get("event") == "start"]
+    truth = vehicle.topic("/vehicle/truth")
+    if not starts or not truth:
+        return {}, {}
+    start = starts[0]
+    mission = Mission(mission_cfg, np.asarray(start["start_m"]), cut_s=start.get("cut_s"))
+    t_v = np.array([m["t_vehicle_s"] for m in truth])
+    p_model = np.array([frames.ned_to_model_vec(m["pos_ned_m"]) for m in truth])
+    t_m = t_v - start["t0_vehicle_s"]
+    ref, _ = mission.reference(t_m)
+    in_traj = (t_m >= mission.t_traj_start_s) & (t_m < mission.t_traj_end_s)
+    series = {"t_mission_s": t_m, "pos_m": p_model, "ref_m": ref, "in_traj": in_traj}
+    if not in_traj.any():
+        return {}, series
+    err = p_model[in_traj] - ref[in_traj]
+    dist = np.linalg.norm(err, axis=1)
+    flown_s = float(t_m[in_traj][-1] - mission.t_traj_start_s)
+    out = {
+        "rms_m": float(np.sqrt(np.mean(dist**2))),
+        "max_m": float(dist.max()),
+        "rms_xyz_m": [float(v) for v in np.sqrt(np.mean(err**2, axis=0))],
+        "max_xyz_m": [float(v) for v in np.abs(err).max(axis=0)],
+        "samples": int(in_traj.sum()),
+        "flown_s": flown_s,
+        "planned_s": mission.traj_duration_s,
+    }
+    if mission_cfg.kind == "waypoints":
+        pts = mission.waypoint_points()
+        d = np.linalg.norm(p_model[:, None, :] - pts[None, :, :], axis=2).min(axis=0)
+        out["waypoints_reached"] = int((d <= mission_cfg.acceptance_m).sum())
+        out["waypoints_total"] = len(pts)
+    return out, series
+
+
+def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    vehicle = read_log(run_dir / "vehicle.mcap")
+    edge = read_log(run_dir / "edge.mcap")
+    ctrl = _meta_json(edge, "controller_config")
+    mission = _meta_json(edge, "mission")
+    results = edge.topic("/edge/result")
+    result = results[-1] if results else {}
+    commands = edge.topic("/edge/command")
+    solve = _percentiles([c["solve_ms"] for c in commands])
+    track, series = tracking(vehicle, edge)
+    failsafe = vehicle.topic("/vehicle/failsafe")
+    summary = {
+        "mission": mission["name"],
+        "completed": bool(result.get("completed", False)),
+        "horizon": int(ctrl["mpc"]["horizon"]),
+        "rate_hz": float(ctrl["rate_hz"]),
+        "duration_s": float(track.get("flown_s", 0.0)),
+        "tracking": {k: track.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")},
+        "solve_ms": solve | {
+            "misses": int(result.get("mpc_misses", 0)),
+            "failures": int(result.get("mpc_failures", 0)),
+        },
+        # Beside the contract keys:
+        "solver": ctrl["mpc"]["solver"],
+        "dt_pred_s": float(ctrl["mpc"]["dt_pred_s"]),
+        "horizon_time_s": float(ctrl["mpc"]["horizon"] * ctrl["mpc"]["dt_pred_s"]),
+        "reason": result.get("reason", "edge log has no result (killed?)"),
+        "commands": len(commands),
+        "stale_skips": int(result.get("stale_skips", 0)),
+        "failsafe_transitions": [f"{m['t_vehicle_s']:.2f} s {m['from']}->{m['to']}: {m['reason']}" for m in failsafe],
+        "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
+    }
+    for key in ("waypoints_reached", "waypoints_total"):
+        if key in track:
+            summary["tracking"][key] = track[key]
+    return summary, series
+
+
+def _plots(run_dir: Path, series: dict[str, np.ndarray]) -> list[str]:
+    if not series or not series["in_traj"].any():
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = series["in_traj"]
+    t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
+    names = []
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*r.T, "r-", label="reference")
+    ax.plot(*p.T, "b-", label="actual", lw=0.8)
+    ax.set_xlabel("x north [m]")
+    ax.set_ylabel("y west [m]")
+    ax.set_zlabel("z up [m]")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "trajectory_3d.png", dpi=110)
+    plt.close(fig)
+    names.append("trajectory_3d.png")
+
+    fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
+    for i, label in enumerate("xyz"):
+        axes[i, 0].plot(t, r[:, i], "r-", label="reference")
+        axes[i, 0].plot(t, p[:, i], "b-", lw=0.8, label="actual")
+        axes[i, 0].set_ylabel(f"{label} [m]")
+        axes[i, 1].plot(t, p[:, i] - r[:, i], "k-", lw=0.8)
+        axes[i, 1].set_ylabel(f"error {label} [m]")
+    axes[0, 0].legend(loc="upper right")
+    axes[2, 0].set_xlabel("mission time [s]")
+    axes[2, 1].set_xlabel("mission time [s]")
+    fig.tight_layout()
+    fig.savefig(run_dir / "axes_and_error.png", dpi=110)
+    plt.close(fig)
+    names.append("axes_and_error.png")
+    return names
+
+
+def write_report(run_dir: Path) -> dict[str, Any]:
+    summary, series = summarise(run_dir)
+    figures = _plots(run_dir, series)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    t, s = summary["tracking"], summary["solve_ms"]
+    lines = [
+        f"# Run {run_dir.name}",
+        "",
+        f"Mission **{summary['mission']}**, N = {summary['horizon']} "
+        f"(looks {summary['horizon_time_s']:.2f} s ahead), {summary['rate_hz']:g} Hz, "
+        f"solver {summary['solver']}; completed: **{summary['completed']}** ({summary['reason']}).",
+        "",
+        "| tracking (trajectory phase) | value |",
+        "|---|---|",
+        f"| flown | {summary['duration_s']:.1f} s |",
+        f"| RMS error | {t['rms_m']:.3f} m |",
+        f"| max error | {t['max_m']:.3f} m |",
+        f"| RMS x / y / z | {' / '.join(f'{v:.3f}' for v in t['rms_xyz_m'])} m |" if isinstance(t["rms_xyz_m"], list) else "| RMS x / y / z | n/a |",
+        "",
+        "| solve time | ms |",
+        "|---|---|",
+        f"| median | {s['p50']:.2f} |",
+        f"| p99 | {s['p99']:.2f} |",
+        f"| max | {s['max']:.2f} |",
+        f"| deadline misses / failures | {s['misses']} / {s['failures']} |",
+        "",
+    ]
+    if summary["failsafe_transitions"]:
+        lines += ["Failsafe transitions:", ""] + [f"- {x}" for x in summary["failsafe_transitions"]] + [""]
+    lines += [f"![{f}]({f})" for f in figures]
+    (run_dir / "report.md").write_text("\n".join(lines) + "\n")
+    return summary

@@ -1,0 +1,66 @@
+"""Resolve the settings a command runs with: config files plus command-line overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
+from edge_controller.settings import ControllerConfig
+from failsafe.monitor import FailsafeConfig
+from vehicle_sim.settings import VehicleConfig
+
+DEFAULT_VEHICLE = CONFIG_DIR / "vehicle.toml"
+DEFAULT_CONTROLLER = CONFIG_DIR / "controller.toml"
+DEFAULT_FAILSAFE = CONFIG_DIR / "failsafe.toml"
+
+
+def _replace(obj: Any, where: str, **changes: Any) -> Any:
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if not changes:
+        return obj
+    try:
+        return dataclasses.replace(obj, **changes)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def controller_config(
+    path: str | Path | None = None,
+    horizon: int | None = None,
+    rate_hz: float | None = None,
+    solver: str | None = None,
+) -> ControllerConfig:
+    cfg = load(ControllerConfig, path or DEFAULT_CONTROLLER)
+    mpc = _replace(cfg.mpc, "command line", horizon=horizon, solver=solver)
+    cfg = _replace(cfg, "command line", rate_hz=rate_hz)
+    # The warm start shifts and the fallback walks the plan by one control period.
+    mpc = _replace(mpc, "controller", control_period_s=1.0 / cfg.rate_hz)
+    return dataclasses.replace(cfg, mpc=mpc)
+
+
+def vehicle_config(path: str | Path | None = None, seed: int | None = None) -> VehicleConfig:
+    return _replace(load(VehicleConfig, path or DEFAULT_VEHICLE), "command line", seed=seed)
+
+
+def failsafe_config(path: str | Path | None = None) -> FailsafeConfig:
+    return load(FailsafeConfig, path or DEFAULT_FAILSAFE)
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("edgempc", "casadi", "pymavlink", "numpy", "mcap", "filterpy", "eclipse-zenoh"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def as_metadata(obj: Any) -> dict[str, str]:
+    """A settings tree as MCAP metadata: one JSON string under 'json', readable by tools."""
+    return {"json": json.dumps(to_dict(obj))}

@@ -1,0 +1,252 @@
+"""Pure MAVLink 2 codec: our dataclasses <-> bytes on the wire, with no socket.
+
+MAVLink 2 is chosen by importing the v2.0 `common` dialect module directly: no `mavutil`, no
+MAVLINK20 environment variable, no module globals. Decoding is datagram-at-a-time: a UDP datagram
+is a whole unit, so whatever a datagram leaves half-parsed is counted as truncated and dropped
+instead of being glued onto the next datagram.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge.messages import (
+    Attitude,
+    AttitudeTarget,
+    CommandAck,
+    CommandLong,
+    DecodeStats,
+    Heartbeat,
+    Inbound,
+    LocalPositionNed,
+    Message,
+    SetAttitudeTarget,
+    StatusText,
+    SysStatus,
+    Timesync,
+    Unhandled,
+)
+
+_UINT32_MAX = 2**32 - 1
+
+
+def _finite_or_nan(x: float) -> float:
+    """pymavlink packs floats with struct, which accepts NaN/inf; keep them as they are so that
+    the receiver's validation, not the encoder, decides. Only coerce to float."""
+    return float(x)
+
+
+def _clamp_u32(x: int) -> int:
+    return max(0, min(_UINT32_MAX, int(x)))
+
+
+class MavCodec:
+    """Encodes and decodes our messages for one MAVLink system/component id.
+
+    Not thread-safe: one codec per sending thread (the sequence number lives here).
+    """
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
+            raise ValueError(f"MAVLink ids out of range: sysid {system_id}, compid {component_id}")
+        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        # Malformed bytes become MAVLink_bad_data objects instead of exceptions.
+        self._mav.robust_parsing = True
+        self.system_id = system_id
+        self.component_id = component_id
+        self.stats = DecodeStats()
+
+    # ---- encoding -------------------------------------------------------------------------
+    def encode(self, msg: Message) -> bytes:
+        """Our dataclass -> one MAVLink 2 frame (advances the sequence number)."""
+        mav_msg = self._to_mavlink(msg)
+        buf = mav_msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return bytes(buf)
+
+    def _to_mavlink(self, msg: Message) -> mavlink2.MAVLink_message:
+        m = self._mav
+        match msg:
+            case Heartbeat():
+                return m.heartbeat_encode(
+                    msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status
+                )
+            case LocalPositionNed():
+                return m.local_position_ned_encode(
+                    _clamp_u32(msg.time_boot_ms), *map(float, msg.pos_ned_m), *map(float, msg.vel_ned_mps)
+                )
+            case Attitude():
+                return m.attitude_encode(
+                    _clamp_u32(msg.time_boot_ms),
+                    float(msg.roll_rad),
+                    float(msg.pitch_rad),
+                    float(msg.yaw_rad),
+                    *map(float, msg.rates_frd_radps),
+                )
+            case SetAttitudeTarget():
+                return m.set_attitude_target_encode(
+                    _clamp_u32(msg.time_boot_ms),
+                    msg.target_system,
+                    msg.target_component,
+                    int(msg.type_mask),
+                    [_finite_or_nan(c) for c in msg.q_ned],
+                    *map(float, msg.body_rates_frd_radps),
+                    _finite_or_nan(msg.thrust_norm),
+                )
+            case AttitudeTarget():
+                return m.attitude_target_encode(
+                    _clamp_u32(msg.time_boot_ms),
+                    int(msg.type_mask),
+                    [float(c) for c in msg.q_ned],
+                    *map(float, msg.body_rates_frd_radps),
+                    float(msg.thrust_norm),
+                )
+            case SysStatus():
+                return m.sys_status_encode(
+                    0, 0, 0, msg.load_permille, msg.voltage_battery_mv, -1,
+                    msg.battery_remaining_pct, msg.drop_rate_comm_centipct, msg.errors_comm,
+                    0, 0, 0, 0,
+                )  # fmt: skip
+            case Timesync():
+                return m.timesync_encode(int(msg.tc1_ns), int(msg.ts1_ns))
+            case CommandLong():
+                return m.command_long_encode(
+                    msg.target_system,
+                    msg.target_component,
+                    msg.command,
+                    msg.confirmation,
+                    *map(float, msg.params),
+                )
+            case CommandAck():
+                return m.command_ack_encode(
+                    msg.command, int(msg.result), 0, 0, msg.target_system, msg.target_component
+                )
+            case StatusText():
+                return m.statustext_encode(msg.severity, msg.text.encode()[:50])
+        raise TypeError(f"cannot encode {type(msg).__name__}")
+
+    # ---- decoding -------------------------------------------------------------------------
+    def decode_datagram(self, data: bytes, t_rx_ns: int) -> list[Inbound]:
+        """All messages in one datagram (or one chunk of a stream, see `decode_stream`).
+
+        Never raises on bad bytes: everything unusable is counted in `self.stats.bad`.
+        """
+        out = self._parse(data, t_rx_ns)
+        if self._mav.buf_len() > 0:
+            # A frame cut short inside this datagram: it cannot be completed by the next one.
+            self.stats.count_bad("truncated")
+            self._reset_parser()
+        return out
+
+    def decode_stream(self, data: bytes, t_rx_ns: int) -> list[Inbound]:
+        """Like decode_datagram, but a frame may continue in the next chunk (TCP)."""
+        return self._parse(data, t_rx_ns)
+
+    def _parse(self, data: bytes, t_rx_ns: int) -> list[Inbound]:
+        self.stats.datagrams += 1
+        try:
+            parsed = self._mav.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink may still raise on pathological input
+            self.stats.count_bad(f"parser:{type(exc).__name__}")
+            self._reset_parser()
+            return []
+        out: list[Inbound] = []
+        for mav_msg in parsed:
+            if mav_msg.get_type() == "BAD_DATA":
+                self.stats.count_bad(_bad_reason(mav_msg))
+                continue
+            try:
+                msg = _from_mavlink(mav_msg)
+            except (ValueError, TypeError, UnicodeDecodeError) as exc:
+                self.stats.count_bad(f"decode:{type(exc).__name__}")
+                continue
+            self.stats.messages += 1
+            out.append(
+                Inbound(
+                    msg=msg,
+                    sysid=mav_msg.get_srcSystem(),
+                    compid=mav_msg.get_srcComponent(),
+                    t_rx_ns=t_rx_ns,
+                    signed=bool(getattr(mav_msg, "_signed", False)),
+                )
+            )
+        return out
+
+    def _reset_parser(self) -> None:
+        # pymavlink has no public reset; these are the fields its constructor sets.
+        self._mav.buf = bytearray()
+        self._mav.buf_index = 0
+        self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self._mav.have_prefix_error = False
+
+
+def _bad_reason(bad: mavlink2.MAVLink_bad_data) -> str:
+    reason = str(getattr(bad, "reason", "bad data")).lower()
+    if "crc" in reason:
+        return "bad_crc"
+    if "signature" in reason:
+        return "bad_signature"
+    if "prefix" in reason:
+        return "bad_prefix"
+    return "bad_data"
+
+
+def _tuple(values: Iterable[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
+    match m.get_type():
+        case "HEARTBEAT":
+            return Heartbeat(m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status)
+        case "LOCAL_POSITION_NED":
+            return LocalPositionNed(m.time_boot_ms, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+        case "ATTITUDE":
+            return Attitude(
+                m.time_boot_ms, m.roll, m.pitch, m.yaw, (m.rollspeed, m.pitchspeed, m.yawspeed)
+            )
+        case "SET_ATTITUDE_TARGET":
+            return SetAttitudeTarget(
+                time_boot_ms=m.time_boot_ms,
+                q_ned=_tuple(m.q),  # type: ignore[arg-type]
+                thrust_norm=float(m.thrust),
+                type_mask=m.type_mask,
+                target_system=m.target_system,
+                target_component=m.target_component,
+                body_rates_frd_radps=(m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate),
+            )
+        case "ATTITUDE_TARGET":
+            return AttitudeTarget(
+                time_boot_ms=m.time_boot_ms,
+                q_ned=_tuple(m.q),  # type: ignore[arg-type]
+                thrust_norm=float(m.thrust),
+                type_mask=m.type_mask,
+                body_rates_frd_radps=(m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate),
+            )
+        case "SYS_STATUS":
+            return SysStatus(
+                m.load, m.voltage_battery, m.battery_remaining, m.drop_rate_comm, m.errors_comm
+            )
+        case "TIMESYNC":
+            return Timesync(m.tc1, m.ts1)
+        case "COMMAND_LONG":
+            return CommandLong(
+                command=m.command,
+                params=(m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7),
+                target_system=m.target_system,
+                target_component=m.target_component,
+                confirmation=m.confirmation,
+            )
+        case "COMMAND_ACK":
+            return CommandAck(m.command, m.result, m.target_system, m.target_component)
+        case "STATUSTEXT":
+            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+            return StatusText(m.severity, text.rstrip("\x00"))
+    return Unhandled(m.get_type())
+
+
+def is_finite_seq(values: Iterable[float]) -> bool:
+    return all(math.isfinite(v) for v in values)

@@ -1,0 +1,252 @@
+"""Byte transports behind one small interface: connect/send/recv(timeout)/close.
+
+Connection strings follow pymavlink's: `udpin:HOST:PORT` (listen; replies go to the last peer
+heard), `udpout:HOST:PORT` (send to HOST:PORT, receive the replies), `udp:` (= udpin) and
+`tcp:HOST:PORT` (client). We do not use `mavutil.mavlink_connection` because it cannot report
+when a datagram arrived and it picks the MAVLink version from the environment; here every
+datagram carries the kernel's receive stamp (SO_TIMESTAMPNS) mapped onto CLOCK_MONOTONIC, so
+latency figures do not include the time the receiving loop spent solving.
+
+Sending never raises on the network's account (a peer not up yet, a full buffer): it counts.
+"""
+
+from __future__ import annotations
+
+import collections
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+# Linux value; Python's socket module does not always export it.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
+_MAX_DATAGRAM = 65535
+
+
+@dataclass(frozen=True)
+class Datagram:
+    data: bytes
+    t_rx_ns: int  # receiver's CLOCK_MONOTONIC, nanoseconds
+
+
+class Link(Protocol):
+    """What the MAVLink endpoint needs from a transport."""
+
+    is_stream: bool
+
+    def send(self, data: bytes) -> bool: ...
+
+    def recv(self, timeout_s: float) -> list[Datagram]: ...
+
+    def close(self) -> None: ...
+
+
+class ConnectionStringError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    scheme: str  # "udpin" | "udpout" | "tcp"
+    host: str
+    port: int
+
+
+def parse_connection(conn: str) -> Endpoint:
+    """'udpin:0.0.0.0:14540' -> Endpoint('udpin', '0.0.0.0', 14540), with a clear error."""
+    parts = conn.split(":")
+    if len(parts) != 3:
+        raise ConnectionStringError(
+            f"connection string {conn!r}: expected SCHEME:HOST:PORT, e.g. udpin:0.0.0.0:14540"
+        )
+    scheme, host, port_s = parts
+    scheme = {"udp": "udpin"}.get(scheme, scheme)
+    if scheme not in ("udpin", "udpout", "tcp"):
+        raise ConnectionStringError(
+            f"connection string {conn!r}: scheme {parts[0]!r} not supported (udpin, udpout, udp, tcp)"
+        )
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ConnectionStringError(f"connection string {conn!r}: port {port_s!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ConnectionStringError(f"connection string {conn!r}: port {port} out of 0..65535")
+    return Endpoint(scheme, host or "0.0.0.0", port)
+
+
+def _mono_from_realtime_ns(t_real_ns: int) -> int:
+    return t_real_ns - (time.time_ns() - time.monotonic_ns())
+
+
+class UdpLink:
+    """UDP in either direction; one datagram per MAVLink frame."""
+
+    is_stream = False
+
+    def __init__(self, endpoint: Endpoint) -> None:
+        self.endpoint = endpoint
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            self._kernel_stamps = True
+        except OSError:
+            self._kernel_stamps = False
+        self._peer: tuple[str, int] | None = None
+        if endpoint.scheme == "udpin":
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.sock.bind((endpoint.host, endpoint.port))
+        else:
+            self._peer = (endpoint.host, endpoint.port)
+            self.sock.bind(("", 0))
+        self.sock.setblocking(False)
+        self.send_errors = 0
+        self.sent = 0
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        return self._peer
+
+    def send(self, data: bytes) -> bool:
+        if self._peer is None:  # udpin before anyone spoke to us: nobody to send to
+            self.send_errors += 1
+            return False
+        try:
+            self.sock.sendto(data, self._peer)
+        except OSError:
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def recv(self, timeout_s: float) -> list[Datagram]:
+        out: list[Datagram] = []
+        if timeout_s > 0:
+            ready, _, _ = select.select([self.sock], [], [], timeout_s)
+            if not ready:
+                return out
+        while True:
+            try:
+                data, anc, _flags, addr = self.sock.recvmsg(_MAX_DATAGRAM, 64)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:  # e.g. ICMP port unreachable reported on a later recv
+                continue
+            out.append(Datagram(data, self._stamp(anc)))
+            if self.endpoint.scheme == "udpin":
+                self._peer = addr
+
+    def _stamp(self, ancillary: list) -> int:
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(payload) >= 16:
+                sec, nsec = struct.unpack("qq", payload[:16])
+                return _mono_from_realtime_ns(sec * 1_000_000_000 + nsec)
+        return time.monotonic_ns()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TcpLink:
+    """A TCP client; MAVLink frames may span reads, so the codec parses it as a stream."""
+
+    is_stream = True
+
+    def __init__(self, endpoint: Endpoint, connect_timeout_s: float = 5.0) -> None:
+        self.endpoint = endpoint
+        try:
+            self.sock = socket.create_connection((endpoint.host, endpoint.port), connect_timeout_s)
+        except OSError as exc:
+            raise ConnectionError(f"tcp:{endpoint.host}:{endpoint.port}: {exc}") from exc
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.setblocking(False)
+        self.send_errors = 0
+        self.sent = 0
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self.sock.sendall(data)
+        except OSError:
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def recv(self, timeout_s: float) -> list[Datagram]:
+        if timeout_s > 0:
+            ready, _, _ = select.select([self.sock], [], [], timeout_s)
+            if not ready:
+                return []
+        chunks: list[Datagram] = []
+        while True:
+            try:
+                data = self.sock.recv(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return chunks
+            if not data:
+                return chunks
+            chunks.append(Datagram(data, time.monotonic_ns()))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MemoryLink:
+    """An in-process link for unit tests; make two ends with `MemoryLink.pair()`."""
+
+    is_stream = False
+
+    def __init__(self) -> None:
+        self._inbox: collections.deque[Datagram] = collections.deque()
+        self._cond = threading.Condition()
+        self.peer_link: MemoryLink | None = None
+        self.sent = 0
+        self.send_errors = 0
+
+    @classmethod
+    def pair(cls) -> tuple[MemoryLink, MemoryLink]:
+        a, b = cls(), cls()
+        a.peer_link, b.peer_link = b, a
+        return a, b
+
+    def send(self, data: bytes) -> bool:
+        if self.peer_link is None:
+            self.send_errors += 1
+            return False
+        self.peer_link.deliver(data)
+        self.sent += 1
+        return True
+
+    def deliver(self, data: bytes) -> None:
+        with self._cond:
+            self._inbox.append(Datagram(bytes(data), time.monotonic_ns()))
+            self._cond.notify_all()
+
+    def recv(self, timeout_s: float) -> list[Datagram]:
+        with self._cond:
+            if not self._inbox and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            out = list(self._inbox)
+            self._inbox.clear()
+            return out
+
+    def close(self) -> None:
+        self.peer_link = None
+
+
+def open_link(conn: str) -> UdpLink | TcpLink:
+    endpoint = parse_connection(conn)
+    if endpoint.scheme == "tcp":
+        return TcpLink(endpoint)
+    try:
+        return UdpLink(endpoint)
+    except OSError as exc:
+        raise ConnectionError(f"{conn}: {exc}") from exc
