@@ -66,7 +66,7 @@ def _build(cls: type[T], data: Any, where: str, prefix: str) -> T:
             close = difflib.get_close_matches(key, fields, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ConfigError(
-                f"{where}: unknown key {prefix}{key!r}{hint}; allowed keys: {', '.join(fields)}"
+                f"{where}: unknown key '{prefix}{key}'{hint}; allowed keys: {', '.join(fields)}"
             )
         kwargs[key] = _coerce(hints[key], value, where, f"{prefix}{key}")
     try:

@@ -447,7 +447,9 @@ class Mpc:
         plan = self._plan
         if plan is not None:
             plan.age += 1
-            index = int(math.floor(plan.age * self.settings.period_s / self.settings.dt_pred_s))
+            # the stage whose (piecewise-constant) input covers "now"; 1e-9 absorbs rounding
+            elapsed = plan.age * self.settings.period_s / self.settings.dt_pred_s
+            index = int(math.floor(elapsed + 1e-9))
             if index < n:
                 u_plan = np.vstack([plan.u[index:], np.tile(self._u_hover, (index, 1))])
                 x_plan = np.vstack([plan.x[index:], np.tile(plan.x[-1], (index, 1))])

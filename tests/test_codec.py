@@ -1,0 +1,123 @@
+"""The pure codec: round trips, MAVLink 2 on the wire, and what bad bytes do (no sockets)."""
+
+import math
+import random
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mavlink_bridge.codec import MavCodec
+from mavlink_bridge.messages import (
+    Attitude,
+    AttitudeTarget,
+    CommandAck,
+    CommandLong,
+    Heartbeat,
+    LocalPositionNed,
+    SetAttitudeTarget,
+    StatusText,
+    SysStatus,
+    Timesync,
+    Unhandled,
+)
+
+f32 = st.floats(-1e3, 1e3, width=32)
+
+
+def roundtrip(msg, sender=(255, 191), receiver=(1, 1)):
+    tx, rx = MavCodec(*sender), MavCodec(*receiver)
+    data = tx.encode(msg)
+    assert data[0] == 0xFD, "must be a MAVLink 2 frame"
+    out = rx.decode_datagram(data, t_rx_ns=123)
+    assert len(out) == 1
+    assert out[0].sysid == sender[0] and out[0].compid == sender[1] and out[0].t_rx_ns == 123
+    return out[0].msg
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        Heartbeat(base_mode=129, custom_mode=2, system_status=4),
+        LocalPositionNed(1234, (1.0, -2.0, -1.0), (0.5, 0.25, -0.125)),
+        Attitude(99, 0.125, -0.25, 1.5, (0.5, 0.0, -0.5)),
+        SetAttitudeTarget(4321, (1.0, 0.0, 0.0, 0.0), 0.5),
+        AttitudeTarget(7, (0.5, 0.5, 0.5, 0.5), 0.25),
+        SysStatus(load_permille=250, errors_comm=3),
+        Timesync(0, 123456789012345),
+        CommandLong(400, (1.0, 0, 0, 0, 0, 0, 0)),
+        CommandAck(400, 0, 255, 191),
+        StatusText(4, "EDGE->HOLD: no command"),
+    ],
+)
+def test_round_trip_exact(msg):
+    assert roundtrip(msg) == msg
+
+
+@given(st.integers(0, 2**32 - 1), f32, f32, f32, f32, f32, f32)
+def test_local_position_round_trip_property(t, x, y, z, vx, vy, vz):
+    got = roundtrip(LocalPositionNed(t, (x, y, z), (vx, vy, vz)))
+    assert got.time_boot_ms == t
+    assert got.pos_ned_m == pytest.approx((x, y, z)) and got.vel_ned_mps == pytest.approx((vx, vy, vz))
+
+
+def test_nan_travels_so_the_receiver_can_refuse_it():
+    got = roundtrip(SetAttitudeTarget(1, (1.0, 0.0, 0.0, 0.0), math.nan))
+    assert math.isnan(got.thrust_norm)
+
+
+def test_sequence_number_advances():
+    c = MavCodec(1, 1)
+    a, b = c.encode(Heartbeat()), c.encode(Heartbeat())
+    assert (b[4] - a[4]) % 256 == 1
+
+
+def test_truncated_datagram_is_counted_and_does_not_poison_the_next():
+    tx, rx = MavCodec(255, 191), MavCodec(1, 1)
+    frame = tx.encode(SetAttitudeTarget(5, (1.0, 0, 0, 0), 0.5))
+    assert rx.decode_datagram(frame[:12], 1) == []
+    assert rx.stats.bad == {"truncated": 1}
+    good = rx.decode_datagram(frame, 2)
+    assert len(good) == 1 and good[0].msg.time_boot_ms == 5
+
+
+def test_bit_flip_is_a_crc_error():
+    tx, rx = MavCodec(255, 191), MavCodec(1, 1)
+    frame = bytearray(tx.encode(SetAttitudeTarget(5, (1.0, 0, 0, 0), 0.5)))
+    frame[15] ^= 0x40
+    assert rx.decode_datagram(bytes(frame), 1) == []
+    assert rx.stats.bad.get("bad_crc") == 1
+
+
+def test_unknown_message_type_is_unhandled_not_an_error():
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None, 7, 1)
+    frame = mav.system_time_encode(1, 2).pack(mav)
+    out = MavCodec(1, 1).decode_datagram(bytes(frame), 0)
+    assert out[0].msg == Unhandled("SYSTEM_TIME")
+
+
+@settings(max_examples=300)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_raise(data):
+    rx = MavCodec(1, 1)
+    rx.decode_datagram(data, 0)
+    rx.decode_datagram(b"\xfd" + data, 0)
+
+
+def test_every_mangled_datagram_is_either_decoded_or_counted_bad():
+    rng = random.Random(1)
+    tx, rx = MavCodec(255, 191), MavCodec(1, 1)
+    frame = tx.encode(SetAttitudeTarget(5, (1.0, 0, 0, 0), 0.5))
+    unaccounted = 0
+    for _ in range(2000):
+        b = bytearray(frame)
+        for _ in range(rng.randint(1, 3)):
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        bad_before = sum(rx.stats.bad.values())
+        got = rx.decode_datagram(bytes(b[: rng.randint(1, len(b))]), 0)
+        if not got and sum(rx.stats.bad.values()) == bad_before:
+            unaccounted += 1
+    assert rx.stats.datagrams == 2000
+    assert unaccounted == 0

@@ -1,0 +1,62 @@
+"""Mission references: continuity, the paper's geometry, preview past the phase boundaries."""
+
+import numpy as np
+import pytest
+
+from edge_controller.missions import Mission, load_mission
+
+
+def mission(name, **kw):
+    return Mission(load_mission(name), np.zeros(3), **kw)
+
+
+@pytest.mark.parametrize("name", ["circle", "spiral", "fast_circle"])
+def test_reference_velocity_is_the_derivative_of_position(name):
+    m = mission(name)
+    t = np.linspace(0.0, m.t_traj_end_s - 1e-3, 40001)
+    p, v = m.reference(t)
+    dp = np.diff(p, axis=0) / np.diff(t)[:, None]
+    # Continuous everywhere except the spiral's constant climb rate starting at the hover end.
+    tol = 0.02 if name == "spiral" else 1e-3
+    assert np.abs(dp - 0.5 * (v[1:] + v[:-1])).max() < tol
+
+
+def test_takeoff_hover_then_circle_of_the_papers_size():
+    m = mission("circle")
+    assert m.phase_at(0.0) == "takeoff" and m.phase_at(m.t_traj_start_s - 0.1) == "hover"
+    p, _ = m.reference(np.array([m.config.takeoff_s, m.t_traj_start_s]))
+    np.testing.assert_allclose(p, [[0, 0, 1.0], [0, 0, 1.0]], atol=1e-12)
+    t = np.linspace(m.t_traj_start_s + 5, m.t_traj_end_s - 1e-6, 5000)
+    p, v = m.reference(t)
+    centre = np.array([0.0, 1.5])
+    np.testing.assert_allclose(np.linalg.norm(p[:, :2] - centre, axis=1), 1.5, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(v[:, :2], axis=1), 2 * np.pi * 1.5 / 20, rtol=1e-9)
+    assert m.traj_duration_s == 100.0
+
+
+def test_spiral_climbs_to_three_metres():
+    m = mission("spiral")
+    p, _ = m.reference(np.array([m.t_traj_end_s - 1e-9]))
+    assert p[0, 2] == pytest.approx(3.0, abs=1e-6) and m.traj_duration_s == 130.0
+
+
+def test_cut_shortens_without_changing_the_shape():
+    full, cut = mission("spiral"), mission("spiral", cut_s=10.0)
+    t = np.linspace(full.t_traj_start_s, full.t_traj_start_s + 10, 50)
+    np.testing.assert_allclose(full.reference(t)[0], cut.reference(t)[0])
+    assert cut.t_traj_end_s == pytest.approx(full.t_traj_start_s + 10)
+
+
+def test_landing_goes_below_ground_at_bounded_speed():
+    m = mission("circle", cut_s=5.0)
+    t = np.linspace(m.t_traj_end_s, m.t_land_end_s + 2, 2000)
+    p, v = m.reference(t)
+    assert p[-1, 2] < 0.0 and v[:, 2].min() >= -m.config.land_speed_mps - 1e-12
+
+
+def test_waypoints_visit_every_point():
+    m = mission("waypoints")
+    t = np.linspace(m.t_traj_start_s, m.t_traj_end_s, 20000)
+    p, _ = m.reference(t)
+    d = np.linalg.norm(p[:, None, :] - m.waypoint_points()[None], axis=2).min(axis=0)
+    assert (d < 1e-2).all()
