@@ -60,7 +60,9 @@ class MissionConfig:
         check_range("brake_s", self.brake_s, 0.0, 30.0, "s")
         check_range("land_speed_mps", self.land_speed_mps, 0.1, 2.0, "m/s")
         if self.kind == "waypoints" and not self.waypoints_m:
-            raise ValueError("waypoints_m must list at least one [x, y, z] point for kind 'waypoints'")
+            raise ValueError(
+                "waypoints_m must list at least one [x, y, z] point for kind 'waypoints'"
+            )
         for i, wp in enumerate(self.waypoints_m):
             if not all(math.isfinite(c) for c in wp) or wp[2] < 0.3:
                 raise ValueError(f"waypoints_m[{i}] must be finite with z >= 0.3 m, got {list(wp)}")
@@ -97,7 +99,9 @@ class Mission:
     ) -> None:
         self.config = config
         self.start_m = np.asarray(start_m, dtype=float).copy()
-        self.hover_m = np.array([self.start_m[0], self.start_m[1], self.start_m[2] + config.takeoff_alt_m])
+        self.hover_m = np.array(
+            [self.start_m[0], self.start_m[1], self.start_m[2] + config.takeoff_alt_m]
+        )
         self.t_traj_start_s = config.takeoff_s + config.hover_s
         self._segments = self._waypoint_segments() if config.kind == "waypoints" else []
         if config.kind == "waypoints":
@@ -111,7 +115,9 @@ class Mission:
         self.t_descent_start_s = self.t_traj_end_s + config.brake_s
         # Land to a point a little below the ground so that touchdown is firm, not asymptotic.
         self._land_target_z = self.start_m[2] - 0.2
-        self.t_land_end_s = self.t_descent_start_s + (self.end_m[2] - self._land_target_z) / config.land_speed_mps
+        self.t_land_end_s = (
+            self.t_descent_start_s + (self.end_m[2] - self._land_target_z) / config.land_speed_mps
+        )
 
     # ---- public --------------------------------------------------------------------------
     def phase_at(self, t_mission_s: float) -> str:
@@ -147,7 +153,9 @@ class Mission:
         m = t >= self.t_traj_end_s
         if m.any():
             tau = t[m] - self.t_descent_start_s
-            z = np.maximum(self.end_m[2] - c.land_speed_mps * np.maximum(tau, 0.0), self._land_target_z)
+            z = np.maximum(
+                self.end_m[2] - c.land_speed_mps * np.maximum(tau, 0.0), self._land_target_z
+            )
             pos[m] = self.end_m
             pos[m, 2] = z
             descending = (tau > 0) & (z > self._land_target_z)
@@ -200,7 +208,7 @@ class Mission:
     def _waypoint_segments(self) -> list[tuple[np.ndarray, np.ndarray, float]]:
         points = [self.hover_m] + [np.array(wp, dtype=float) for wp in self.config.waypoints_m]
         segs = []
-        for a, b in zip(points[:-1], points[1:]):
+        for a, b in zip(points[:-1], points[1:], strict=False):
             length = float(np.linalg.norm(b - a))
             if length > 1e-9:
                 segs.append((a, b, length / self.config.speed_mps))
@@ -221,4 +229,6 @@ class Mission:
         return pos, vel
 
     def waypoint_points(self) -> np.ndarray:
-        return np.array([np.array(wp, dtype=float) for wp in self.config.waypoints_m]).reshape(-1, 3)
+        return np.array([np.array(wp, dtype=float) for wp in self.config.waypoints_m]).reshape(
+            -1, 3
+        )

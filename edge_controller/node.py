@@ -119,7 +119,11 @@ class EdgeNode:
                     self.acks.append(msg)
                 case StatusText():
                     self.progress(f"vehicle: {msg.text}")
-                    self.log.log("/edge/statustext", {"severity": msg.severity, "text": msg.text}, inbound.t_rx_ns)
+                    self.log.log(
+                        "/edge/statustext",
+                        {"severity": msg.severity, "text": msg.text},
+                        inbound.t_rx_ns,
+                    )
 
     def _pump_until(self, deadline_ns: int) -> None:
         while not self._stop.is_set():
@@ -153,7 +157,9 @@ class EdgeNode:
             if self._stop.is_set():
                 raise EdgeError(f"stopped while waiting for {what}")
             if time.monotonic_ns() > deadline:
-                raise EdgeError(f"no {what} from system {self.cfg.target_system} within {timeout_s} s")
+                raise EdgeError(
+                    f"no {what} from system {self.cfg.target_system} within {timeout_s} s"
+                )
             self._pump(0.05)
 
     def _sync_clock(self) -> None:
@@ -188,7 +194,8 @@ class EdgeNode:
         finally:
             self.log.log(
                 "/edge/result",
-                dataclasses.asdict(self.result) | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures},
+                dataclasses.asdict(self.result)
+                | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures},
                 publish_time_ns=time.monotonic_ns(),
             )
         return self.result
@@ -197,9 +204,15 @@ class EdgeNode:
         self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
         self.mpc.warmup()
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
-        self._wait_for("HEARTBEAT", lambda: self.heartbeat is not None, self.cfg.heartbeat_timeout_s)
+        self._wait_for(
+            "HEARTBEAT", lambda: self.heartbeat is not None, self.cfg.heartbeat_timeout_s
+        )
         self._sync_clock()
-        self._wait_for("LOCAL_POSITION_NED and ATTITUDE", lambda: self.pos is not None and self.att is not None, 3.0)
+        self._wait_for(
+            "LOCAL_POSITION_NED and ATTITUDE",
+            lambda: self.pos is not None and self.att is not None,
+            3.0,
+        )
         self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming")
         self.progress("edge: armed; taking off")
         pos = self.pos.msg
@@ -256,11 +269,20 @@ class EdgeNode:
                 self.progress(f"edge: t={t_m:6.1f} s  {phase}")
                 self.log.log(
                     "/edge/mission",
-                    {"event": "phase", "phase": phase, "t_mission_s": t_m, "t_vehicle_s": t_state_s},
+                    {
+                        "event": "phase",
+                        "phase": phase,
+                        "t_mission_s": t_m,
+                        "t_vehicle_s": t_state_s,
+                    },
                     publish_time_ns=now,
                 )
             height_m = -pos.pos_ned_m[2] - mission.start_m[2]
-            if t_m >= mission.t_land_end_s - 1.0 and height_m < self.cfg.landed_height_m and abs(pos.vel_ned_mps[2]) < 0.15:
+            if (
+                t_m >= mission.t_land_end_s - 1.0
+                and height_m < self.cfg.landed_height_m
+                and abs(pos.vel_ned_mps[2]) < 0.15
+            ):
                 return True
             if t_m > give_up_s:
                 return False
@@ -269,7 +291,9 @@ class EdgeNode:
             )
             x_ref = mission.state_reference(t_m + offsets_s)
             res = self.mpc.step(x0, x_ref, self._u_prev)
-            q, thrust = frames.model_input_to_attitude_target(res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad)
+            q, thrust = frames.model_input_to_attitude_target(
+                res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
+            )
             self.ep.send(
                 SetAttitudeTarget(
                     time_boot_ms=pos.time_boot_ms,
@@ -282,7 +306,9 @@ class EdgeNode:
             t_send = time.monotonic_ns()
             self.result.commands_sent += 1
             # What the vehicle will really get: thrust clipped to the wire's 0..1.
-            self._u_prev = np.array([frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]])
+            self._u_prev = np.array(
+                [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]
+            )
             self.log.log(
                 "/edge/command",
                 {
@@ -312,7 +338,14 @@ class EdgeNode:
         end = time.monotonic_ns() + 300_000_000
         while time.monotonic_ns() < end and not self._stop.is_set():
             stamp = self.pos.msg.time_boot_ms if self.pos else 0
-            self.ep.send(SetAttitudeTarget(stamp, level_q, 0.0, target_system=self.cfg.target_system, target_component=self.cfg.target_component))
+            self.ep.send(
+                SetAttitudeTarget(
+                    stamp,
+                    level_q,
+                    0.0,
+                    target_system=self.cfg.target_system,
+                    target_component=self.cfg.target_component,
+                )
+            )
             self._pump_until(time.monotonic_ns() + self.period_ns)
         self._command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming")
-

@@ -16,7 +16,9 @@ EXIT_FLIGHT = 3
 
 
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mission", default="circle", help="mission name in configs/missions or a TOML path")
+    p.add_argument(
+        "--mission", default="circle", help="mission name in configs/missions or a TOML path"
+    )
     p.add_argument("--horizon", type=int, help="NMPC horizon N (20..100)")
     p.add_argument("--rate", type=float, help="control rate in Hz (20..100)")
     p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
@@ -29,16 +31,22 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    fly = sub.add_parser("fly", help="fly a mission: vehicle + edge over UDP on loopback, then report")
+    fly = sub.add_parser(
+        "fly", help="fly a mission: vehicle + edge over UDP on loopback, then report"
+    )
     _add_edge_args(fly)
     fly.add_argument("--out", help="run folder (default runs/<time>_<mission>_N<h>_<rate>hz)")
     fly.add_argument("--vehicle-config", help="vehicle TOML (default configs/vehicle.toml)")
     fly.add_argument("--failsafe-config", help="failsafe TOML (default configs/failsafe.toml)")
     fly.add_argument("--seed", type=int, help="seed for wind and sensor noise")
-    fly.add_argument("--port", type=int, default=0, help="UDP port of the edge (default: a free one)")
+    fly.add_argument(
+        "--port", type=int, default=0, help="UDP port of the edge (default: a free one)"
+    )
 
     veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
-    veh.add_argument("--connect", default="udpout:127.0.0.1:14540", help="pymavlink-style connection")
+    veh.add_argument(
+        "--connect", default="udpout:127.0.0.1:14540", help="pymavlink-style connection"
+    )
     veh.add_argument("--vehicle-config")
     veh.add_argument("--failsafe-config")
     veh.add_argument("--seed", type=int)
@@ -130,7 +138,11 @@ def _edge(args: argparse.Namespace) -> int:
             metadata={
                 "controller_config": as_metadata(cfg),
                 "mission": as_metadata(mission),
-                "run": {"connect": args.connect, "duration_cut_s": str(args.duration), "argv": " ".join(sys.argv)},
+                "run": {
+                    "connect": args.connect,
+                    "duration_cut_s": str(args.duration),
+                    "argv": " ".join(sys.argv),
+                },
                 "versions": versions(),
             },
         )

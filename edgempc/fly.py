@@ -52,16 +52,34 @@ def fly(args: argparse.Namespace) -> int:
     failsafe_config(args.failsafe_config)
     load_mission(args.mission)
 
-    run_dir = Path(args.out) if args.out else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+    run_dir = (
+        Path(args.out)
+        if args.out
+        else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+    )
     run_dir.mkdir(parents=True, exist_ok=True)
     port = args.port or free_udp_port()
     py = [sys.executable, "-m", "edgempc.cli"]
     vehicle_cmd = py + ["vehicle", "--connect", f"udpout:127.0.0.1:{port}", "--out", str(run_dir)]
-    vehicle_cmd += _opt("--vehicle-config", args.vehicle_config) + _opt("--failsafe-config", args.failsafe_config)
+    vehicle_cmd += _opt("--vehicle-config", args.vehicle_config) + _opt(
+        "--failsafe-config", args.failsafe_config
+    )
     vehicle_cmd += _opt("--seed", args.seed)
-    edge_cmd = py + ["edge", "--connect", f"udpin:127.0.0.1:{port}", "--out", str(run_dir), "--mission", args.mission]
-    edge_cmd += _opt("--horizon", args.horizon) + _opt("--rate", args.rate) + _opt("--solver", args.solver)
-    edge_cmd += _opt("--duration", args.duration) + _opt("--controller-config", args.controller_config)
+    edge_cmd = py + [
+        "edge",
+        "--connect",
+        f"udpin:127.0.0.1:{port}",
+        "--out",
+        str(run_dir),
+        "--mission",
+        args.mission,
+    ]
+    edge_cmd += (
+        _opt("--horizon", args.horizon) + _opt("--rate", args.rate) + _opt("--solver", args.solver)
+    )
+    edge_cmd += _opt("--duration", args.duration) + _opt(
+        "--controller-config", args.controller_config
+    )
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
     with (run_dir / "vehicle.log").open("w") as vlog:

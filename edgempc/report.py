@@ -36,7 +36,9 @@ def _meta_json(log: RunLog, name: str) -> dict[str, Any]:
 
 def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Tracking figures and the aligned series (for plots)."""
-    mission_cfg = from_dict(MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata")
+    mission_cfg = from_dict(
+        MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata"
+    )
     starts = [m for m in edge.topic("/edge/mission") if m.get("event") == "start"]
     truth = vehicle.topic("/vehicle/truth")
     if not starts or not truth:
@@ -88,8 +90,11 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "horizon": int(ctrl["mpc"]["horizon"]),
         "rate_hz": float(ctrl["rate_hz"]),
         "duration_s": float(track.get("flown_s", 0.0)),
-        "tracking": {k: track.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")},
-        "solve_ms": solve | {
+        "tracking": {
+            k: track.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")
+        },
+        "solve_ms": solve
+        | {
             "misses": int(result.get("mpc_misses", 0)),
             "failures": int(result.get("mpc_failures", 0)),
         },
@@ -100,7 +105,9 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "reason": result.get("reason", "edge log has no result (killed?)"),
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
-        "failsafe_transitions": [f"{m['t_vehicle_s']:.2f} s {m['from']}->{m['to']}: {m['reason']}" for m in failsafe],
+        "failsafe_transitions": [
+            f"{m['t_vehicle_s']:.2f} s {m['from']}->{m['to']}: {m['reason']}" for m in failsafe
+        ],
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
     for key in ("waypoints_reached", "waypoints_total"):
@@ -167,7 +174,9 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         f"| flown | {summary['duration_s']:.1f} s |",
         f"| RMS error | {t['rms_m']:.3f} m |",
         f"| max error | {t['max_m']:.3f} m |",
-        f"| RMS x / y / z | {' / '.join(f'{v:.3f}' for v in t['rms_xyz_m'])} m |" if isinstance(t["rms_xyz_m"], list) else "| RMS x / y / z | n/a |",
+        f"| RMS x / y / z | {' / '.join(f'{v:.3f}' for v in t['rms_xyz_m'])} m |"
+        if isinstance(t["rms_xyz_m"], list)
+        else "| RMS x / y / z | n/a |",
         "",
         "| solve time | ms |",
         "|---|---|",
@@ -178,7 +187,11 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         "",
     ]
     if summary["failsafe_transitions"]:
-        lines += ["Failsafe transitions:", ""] + [f"- {x}" for x in summary["failsafe_transitions"]] + [""]
+        lines += (
+            ["Failsafe transitions:", ""]
+            + [f"- {x}" for x in summary["failsafe_transitions"]]
+            + [""]
+        )
     lines += [f"![{f}]({f})" for f in figures]
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
     return summary

@@ -9,12 +9,12 @@ made-up times. Reasons are built from the configured limits, never from a second
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from enum import Enum
+from enum import StrEnum
 
 from configs.loader import check_range
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     DISARMED = "DISARMED"  # motors off
     IDLE = "IDLE"  # armed on the ground, waiting for the edge's first command
     EDGE = "EDGE"  # edge commands applied
@@ -87,7 +87,9 @@ def evaluate(
         case Mode.EDGE:
             if quiet_s > cfg.link_timeout_s:
                 if inp.landed:
-                    return go(Mode.IDLE, f"no edge command for {cfg.link_timeout_s} s on the ground")
+                    return go(
+                        Mode.IDLE, f"no edge command for {cfg.link_timeout_s} s on the ground"
+                    )
                 return go(Mode.HOLD, f"no valid edge command for {cfg.link_timeout_s} s")
         case Mode.HOLD:
             streaming = (

@@ -76,7 +76,9 @@ class MavCodec:
                 )
             case LocalPositionNed():
                 return m.local_position_ned_encode(
-                    _clamp_u32(msg.time_boot_ms), *map(float, msg.pos_ned_m), *map(float, msg.vel_ned_mps)
+                    _clamp_u32(msg.time_boot_ms),
+                    *map(float, msg.pos_ned_m),
+                    *map(float, msg.vel_ned_mps),
                 )
             case Attitude():
                 return m.attitude_encode(

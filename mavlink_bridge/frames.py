@@ -41,7 +41,9 @@ def model_to_ned_vec(v_model: np.ndarray) -> np.ndarray:
     return np.asarray(v_model, dtype=float) * _C
 
 
-def ned_to_model_euler(roll_ned: float, pitch_ned: float, yaw_ned: float) -> tuple[float, float, float]:
+def ned_to_model_euler(
+    roll_ned: float, pitch_ned: float, yaw_ned: float
+) -> tuple[float, float, float]:
     """ZYX Euler angles of body FRD in NED -> ZYX Euler angles of body FLU in NWU (radians)."""
     return roll_ned, -pitch_ned, -yaw_ned
 
@@ -110,7 +112,9 @@ def model_input_to_attitude_target(
     """
     t_mps2, roll_m, pitch_m = (float(c) for c in u_model)
     roll_ned, pitch_ned, _ = model_to_ned_euler(roll_m, pitch_m, 0.0)
-    return euler_to_quat(roll_ned, pitch_ned, yaw_ned), accel_to_thrust_norm(t_mps2, hover_thrust, g)
+    return euler_to_quat(roll_ned, pitch_ned, yaw_ned), accel_to_thrust_norm(
+        t_mps2, hover_thrust, g
+    )
 
 
 def attitude_target_to_model_input(

@@ -67,12 +67,15 @@ def parse_connection(conn: str) -> Endpoint:
     scheme = {"udp": "udpin"}.get(scheme, scheme)
     if scheme not in ("udpin", "udpout", "tcp"):
         raise ConnectionStringError(
-            f"connection string {conn!r}: scheme {parts[0]!r} not supported (udpin, udpout, udp, tcp)"
+            f"connection string {conn!r}: scheme {parts[0]!r} not supported"
+            " (udpin, udpout, udp, tcp)"
         )
     try:
         port = int(port_s)
     except ValueError:
-        raise ConnectionStringError(f"connection string {conn!r}: port {port_s!r} is not a number") from None
+        raise ConnectionStringError(
+            f"connection string {conn!r}: port {port_s!r} is not a number"
+        ) from None
     if not 0 <= port <= 65535:
         raise ConnectionStringError(f"connection string {conn!r}: port {port} out of 0..65535")
     return Endpoint(scheme, host or "0.0.0.0", port)

@@ -1,4 +1,4 @@
-"""Our own typed messages: what the rest of the system reads and writes instead of pymavlink objects.
+"""Our own typed messages: what the rest of the system uses instead of pymavlink objects.
 
 Fields keep MAVLink's units and frames (NED, FRD, quaternion w-x-y-z, radians, normalised thrust);
 conversion to the paper's model frame happens only in `mavlink_bridge.frames`. `time_boot_ms` is

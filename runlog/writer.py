@@ -53,7 +53,9 @@ class McapLog:
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name=f"mcap:{self.path.name}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"mcap:{self.path.name}", daemon=True
+        )
         self._thread.start()
 
     def log(

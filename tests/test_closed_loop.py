@@ -20,7 +20,9 @@ def fly(tmp_path, *args, timeout=180):
 
 
 def test_short_circle_tracks_within_bounds(tmp_path):
-    out, s, proc = fly(tmp_path, "--mission", "circle", "--duration", "8", "--horizon", "40", "--rate", "50")
+    out, s, proc = fly(
+        tmp_path, "--mission", "circle", "--duration", "8", "--horizon", "40", "--rate", "50"
+    )
     assert s["completed"] is True, s["reason"]
     assert s["mission"] == "circle" and s["horizon"] == 40 and s["rate_hz"] == 50.0
     assert s["duration_s"] == pytest.approx(8.0, abs=0.05)
@@ -29,7 +31,13 @@ def test_short_circle_tracks_within_bounds(tmp_path):
     # The vehicle flew edge commands all the way: no failsafe hold on a clean link.
     assert not any("HOLD" in t for t in s["failsafe_transitions"])
     assert f"report: {out / 'report.md'}" in proc.stdout
-    for name in ("report.md", "trajectory_3d.png", "axes_and_error.png", "vehicle.mcap", "edge.mcap"):
+    for name in (
+        "report.md",
+        "trajectory_3d.png",
+        "axes_and_error.png",
+        "vehicle.mcap",
+        "edge.mcap",
+    ):
         assert (out / name).stat().st_size > 0, name
     # Both sides' logs: the vehicle applied what the edge sent, and ended landed and disarmed.
     vehicle, edge = read_log(out / "vehicle.mcap"), read_log(out / "edge.mcap")

@@ -58,7 +58,9 @@ def test_round_trip_exact(msg):
 def test_local_position_round_trip_property(t, x, y, z, vx, vy, vz):
     got = roundtrip(LocalPositionNed(t, (x, y, z), (vx, vy, vz)))
     assert got.time_boot_ms == t
-    assert got.pos_ned_m == pytest.approx((x, y, z)) and got.vel_ned_mps == pytest.approx((vx, vy, vz))
+    assert got.pos_ned_m == pytest.approx((x, y, z)) and got.vel_ned_mps == pytest.approx(
+        (vx, vy, vz)
+    )
 
 
 def test_nan_travels_so_the_receiver_can_refuse_it():

@@ -31,7 +31,8 @@ def start_vehicle():
     """Starts a vehicle server thread on loopback; returns (server, our endpoint)."""
     started = []
 
-    def start(fs_cfg=FailsafeConfig()):
+    def start(fs_cfg: FailsafeConfig | None = None):
+        fs_cfg = fs_cfg or FailsafeConfig()
         gcs = MavEndpoint.connect("udpin:127.0.0.1:0", 255, 191)
         ep = MavEndpoint.connect(f"udpout:127.0.0.1:{gcs.link.local_port}", 1, 1)
         server = VehicleServer(VehicleConfig(), fs_cfg, ep)
@@ -82,7 +83,9 @@ def test_streams_and_rates(vehicle):
     assert 2 <= len(hb) <= 4
     assert all(m.sysid == 1 and m.compid == 1 for m in msgs)
     stamps = [m.msg.time_boot_ms for m in pos]
-    assert stamps == sorted(stamps) and all(b - a == 20 for a, b in zip(stamps, stamps[1:]))
+    assert stamps == sorted(stamps) and all(
+        b - a == 20 for a, b in zip(stamps, stamps[1:], strict=False)
+    )
 
 
 def test_timesync_answered_on_vehicle_clock(vehicle):
@@ -97,7 +100,9 @@ def test_timesync_answered_on_vehicle_clock(vehicle):
 def test_arm_unsupported_and_disarm_rules(vehicle):
     server, gcs = vehicle
     collect(gcs, 0.3)
-    assert command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,) + (0.0,) * 6).result == MavResult.ACCEPTED
+    assert (
+        command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,) + (0.0,) * 6).result == MavResult.ACCEPTED
+    )
     assert server.armed
     assert command(gcs, 31000, (0.0,) * 7).result == MavResult.UNSUPPORTED
     assert command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (0.0,) * 7).result == MavResult.ACCEPTED
@@ -121,8 +126,18 @@ def test_type_mask_and_bad_numbers_are_refused_whole(vehicle):
     good = SetAttitudeTarget(0, LEVEL, 0.3)
     assert echo_after(gcs, good).thrust_norm == pytest.approx(0.3)
     bad = [
-        (SetAttitudeTarget(0, (0.0, 1.0, 0.0, 0.0), 0.45, type_mask=7 | AttitudeTypeMask.ATTITUDE_IGNORE), "attitude_ignored"),
-        (SetAttitudeTarget(0, (0.0, 1.0, 0.0, 0.0), 0.45, type_mask=7 | AttitudeTypeMask.THROTTLE_IGNORE), "throttle_ignored"),
+        (
+            SetAttitudeTarget(
+                0, (0.0, 1.0, 0.0, 0.0), 0.45, type_mask=7 | AttitudeTypeMask.ATTITUDE_IGNORE
+            ),
+            "attitude_ignored",
+        ),
+        (
+            SetAttitudeTarget(
+                0, (0.0, 1.0, 0.0, 0.0), 0.45, type_mask=7 | AttitudeTypeMask.THROTTLE_IGNORE
+            ),
+            "throttle_ignored",
+        ),
         (SetAttitudeTarget(0, LEVEL, float("nan")), "non_finite"),
         (SetAttitudeTarget(0, (float("inf"), 0, 0, 0), 0.45), "non_finite"),
         (SetAttitudeTarget(0, LEVEL, 1.5), "thrust_out_of_range"),

@@ -70,7 +70,10 @@ class VehicleCounters:
 def check_attitude_command(msg: SetAttitudeTarget, cfg: VehicleConfig) -> str | None:
     """Why this command must not be applied, or None if it may. Nothing half-applied: a command
     that ignores attitude or throttle is refused whole, as is one with a non-finite number."""
-    if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
+    if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (
+        0,
+        cfg.component_id,
+    ):
         return "wrong_target"
     mask = AttitudeTypeMask(msg.type_mask & 0xFF)
     if mask & AttitudeTypeMask.ATTITUDE_IGNORE:
@@ -224,14 +227,21 @@ class VehicleServer:
             self._send_heartbeat()
         if self._rate_due(k, self.cfg.sys_status_rate_hz):
             load = int(1000 * self._busy_ns / max(1, int(self.t_sim_s * 1e9)))
-            self.ep.send(SysStatus(load_permille=min(1000, load), errors_comm=sum(self.counters.refused.values()) % 65536))
+            self.ep.send(
+                SysStatus(
+                    load_permille=min(1000, load),
+                    errors_comm=sum(self.counters.refused.values()) % 65536,
+                )
+            )
 
     def _send_heartbeat(self) -> None:
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
         status = MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
         if self.fs.mode in (Mode.HOLD, Mode.LAND):
             status = MAV_STATE_CRITICAL
-        self.ep.send(Heartbeat(base_mode=base, custom_mode=MODE_NUMBER[self.fs.mode], system_status=status))
+        self.ep.send(
+            Heartbeat(base_mode=base, custom_mode=MODE_NUMBER[self.fs.mode], system_status=status)
+        )
 
     # ---- failsafe and the command actually flown -------------------------------------------
     def _update_failsafe(self, t: float) -> None:
@@ -265,12 +275,20 @@ class VehicleServer:
             return self.cmd_q, self.cmd_thrust
         if mode is Mode.HOLD:
             q, thr = hold_command(
-                self.state[dynamics.POS], self.state[dynamics.VEL], self._yaw(), self.hold_pos_ned, self.cfg.hold
+                self.state[dynamics.POS],
+                self.state[dynamics.VEL],
+                self._yaw(),
+                self.hold_pos_ned,
+                self.cfg.hold,
             )
             return tuple(q), thr
         if mode is Mode.LAND:
             q, thr = land_command(
-                self.state[dynamics.POS], self.state[dynamics.VEL], self._yaw(), self.hold_pos_ned[:2], self.cfg.hold
+                self.state[dynamics.POS],
+                self.state[dynamics.VEL],
+                self._yaw(),
+                self.hold_pos_ned[:2],
+                self.cfg.hold,
             )
             return tuple(q), thr
         return tuple(frames.euler_to_quat(0.0, 0.0, self._yaw())), 0.0
