@@ -83,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
                 "pass": bool(s["completed"]) and passes(mission, s["tracking"]),
             }
         )
-    header = f"{'mission':<12} {'N':>4} {'Hz':>5} {'ahead_s':>7} {'flown_s':>7} {'rms_m':>7} {'max_m':>7} {'p50_ms':>7} {'p99_ms':>7} {'miss':>5} pass"
+    header = (
+        f"{'mission':<12} {'N':>4} {'Hz':>5} {'ahead_s':>7} {'flown_s':>7} {'rms_m':>7} "
+        f"{'max_m':>7} {'p50_ms':>7} {'p99_ms':>7} {'miss':>5} pass"
+    )
     print(header)
     for r in rows:
         if "rms_m" not in r:
