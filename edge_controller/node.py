@@ -294,6 +294,9 @@ class EdgeNode:
             q, thrust = frames.model_input_to_attitude_target(
                 res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
             )
+            # Stamped before the send call: once the datagram is out this thread may wait for
+            # the GIL, and the vehicle's kernel stamp would then precede ours.
+            t_send = time.monotonic_ns()
             self.ep.send(
                 SetAttitudeTarget(
                     time_boot_ms=pos.time_boot_ms,
@@ -303,7 +306,6 @@ class EdgeNode:
                     target_component=self.cfg.target_component,
                 )
             )
-            t_send = time.monotonic_ns()
             self.result.commands_sent += 1
             # What the vehicle will really get: thrust clipped to the wire's 0..1.
             self._u_prev = np.array(
@@ -326,7 +328,9 @@ class EdgeNode:
                     "iterations": res.iterations,
                     "solve_ms": res.solve_time_s * 1e3,
                     "d2_ms": (t_send - pos_in.t_rx_ns) / 1e6,
+                    "t_state_rx_ns": pos_in.t_rx_ns,
                     "t_send_ns": t_send,
+                    "seq": self.ep.codec.last_seq,
                 },
                 publish_time_ns=t_send,
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import platform
 import signal
 import sys
 from pathlib import Path
@@ -65,6 +66,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # The control loops share the interpreter with their log-writer threads. Python's default
+    # 5 ms GIL switch interval would let a writer hold up a control step by up to 5 ms after
+    # every blocking call; 0.2 ms bounds that wait at a small switching cost.
+    sys.setswitchinterval(0.0002)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(name)s: %(message)s",
@@ -111,7 +116,12 @@ def _vehicle(args: argparse.Namespace) -> int:
             metadata={
                 "vehicle_config": as_metadata(cfg),
                 "failsafe_config": as_metadata(fs_cfg),
-                "run": {"connect": args.connect, "seed": str(cfg.seed), "argv": " ".join(sys.argv)},
+                "run": {
+                    "host": platform.node(),
+                    "connect": args.connect,
+                    "seed": str(cfg.seed),
+                    "argv": " ".join(sys.argv),
+                },
                 "versions": versions(),
             },
         )
@@ -139,6 +149,7 @@ def _edge(args: argparse.Namespace) -> int:
                 "controller_config": as_metadata(cfg),
                 "mission": as_metadata(mission),
                 "run": {
+                    "host": platform.node(),
                     "connect": args.connect,
                     "duration_cut_s": str(args.duration),
                     "argv": " ".join(sys.argv),

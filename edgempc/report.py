@@ -16,6 +16,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
+from edgempc import latency
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
 
@@ -113,20 +114,81 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     for key in ("waypoints_reached", "waypoints_total"):
         if key in track:
             summary["tracking"][key] = track[key]
+    lat = None
+    if commands:
+        clock = latency.clock_info(vehicle, edge)
+        lat = latency.latency_series(vehicle, edge, clock)
+        summary["latency_ms"] = latency.latency_table(lat)
+        ts = clock.timesync_offset_ms
+        summary["clock"] = {
+            "offset_ms": clock.offset_ns / 1e6,
+            "rtt_ms_median": clock.rtt_ms_median,
+            "source": clock.source,
+            "timesync_offset_ms": ts,
+            "timesync_error_ms": None if ts is None else ts - clock.offset_ns / 1e6,
+        }
+        ident = lat.identity_error
+        summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else None
+        summary["commands_lost"] = len(commands) - int(lat.L_total.size)
+    series["latency"] = lat
     return summary, series
 
 
+def _latency_plots(run_dir: Path, lat: latency.LatencySeries, plt) -> list[str]:
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6))
+    ax = axes[0]
+    ax.plot(lat.t_command_vehicle_s, lat.L_total, ".", ms=2, label="L_total")
+    ax.plot(lat.t_command_vehicle_s[: lat.d_down.size], lat.d_down, ".", ms=2, label="d_down")
+    ax.set_xlabel("vehicle time [s]")
+    ax.set_ylabel("latency per command [ms]")
+    ax.legend(loc="upper right")
+    ax = axes[1]
+    ax.plot(lat.inter_command, ".", ms=2, color="k")
+    ax.set_xlabel("command index")
+    ax.set_ylabel("inter-command interval [ms]")
+    fig.tight_layout()
+    fig.savefig(run_dir / "latency_per_step.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, (name, values) in zip(
+        axes,
+        [
+            ("inter-command interval", lat.inter_command),
+            ("L_total", lat.L_total),
+            ("d1 / d2 / d_down", None),
+        ],
+        strict=True,
+    ):
+        if values is None:
+            for v, label in ((lat.d1, "d1"), (lat.d2, "d2"), (lat.d_down, "d_down")):
+                if v.size:
+                    ax.hist(v, bins=60, histtype="step", label=label)
+            ax.legend()
+        elif values.size:
+            ax.hist(values, bins=80, color="tab:blue")
+        ax.set_title(name)
+        ax.set_xlabel("ms")
+        ax.set_ylabel("count")
+    fig.tight_layout()
+    fig.savefig(run_dir / "latency_distribution.png", dpi=110)
+    plt.close(fig)
+    return ["latency_per_step.png", "latency_distribution.png"]
+
+
 def _plots(run_dir: Path, series: dict[str, np.ndarray]) -> list[str]:
-    if not series or not series["in_traj"].any():
-        return []
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    names = []
+    if series.get("latency") is not None:
+        names += _latency_plots(run_dir, series["latency"], plt)
+    if "in_traj" not in series or not series["in_traj"].any():
+        return names
+
     m = series["in_traj"]
     t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
-    names = []
     fig = plt.figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     ax.plot(*r.T, "r-", label="reference")
@@ -186,6 +248,16 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         f"| deadline misses / failures | {s['misses']} / {s['failures']} |",
         "",
     ]
+    if "latency_ms" in summary:
+        c = summary["clock"]
+        lines += [
+            f"Latency (ms; clock offset from {c['source']}, TIMESYNC RTT median "
+            f"{c['rtt_ms_median']:.3f} ms; L_total = d1 + d2 + d_down within "
+            f"{summary['latency_identity_max_error_ms']:.3f} ms):",
+            "",
+        ]
+        lines += latency.markdown_table(summary["latency_ms"]) + [""]
+        (run_dir / "latency.csv").write_text(latency.csv_table(summary["latency_ms"]))
     if summary["failsafe_transitions"]:
         lines += (
             ["Failsafe transitions:", ""]

@@ -58,12 +58,14 @@ class MavCodec:
         self.system_id = system_id
         self.component_id = component_id
         self.stats = DecodeStats()
+        self.last_seq = -1  # sequence number of the last frame encoded
 
     # ---- encoding -------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
         """Our dataclass -> one MAVLink 2 frame (advances the sequence number)."""
         mav_msg = self._to_mavlink(msg)
         buf = mav_msg.pack(self._mav)
+        self.last_seq = self._mav.seq
         self._mav.seq = (self._mav.seq + 1) % 256
         return bytes(buf)
 
@@ -173,6 +175,7 @@ class MavCodec:
                     compid=mav_msg.get_srcComponent(),
                     t_rx_ns=t_rx_ns,
                     signed=bool(getattr(mav_msg, "_signed", False)),
+                    seq=mav_msg.get_seq(),
                 )
             )
         return out

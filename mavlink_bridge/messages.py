@@ -184,6 +184,7 @@ class Inbound:
     compid: int
     t_rx_ns: int
     signed: bool = False
+    seq: int = 0  # MAVLink header sequence number (8-bit, per sender)
 
 
 @dataclass

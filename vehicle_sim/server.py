@@ -141,12 +141,24 @@ class VehicleServer:
     def stop(self) -> None:
         self._stop.set()
 
+    def _log_clock(self, event: str) -> None:
+        """Where the vehicle clock sits on this host's CLOCK_MONOTONIC (changes only on a slip),
+        so that logs from processes on the same host can be joined on one exact clock."""
+        self.log.log(
+            "/vehicle/clock",
+            {"event": event, "t_vehicle_s": self.t_sim_s, "boot_mono_ns": self._boot_ns},
+            publish_time_ns=int(self.t_sim_s * 1e9),
+        )
+
     # ---- main loop -----------------------------------------------------------------------
     def run(self, max_sim_s: float | None = None) -> None:
         period_ns = int(round(self.dt_s * 1e9))
         max_behind_ns = int(self.cfg.max_catchup_s * 1e9)
         self._boot_ns = time.monotonic_ns()
-        next_tick_ns = self._boot_ns
+        # Step k -> k+1 runs when the wall clock reaches (k+1) * dt, so a state is never sent
+        # before its own stamp: stamps equal the wall time of sending, within the loop's latency.
+        next_tick_ns = self._boot_ns + period_ns
+        self._log_clock("boot")
         self._send_heartbeat()
         while not self._stop.is_set():
             now = time.monotonic_ns()
@@ -163,6 +175,7 @@ class VehicleServer:
                 slip = now - next_tick_ns
                 self._boot_ns += slip
                 next_tick_ns += slip
+                self._log_clock("slip")
             busy_start = time.monotonic_ns()
             self._tick()
             self._busy_ns += time.monotonic_ns() - busy_start
@@ -329,10 +342,13 @@ class VehicleServer:
         self.log.log(
             "/vehicle/command",
             {
-                "t_vehicle_s": t_rx_s,
+                "t_vehicle_s": t_rx_s,  # applied on arrival (used from the next physics step on)
+                "t_rx_mono_ns": inbound.t_rx_ns,
+                "seq": inbound.seq,
                 "state_stamp_ms": msg.time_boot_ms,
                 "q_ned": self.cmd_q,
                 "thrust_norm": self.cmd_thrust,
+                # The whole loop on the vehicle's own clock: state stamp -> this command applied.
                 "L_total_ms": t_rx_s * 1000.0 - msg.time_boot_ms,
             },
             publish_time_ns=int(t_rx_s * 1e9),

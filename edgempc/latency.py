@@ -1,0 +1,178 @@
+"""Latency figures of a run, joined from the two logs: d1, d2, solve, d_down, L_total, and the
+paper's metric, the interval between consecutive commands at the vehicle.
+
+Clocks: the vehicle's clock is its sim time; the edge's is its CLOCK_MONOTONIC. To put both on one
+axis we need offset = vehicle clock - edge clock. When both processes ran on one host, the vehicle
+logged where its clock sits on that host's CLOCK_MONOTONIC (`/vehicle/clock`), which gives the
+offset exactly; otherwise the TIMESYNC estimate is used (which, like any two-way time transfer,
+cannot see an asymmetric delay: it splits the round trip evenly). Which one was used is reported.
+
+L_total needs no offset at all: each command carries the vehicle stamp of the state it was
+computed from, so L_total = (vehicle time the command arrived) - (that stamp). With one offset
+for everything, d1 + d2 + d_down = L_total per command by construction; the report checks it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runlog.reader import RunLog
+
+ROWS = ("min", "lower_adjacent", "p25", "median", "p75", "upper_adjacent", "max", "mean", "n")
+METRICS = ("inter_command", "d1", "d2", "solve", "d_down", "L_total")
+
+# The paper's Tables I (horizons at 40 Hz) and II (rates at N = 20), milliseconds, for the rows
+# min, lower adjacent, p25, median, p75, upper adjacent, max. They measure the inter-command
+# interval.
+PAPER_TABLE_I = {
+    20: (21.518, 49.348, 49.843, 50.002, 50.175, 50.658, 86.705),
+    40: (14.583, 49.158, 49.785, 49.998, 50.208, 50.840, 83.665),
+    60: (10.647, 48.582, 49.642, 50.008, 50.349, 51.397, 82.910),
+    80: (12.691, 48.054, 49.511, 50.010, 50.492, 51.946, 86.629),
+    100: (12.362, 47.217, 49.363, 50.033, 50.796, 52.927, 82.007),
+}
+PAPER_TABLE_II = {
+    20: (14.583, 49.158, 49.785, 49.998, 50.208, 50.840, 83.665),
+    40: (4.878, 24.071, 24.768, 25.006, 25.240, 25.939, 42.261),
+    60: (4.931, 15.847, 16.465, 16.682, 16.868, 17.464, 25.299),
+    80: (3.003, 11.933, 12.359, 12.503, 12.650, 13.080, 30.854),
+    100: (3.062, 9.463, 9.869, 10.000, 10.141, 10.545, 19.809),
+}
+
+
+def paper_rows(values: np.ndarray | list[float]) -> dict[str, float]:
+    """The paper's box-plot rows; adjacent = the most extreme sample within 1.5 IQR."""
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {k: float("nan") for k in ROWS[:-1]} | {"n": 0}
+    q1, med, q3 = np.percentile(a, [25, 50, 75])
+    iqr = q3 - q1
+    lower = a[a >= q1 - 1.5 * iqr].min()
+    upper = a[a <= q3 + 1.5 * iqr].max()
+    return {
+        "min": float(a.min()),
+        "lower_adjacent": float(lower),
+        "p25": float(q1),
+        "median": float(med),
+        "p75": float(q3),
+        "upper_adjacent": float(upper),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+        "n": int(a.size),
+    }
+
+
+@dataclass
+class ClockInfo:
+    offset_ns: int  # vehicle clock - edge clock
+    source: str  # "shared_monotonic" | "timesync"
+    rtt_ms_median: float
+    timesync_offset_ms: float | None  # TIMESYNC's estimate, beside the exact one
+
+
+@dataclass
+class LatencySeries:
+    """Per-message figures in milliseconds, in arrival order."""
+
+    d1: np.ndarray
+    d2: np.ndarray
+    solve: np.ndarray
+    d_down: np.ndarray
+    L_total: np.ndarray
+    inter_command: np.ndarray
+    identity_error: np.ndarray  # |d1 + d2 + d_down - L_total| per joined command
+    t_command_vehicle_s: np.ndarray  # arrival time of each joined command (vehicle clock)
+
+
+def timesync_offset_ns(edge: RunLog) -> tuple[int | None, float]:
+    """Median offset of the TIMESYNC samples whose round trip is near the smallest seen."""
+    samples = edge.topic("/edge/timesync")
+    if not samples:
+        return None, float("nan")
+    rtt = np.array([s["rtt_ms"] for s in samples])
+    off = np.array([s["offset_ms"] for s in samples])
+    keep = rtt <= rtt.min() + max(1.0, 0.1 * rtt.min())
+    return int(np.median(off[keep]) * 1e6), float(np.median(rtt))
+
+
+def clock_info(vehicle: RunLog, edge: RunLog) -> ClockInfo:
+    ts_offset, rtt_med = timesync_offset_ns(edge)
+    same_host = vehicle.metadata.get("run", {}).get("host") == edge.metadata.get("run", {}).get(
+        "host"
+    )
+    clocks = vehicle.topic("/vehicle/clock")
+    if same_host and clocks:
+        boot = clocks[-1][
+            "boot_mono_ns"
+        ]  # slips are rare; the last mapping covers the flight's end
+        exact = -int(boot)
+        ts_ms = None if ts_offset is None else ts_offset / 1e6
+        return ClockInfo(exact, "shared_monotonic", rtt_med, ts_ms)
+    if ts_offset is None:
+        raise ValueError(
+            "no TIMESYNC samples in the edge log and no shared clock: cannot map clocks"
+        )
+    return ClockInfo(ts_offset, "timesync", rtt_med, ts_offset / 1e6)
+
+
+def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySeries:
+    off = clock.offset_ns
+    states = edge.topic("/edge/state")
+    d1 = np.array([(s["t_rx_ns"] - (s["time_boot_ms"] * 1_000_000 - off)) / 1e6 for s in states])
+    commands = edge.topic("/edge/command")
+    # Commands are joined on (state stamp, MAVLink seq): unique, since 256 commands never share a
+    # state stamp, and robust to loss and reordering (a duplicate's second copy is ignored).
+    arrivals: dict[tuple[int, int], dict] = {}
+    for v in vehicle.topic("/vehicle/command"):
+        arrivals.setdefault((v["state_stamp_ms"], v.get("seq", -1)), v)
+    d2, solve, d_down, l_total, ident, t_cmd, d1_cmd = [], [], [], [], [], [], []
+    for c in commands:
+        solve.append(c["solve_ms"])
+        d2.append(c["d2_ms"])
+        v = arrivals.get((c["time_boot_ms"], c.get("seq", -1)))
+        if v is None:
+            continue  # lost on the way (or refused before logging)
+        dd = (v["t_vehicle_s"] * 1e9 - (c["t_send_ns"] + off)) / 1e6
+        d1c = (c["t_state_rx_ns"] - (c["time_boot_ms"] * 1_000_000 - off)) / 1e6
+        d_down.append(dd)
+        l_total.append(v["L_total_ms"])
+        ident.append(abs(d1c + c["d2_ms"] + dd - v["L_total_ms"]))
+        t_cmd.append(v["t_vehicle_s"])
+        d1_cmd.append(d1c)
+    rx = np.sort(np.array([v["t_vehicle_s"] for v in vehicle.topic("/vehicle/command")]))
+    inter = np.diff(rx) * 1e3
+    return LatencySeries(
+        d1=d1,
+        d2=np.array(d2),
+        solve=np.array(solve),
+        d_down=np.array(d_down),
+        L_total=np.array(l_total),
+        inter_command=inter,
+        identity_error=np.array(ident),
+        t_command_vehicle_s=np.array(t_cmd),
+    )
+
+
+def latency_table(series: LatencySeries) -> dict[str, dict[str, float]]:
+    return {m: paper_rows(getattr(series, m)) for m in METRICS}
+
+
+def markdown_table(table: dict[str, dict[str, float]]) -> list[str]:
+    lines = ["| ms | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
+    for row in ROWS:
+        cells = []
+        for m in METRICS:
+            v = table[m][row]
+            cells.append(str(v) if row == "n" else f"{v:.3f}")
+        lines.append(f"| {row.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def csv_table(table: dict[str, dict[str, float]]) -> str:
+    out = ["row," + ",".join(METRICS)]
+    for row in ROWS:
+        out.append(row + "," + ",".join(f"{table[m][row]:.6g}" for m in METRICS))
+    return "\n".join(out) + "\n"
