@@ -1,8 +1,13 @@
-"""TIMESYNC-based estimate of the vehicle clock against ours (minimal: min-RTT sample).
+"""TIMESYNC-based estimate of the vehicle clock against ours.
 
 offset_ns = vehicle clock - edge clock. A reply's tc1 is the vehicle's clock when it received
-our request, so with a symmetric link offset = tc1 - (ts1 + t_rx) / 2. The sample with the
-smallest round trip in the recent window has the least queueing in it, hence the estimate.
+our request, so with a symmetric link offset = tc1 - (ts1 + t_rx) / 2.
+
+Filter: queueing only ever adds to a round trip, so the samples with the smallest round trips
+carry the least error. Like PX4 we reject slow samples, but relative to the smallest round trip
+in the recent window (PX4's fixed 10 ms cut would reject every sample on a link with a deliberate
+50 ms delay); the estimate is the median offset of the samples kept. What no two-way method can
+see is an asymmetric delay: it is split evenly, biasing the offset by half the asymmetry.
 """
 
 from __future__ import annotations
@@ -21,7 +26,11 @@ class SyncSample:
 
 
 class ClockSync:
-    def __init__(self, window: int = 32) -> None:
+    def __init__(
+        self, window: int = 32, tolerance_ns: int = 1_000_000, tolerance_frac: float = 0.1
+    ) -> None:
+        self.tolerance_ns = tolerance_ns  # keep samples within this of the smallest round trip
+        self.tolerance_frac = tolerance_frac  # ... or within this fraction of it, if larger
         self._pending: deque[int] = deque(maxlen=64)  # ts1 of requests not yet answered
         self.samples: deque[SyncSample] = deque(maxlen=window)
 
@@ -45,11 +54,21 @@ class ClockSync:
     def synced(self) -> bool:
         return bool(self.samples)
 
+    def kept(self) -> list[SyncSample]:
+        """The samples whose round trip is within the tolerance of the smallest recent one."""
+        if not self.samples:
+            return []
+        min_rtt = min(s.rtt_ns for s in self.samples)
+        limit = min_rtt + max(self.tolerance_ns, int(self.tolerance_frac * min_rtt))
+        return [s for s in self.samples if s.rtt_ns <= limit]
+
     @property
     def offset_ns(self) -> int:
-        if not self.samples:
+        kept = self.kept()
+        if not kept:
             raise RuntimeError("no TIMESYNC reply yet")
-        return min(self.samples, key=lambda s: s.rtt_ns).offset_ns
+        offsets = sorted(s.offset_ns for s in kept)
+        return offsets[len(offsets) // 2]
 
     def to_vehicle_s(self, t_edge_ns: int) -> float:
         return (t_edge_ns + self.offset_ns) / 1e9

@@ -10,18 +10,26 @@ import pytest
 import scipy.linalg
 
 import edge_controller.mpc as mpc_mod
-from bench.mpc import CIRCLE, Rk4Plant, reference_states, run_closed_loop
+from bench.mpc import Rk4Plant, run_closed_loop
+from edge_controller.missions import Mission, load_mission
 from edge_controller.model import NU, NX, ModelParams, linearise_hover
 from edge_controller.mpc import Mpc, MpcSettings, _SolveOut, weight_matrices
 
 MODEL = ModelParams()
 U_HOVER = MODEL.hover_input()
+# The mission's circle about (0, 0, 1); at T0 it is up to speed at (1.5, 0, 1), heading +y.
+CIRCLE = Mission(load_mission("circle"), np.array([0.0, -1.5, 0.0]))
+T0 = CIRCLE.t_traj_start_s + 6.0
 # Bounds far away, so "unconstrained" holds for the small-offset tests.
 WIDE = dict(thrust_min_mps2=0.0, thrust_max_mps2=40.0, max_tilt_rad=1.5)
 
 
 def _circle_ref(n: int, dt: float, t0: float = 0.0) -> np.ndarray:
-    return reference_states(CIRCLE, t0 + dt * np.arange(1, n + 1), MODEL)
+    return CIRCLE.state_reference(T0 + t0 + dt * np.arange(1, n + 1))
+
+
+def _circle_state(t: float) -> np.ndarray:
+    return CIRCLE.state_reference(np.array([T0 + t]))[0]
 
 
 # ------------------------------------------------------------------------------ known answer
@@ -120,7 +128,8 @@ def test_rti_converges_to_ipopt_solution() -> None:
 
 
 def test_closed_loop_tracks_circle() -> None:
-    r = run_closed_loop(MpcSettings(horizon=20), CIRCLE, 10.0, 50.0, plant=Rk4Plant())
+    settings = MpcSettings(horizon=20, control_period_s=0.02)
+    r = run_closed_loop(settings, MODEL, CIRCLE, 10.0, Rk4Plant())
     assert r.failures == 0 and r.fallbacks == 0
     assert np.sqrt(np.mean(r.errors_m**2)) < 0.02
     assert r.errors_m.max() < 0.05
@@ -131,14 +140,14 @@ def test_closed_loop_recovers_from_offset() -> None:
     settings = MpcSettings(horizon=20, control_period_s=0.02)
     ctrl = Mpc(MODEL, settings)
     plant = Rk4Plant()
-    x = reference_states(CIRCLE, np.array([0.0]), MODEL)[0] + np.r_[0.5, -0.3, 0.2, 0, 0, 0, 0, 0]
+    x = _circle_state(0.0) + np.r_[0.5, -0.3, 0.2, 0, 0, 0, 0, 0]
     plant.reset(x)
     u = U_HOVER
     for k in range(250):  # 5 s at 50 Hz
         t = 0.02 * k
         u = ctrl.step(plant.state(), _circle_ref(20, 0.05, t), u).u
         plant.advance(u, 0.02)
-    err = np.linalg.norm(plant.state()[:3] - CIRCLE.pva(5.0)[0][0])
+    err = np.linalg.norm(plant.state()[:3] - _circle_state(5.0)[:3])
     assert err < 0.02
 
 
@@ -146,7 +155,7 @@ def test_closed_loop_recovers_from_offset() -> None:
 def _solved_controller(**kw) -> tuple[Mpc, np.ndarray, np.ndarray]:
     settings = MpcSettings(horizon=20, **kw)
     ctrl = Mpc(MODEL, settings)
-    x0 = reference_states(CIRCLE, np.array([0.0]), MODEL)[0]
+    x0 = _circle_state(0.0)
     x_ref = _circle_ref(20, settings.dt_pred_s)
     first = ctrl.step(x0, x_ref, U_HOVER)
     assert first.source == "solve"
@@ -165,7 +174,7 @@ def test_failure_walks_the_old_plan_then_hovers(monkeypatch, mode: str) -> None:
         return _SolveOut(x_guess, bad, "broken", mode != "status", 0)
 
     monkeypatch.setattr(ctrl._solver, "solve", broken)
-    x0 = reference_states(CIRCLE, np.array([0.05]), MODEL)[0]
+    x0 = _circle_state(0.05)
     for i in range(1, n):
         res = ctrl.step(x0, x_ref, plan[i - 1])
         assert res.source == "fallback_plan" and not res.success
