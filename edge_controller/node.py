@@ -40,6 +40,7 @@ from mavlink_bridge.messages import (
     StatusText,
     Timesync,
 )
+from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from runlog.writer import McapLog, NullLog
 
 log = logging.getLogger("edgempc.edge")
@@ -89,6 +90,10 @@ class EdgeNode:
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
         self._u_prev = cfg.model.hover_input()
+        self._n_logged = 0
+        # The whole predicted plan is large (N+1 states); logging it at about 5 Hz keeps the
+        # edge log small while still showing how the plan evolves.
+        self.prediction_log_every = max(1, round(cfg.rate_hz / 5))
 
     def stop(self) -> None:
         self._stop.set()
@@ -334,6 +339,25 @@ class EdgeNode:
                 },
                 publish_time_ns=t_send,
             )
+            self.log.log(
+                "/edge/pose",
+                pose_in_frame(t_state_s, "model", x0[:3], frames.euler_to_quat(x0[6], x0[7], 0.0)),
+                publish_time_ns=pos_in.t_rx_ns,
+                schema=POSE_IN_FRAME,
+            )
+            self._n_logged += 1
+            if self._n_logged % self.prediction_log_every == 0:
+                self.log.log(
+                    "/edge/prediction",
+                    {
+                        "time_boot_ms": pos.time_boot_ms,
+                        "dt_pred_s": self.mpc.settings.dt_pred_s,
+                        "x_plan": res.x_plan,
+                        "u_plan": res.u_plan,
+                        "x_ref": x_ref,
+                    },
+                    publish_time_ns=t_send,
+                )
         return False
 
     def _settle_and_disarm(self) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
-from edgempc import latency
+from edgempc import figures, latency
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
 
@@ -134,88 +134,14 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     return summary, series
 
 
-def _latency_plots(run_dir: Path, lat: latency.LatencySeries, plt) -> list[str]:
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6))
-    ax = axes[0]
-    ax.plot(lat.t_command_vehicle_s, lat.L_total, ".", ms=2, label="L_total")
-    ax.plot(lat.t_command_vehicle_s[: lat.d_down.size], lat.d_down, ".", ms=2, label="d_down")
-    ax.set_xlabel("vehicle time [s]")
-    ax.set_ylabel("latency per command [ms]")
-    ax.legend(loc="upper right")
-    ax = axes[1]
-    ax.plot(lat.inter_command, ".", ms=2, color="k")
-    ax.set_xlabel("command index")
-    ax.set_ylabel("inter-command interval [ms]")
-    fig.tight_layout()
-    fig.savefig(run_dir / "latency_per_step.png", dpi=110)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax, (name, values) in zip(
-        axes,
-        [
-            ("inter-command interval", lat.inter_command),
-            ("L_total", lat.L_total),
-            ("d1 / d2 / d_down", None),
-        ],
-        strict=True,
-    ):
-        if values is None:
-            for v, label in ((lat.d1, "d1"), (lat.d2, "d2"), (lat.d_down, "d_down")):
-                if v.size:
-                    ax.hist(v, bins=60, histtype="step", label=label)
-            ax.legend()
-        elif values.size:
-            ax.hist(values, bins=80, color="tab:blue")
-        ax.set_title(name)
-        ax.set_xlabel("ms")
-        ax.set_ylabel("count")
-    fig.tight_layout()
-    fig.savefig(run_dir / "latency_distribution.png", dpi=110)
-    plt.close(fig)
-    return ["latency_per_step.png", "latency_distribution.png"]
-
-
-def _plots(run_dir: Path, series: dict[str, np.ndarray]) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _plots(run_dir: Path, series: dict) -> list[str]:
     import matplotlib.pyplot as plt
 
     names = []
-    if series.get("latency") is not None:
-        names += _latency_plots(run_dir, series["latency"], plt)
-    if "in_traj" not in series or not series["in_traj"].any():
-        return names
-
-    m = series["in_traj"]
-    t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
-    fig = plt.figure(figsize=(6, 5))
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(*r.T, "r-", label="reference")
-    ax.plot(*p.T, "b-", label="actual", lw=0.8)
-    ax.set_xlabel("x north [m]")
-    ax.set_ylabel("y west [m]")
-    ax.set_zlabel("z up [m]")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(run_dir / "trajectory_3d.png", dpi=110)
-    plt.close(fig)
-    names.append("trajectory_3d.png")
-
-    fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
-    for i, label in enumerate("xyz"):
-        axes[i, 0].plot(t, r[:, i], "r-", label="reference")
-        axes[i, 0].plot(t, p[:, i], "b-", lw=0.8, label="actual")
-        axes[i, 0].set_ylabel(f"{label} [m]")
-        axes[i, 1].plot(t, p[:, i] - r[:, i], "k-", lw=0.8)
-        axes[i, 1].set_ylabel(f"error {label} [m]")
-    axes[0, 0].legend(loc="upper right")
-    axes[2, 0].set_xlabel("mission time [s]")
-    axes[2, 1].set_xlabel("mission time [s]")
-    fig.tight_layout()
-    fig.savefig(run_dir / "axes_and_error.png", dpi=110)
-    plt.close(fig)
-    names.append("axes_and_error.png")
+    for name, fig in figures.build(series).items():
+        fig.savefig(run_dir / name, dpi=110)
+        plt.close(fig)
+        names.append(name)
     return names
 
 

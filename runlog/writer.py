@@ -115,7 +115,7 @@ class McapLog:
         if channel is None:
             schema_doc = schema or {"type": "object"}
             schema_id = self._writer.register_schema(
-                name=topic.strip("/").replace("/", "."),
+                name=schema_doc.get("title") or topic.strip("/").replace("/", "."),
                 encoding="jsonschema",
                 data=json.dumps(schema_doc).encode(),
             )

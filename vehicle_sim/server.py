@@ -43,6 +43,7 @@ from mavlink_bridge.messages import (
     SysStatus,
     Timesync,
 )
+from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from runlog.writer import McapLog, NullLog
 from vehicle_sim import dynamics
 from vehicle_sim.disturbances import SensorNoise, WindModel
@@ -235,6 +236,12 @@ class VehicleServer:
                     "mode": self.fs.mode.value,
                 },
                 publish_time_ns=int(self.t_sim_s * 1e9),
+            )
+            self.log.log(
+                "/vehicle/pose",
+                pose_in_frame(self.t_sim_s, "ned", s[dynamics.POS], s[dynamics.QUAT]),
+                publish_time_ns=int(self.t_sim_s * 1e9),
+                schema=POSE_IN_FRAME,
             )
         if self._rate_due(k, self.cfg.heartbeat_rate_hz):
             self._send_heartbeat()

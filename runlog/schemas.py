@@ -1,0 +1,46 @@
+"""JSON schemas for the log channels that have a Foxglove well-known equivalent.
+
+Foxglove reads JSON-encoded channels whose schema is named after one of its well-known types
+(here foxglove.PoseInFrame), so these poses show up in its 3-D panel without conversion.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+
+POSE_IN_FRAME = {
+    "title": "foxglove.PoseInFrame",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}},
+    },
+}
+
+
+def pose_in_frame(
+    t_s: float, frame_id: str, position: Sequence[float], q_wxyz: Sequence[float]
+) -> dict:
+    sec = math.floor(t_s)
+    return {
+        "timestamp": {"sec": int(sec), "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000},
+        "frame_id": frame_id,
+        "pose": {
+            "position": dict(zip("xyz", map(float, position), strict=True)),
+            "orientation": {
+                "x": float(q_wxyz[1]),
+                "y": float(q_wxyz[2]),
+                "z": float(q_wxyz[3]),
+                "w": float(q_wxyz[0]),
+            },
+        },
+    }
