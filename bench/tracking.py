@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from edgempc.runs import fly_cell
 
 BOUNDS = {"fast_circle": (0.4, None)}  # mission -> (max_m, rms_m); default below
 DEFAULT_BOUNDS = (0.25, 0.10)
@@ -48,25 +49,22 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     for i, (mission, horizon, rate) in enumerate(cells, 1):
         run = Path(args.out) / f"{mission}_N{horizon}_{rate:g}hz"
-        cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--mission", mission]
-        cmd += ["--horizon", str(horizon), "--rate", str(rate), "--out", str(run)]
+        cell_args = ["--mission", mission, "--horizon", str(horizon), "--rate", str(rate)]
         if args.duration:
-            cmd += ["--duration", str(args.duration)]
+            cell_args += ["--duration", str(args.duration)]
         elapsed = time.monotonic() - t_start
         print(
             f"[{i}/{len(cells)}] {mission} N={horizon} {rate:g} Hz  ({elapsed:.0f} s so far)",
             file=sys.stderr,
             flush=True,
         )
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        summary_path = run / "summary.json"
-        if not summary_path.exists():
-            print(proc.stderr[-2000:], file=sys.stderr)
+        s = fly_cell(run, *cell_args)
+        if "tracking" not in s:
+            print(s.get("error", ""), file=sys.stderr)
             rows.append(
                 {"mission": mission, "horizon": horizon, "rate_hz": rate, "completed": False}
             )
             continue
-        s = json.loads(summary_path.read_text())
         rows.append(
             {
                 "mission": mission,

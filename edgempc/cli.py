@@ -59,6 +59,11 @@ def _parser() -> argparse.ArgumentParser:
     _add_edge_args(edge)
     edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
 
+    from edgempc.sweep import add_arguments as add_sweep_arguments
+
+    swp = sub.add_parser("sweep", help="the paper's two latency experiments, with its tables")
+    add_sweep_arguments(swp)
+
     rep = sub.add_parser("report", help="summary.json, tables and figures for a run folder")
     rep.add_argument("run", help="run folder with vehicle.mcap and edge.mcap")
     return ap
@@ -81,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
                 from edgempc.fly import fly
 
                 return fly(args)
+            case "sweep":
+                from edgempc.sweep import sweep
+
+                return sweep(args)
             case "vehicle":
                 return _vehicle(args)
             case "edge":
