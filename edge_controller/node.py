@@ -190,6 +190,10 @@ class EdgeNode:
         raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries")
 
     # ---- the flight ----------------------------------------------------------------------
+    def _link_counters(self) -> dict:
+        counters = getattr(self.ep.link, "counters", None)
+        return {} if counters is None else {"link_faults": dataclasses.asdict(counters)}
+
     def run(self) -> EdgeResult:
         try:
             self._fly()
@@ -200,7 +204,8 @@ class EdgeNode:
             self.log.log(
                 "/edge/result",
                 dataclasses.asdict(self.result)
-                | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures},
+                | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+                | self._link_counters(),
                 publish_time_ns=time.monotonic_ns(),
             )
         return self.result
@@ -225,6 +230,9 @@ class EdgeNode:
         mission = Mission(self.mission_cfg, start_m, cut_s=self.cut_s)
         t0 = pos.time_boot_ms / 1000.0
         self.result.t0_vehicle_s = t0
+        set_origin = getattr(self.ep.link, "set_origin", None)
+        if set_origin is not None:  # fault injection: blackout windows count from take-off
+            set_origin(time.monotonic_ns())
         self.log.log(
             "/edge/mission",
             {"event": "start", "t0_vehicle_s": t0, "start_m": start_m, "cut_s": self.cut_s,

@@ -25,6 +25,17 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
     p.add_argument("--duration", type=float, help="cut the trajectory phase to this many seconds")
     p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
+    p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
+    for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
+        p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
+        p.add_argument(f"--{side}-jitter-ms", type=float, help=f"{what} jitter: uniform +-ms")
+        p.add_argument(f"--{side}-loss", type=float, help=f"{what} random loss fraction 0..1")
+    p.add_argument(
+        "--blackout",
+        action="append",
+        metavar="START_S:LENGTH_S",
+        help="link blackout in mission time (from take-off), both directions; repeatable",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -39,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument("--out", help="run folder (default runs/<time>_<mission>_N<h>_<rate>hz)")
     fly.add_argument("--vehicle-config", help="vehicle TOML (default configs/vehicle.toml)")
     fly.add_argument("--failsafe-config", help="failsafe TOML (default configs/failsafe.toml)")
-    fly.add_argument("--seed", type=int, help="seed for wind and sensor noise")
+    fly.add_argument("--seed", type=int, help="seed for wind, sensor noise and link faults")
     fly.add_argument(
         "--port", type=int, default=0, help="UDP port of the edge (default: a free one)"
     )
@@ -58,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
     _add_edge_args(edge)
     edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
+    edge.add_argument("--seed", type=int, help="seed for link faults")
 
     from edgempc.sweep import add_arguments as add_sweep_arguments
 
@@ -109,6 +121,19 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
+def link_faults_from_args(args: argparse.Namespace):
+    from edgempc.settings_io import link_faults
+
+    def side(name: str) -> dict[str, float | None]:
+        return {
+            "delay_ms": getattr(args, f"{name}_delay_ms"),
+            "jitter_ms": getattr(args, f"{name}_jitter_ms"),
+            "loss": getattr(args, f"{name}_loss"),
+        }
+
+    return link_faults(args.link_config, side("uplink"), side("downlink"), args.blackout, args.seed)
+
+
 def _vehicle(args: argparse.Namespace) -> int:
     from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
@@ -145,17 +170,24 @@ def _edge(args: argparse.Namespace) -> int:
     from edge_controller.node import EdgeNode
     from edgempc.settings_io import as_metadata, controller_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
+    from mavlink_bridge.faults import FaultyLink
+    from mavlink_bridge.link import open_link
     from runlog.writer import McapLog
 
     cfg = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
     mission = load_mission(args.mission)
-    ep = MavEndpoint.connect(args.connect, cfg.system_id, cfg.component_id)
+    faults = link_faults_from_args(args)
+    link = open_link(args.connect)
+    if faults.enabled:
+        link = FaultyLink(link, faults)
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id)
     run_log = None
     if args.out:
         run_log = McapLog(
             Path(args.out) / "edge.mcap",
             metadata={
                 "controller_config": as_metadata(cfg),
+                "link_faults": as_metadata(faults),
                 "mission": as_metadata(mission),
                 "run": {
                     "host": platform.node(),

@@ -51,6 +51,9 @@ def fly(args: argparse.Namespace) -> int:
     vehicle_config(args.vehicle_config, args.seed)
     failsafe_config(args.failsafe_config)
     load_mission(args.mission)
+    from edgempc.cli import link_faults_from_args
+
+    link_faults_from_args(args)
 
     run_dir = (
         Path(args.out)
@@ -80,6 +83,13 @@ def fly(args: argparse.Namespace) -> int:
     edge_cmd += _opt("--duration", args.duration) + _opt(
         "--controller-config", args.controller_config
     )
+    edge_cmd += _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
+    for side in ("uplink", "downlink"):
+        for key in ("delay_ms", "jitter_ms", "loss"):
+            flag = f"--{side}-{key.replace('_', '-')}"
+            edge_cmd += _opt(flag, getattr(args, f"{side}_{key}"))
+    for window in args.blackout or []:
+        edge_cmd += ["--blackout", window]
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
     with (run_dir / "vehicle.log").open("w") as vlog:

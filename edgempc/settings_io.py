@@ -12,11 +12,13 @@ from typing import Any
 from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
 from edge_controller.settings import ControllerConfig
 from failsafe.monitor import FailsafeConfig
+from mavlink_bridge.faults import LinkFaults, parse_blackout
 from vehicle_sim.settings import VehicleConfig
 
 DEFAULT_VEHICLE = CONFIG_DIR / "vehicle.toml"
 DEFAULT_CONTROLLER = CONFIG_DIR / "controller.toml"
 DEFAULT_FAILSAFE = CONFIG_DIR / "failsafe.toml"
+DEFAULT_LINK = CONFIG_DIR / "link.toml"
 
 
 def _replace(obj: Any, where: str, **changes: Any) -> Any:
@@ -49,6 +51,26 @@ def vehicle_config(path: str | Path | None = None, seed: int | None = None) -> V
 
 def failsafe_config(path: str | Path | None = None) -> FailsafeConfig:
     return load(FailsafeConfig, path or DEFAULT_FAILSAFE)
+
+
+def link_faults(
+    path: str | Path | None = None,
+    uplink: dict[str, float | None] | None = None,
+    downlink: dict[str, float | None] | None = None,
+    blackouts: list[str] | None = None,
+    seed: int | None = None,
+) -> LinkFaults:
+    """The link's faults: the file, then the flags (`--uplink-delay-ms` ... `--blackout`)."""
+    faults = load(LinkFaults, path or DEFAULT_LINK)
+    up = _replace(faults.uplink, "--uplink-* flags", **(uplink or {}))
+    down = _replace(faults.downlink, "--downlink-* flags", **(downlink or {}))
+    windows = faults.blackouts_s
+    if blackouts:
+        try:
+            windows = tuple(parse_blackout(b) for b in blackouts)
+        except ValueError as exc:
+            raise ConfigError(f"--blackout: {exc}") from None
+    return _replace(faults, "link flags", uplink=up, downlink=down, blackouts_s=windows, seed=seed)
 
 
 def versions() -> dict[str, str]:
