@@ -1,0 +1,178 @@
+"""Latency truth over real UDP: injected delays measured back, the paper's interval, and logs
+that survive SIGKILL and close cleanly on Ctrl-C."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from edgempc import figures
+from edgempc.report import summarise
+from runlog.reader import read_log
+
+pytestmark = pytest.mark.closed_loop
+
+SHORT = """name = "short"
+kind = "circle"
+duration_s = 2.0
+takeoff_s = 2.0
+hover_s = 1.0
+brake_s = 0.5
+land_speed_mps = 0.8
+"""
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory):
+    p = tmp_path_factory.mktemp("mission") / "short.toml"
+    p.write_text(SHORT)
+    return str(p)
+
+
+def fly(out, mission, *args):
+    cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission]
+    proc = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_injected_delays_are_measured_back(tmp_path, mission):
+    s = fly(
+        tmp_path / "run", mission,
+        "--uplink-delay-ms", "20", "--uplink-jitter-ms", "5", "--downlink-delay-ms", "30",
+    )  # fmt: skip
+    lat = s["latency_ms"]
+    assert lat["d1"]["median"] == pytest.approx(20.0, abs=1.0)
+    assert lat["d_down"]["median"] == pytest.approx(30.0, abs=1.0)
+    # Jitter is uniform +-5 ms: the spread shows in d1 and not in d_down.
+    assert (
+        lat["d1"]["p75"] - lat["d1"]["p25"] > 3.0
+        and lat["d_down"]["p75"] - lat["d_down"]["p25"] < 1.0
+    )
+    assert s["latency_identity_max_error_ms"] < 1.0
+    assert lat["L_total"]["median"] > 50.0
+    assert s["completed"]
+
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory, mission):
+    out = tmp_path_factory.mktemp("clean") / "run"
+    return out, fly(out, mission)
+
+
+def test_clean_link_d1_under_a_millisecond(clean_run):
+    _, s = clean_run
+    assert s["latency_ms"]["d1"]["median"] < 1.0
+    assert s["latency_ms"]["d_down"]["median"] < 1.0
+    assert s["clock"]["source"] == "shared_monotonic"
+    assert abs(s["clock"]["timesync_error_ms"]) < 1.0  # a clean loopback link is symmetric
+    assert (clean_run[0] / "latency.csv").read_text().startswith("row,inter_command,d1")
+
+
+def test_figures_hold_the_logged_data(clean_run):
+    out, _ = clean_run
+    _, series = summarise(out)
+    figs = figures.build(series)
+    m = series["in_traj"]
+    ax3d = figs["trajectory_3d.png"].axes[0]
+    ref_line, actual_line = ax3d.lines[0], ax3d.lines[1]
+    np.testing.assert_allclose(np.array(actual_line.get_data_3d()).T, series["pos_m"][m])
+    np.testing.assert_allclose(np.array(ref_line.get_data_3d()).T, series["ref_m"][m])
+    err_ax = figs["axes_and_error.png"].axes[1]  # x error
+    np.testing.assert_allclose(
+        err_ax.lines[0].get_ydata(), series["pos_m"][m, 0] - series["ref_m"][m, 0]
+    )
+    lat = series["latency"]
+    hist_ax = figs["latency_distribution.png"].axes[1]  # L_total
+    assert sum(p.get_height() for p in hist_ax.patches) == lat.L_total.size
+    step_ax = figs["latency_per_step.png"].axes[0]
+    np.testing.assert_allclose(step_ax.lines[0].get_ydata(), lat.L_total)
+
+
+@pytest.mark.parametrize("rate_hz", [20, 40, 60, 80, 100])
+def test_inter_command_interval_is_the_period(tmp_path, mission, rate_hz):
+    s = fly(tmp_path / "run", mission, "--rate", str(rate_hz), "--horizon", "20")
+    assert s["latency_ms"]["inter_command"]["median"] == pytest.approx(1000.0 / rate_hz, rel=0.02)
+
+
+def _start_pair(tmp_path, mission):
+    from edgempc.fly import free_udp_port
+
+    port = free_udp_port()
+    py = [sys.executable, "-m", "edgempc.cli"]
+    edge = subprocess.Popen(
+        [
+            *py,
+            "edge",
+            "--connect",
+            f"udpin:127.0.0.1:{port}",
+            "--out",
+            str(tmp_path),
+            "--mission",
+            mission,
+        ],
+        stderr=subprocess.DEVNULL,
+    )
+    time.sleep(0.3)
+    vehicle = subprocess.Popen(
+        [*py, "vehicle", "--connect", f"udpout:127.0.0.1:{port}", "--out", str(tmp_path)],
+        stderr=subprocess.DEVNULL,
+    )
+    return edge, vehicle
+
+
+def test_sigkill_mid_flight_loses_at_most_the_last_second(tmp_path, mission):
+    edge, vehicle = _start_pair(tmp_path, mission)
+    time.sleep(6.0)  # warm-up, take-off, hover: mid-flight
+    t_kill = time.monotonic_ns()
+    for p in (edge, vehicle):
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    v, e = read_log(tmp_path / "vehicle.mcap"), read_log(tmp_path / "edge.mcap")
+    assert v.truncated and e.truncated
+    boot_ns = v.topic("/vehicle/clock")[0]["boot_mono_ns"]
+    t_kill_vehicle_s = (t_kill - boot_ns) / 1e9
+    assert v.topic("/vehicle/truth")[-1]["t_vehicle_s"] >= t_kill_vehicle_s - 1.0
+    assert e.topic("/edge/command")[-1]["t_send_ns"] >= t_kill - 1_000_000_000
+    assert "controller_config" in e.metadata and "vehicle_config" in v.metadata
+
+
+def test_ctrl_c_closes_both_logs_cleanly(tmp_path, mission):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+    )
+    time.sleep(7.0)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    v, e = read_log(out / "vehicle.mcap"), read_log(out / "edge.mcap")
+    assert not v.truncated and not e.truncated
+    s = json.loads((out / "summary.json").read_text())
+    assert s["completed"] is False and s["reason"] == "stopped by signal"
+    assert len(e.topic("/edge/command")) > 100
+
+
+def test_sweep_prints_both_tables(tmp_path, mission):
+    cmd = [sys.executable, "-m", "edgempc.cli", "sweep", "--mission", mission, "--seconds", "1"]
+    cmd += ["--horizons", "20,40", "--rates", "40,100", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (
+        "Table I: horizons at 40 Hz" in proc.stdout and "Table II: rates at N = 20" in proc.stdout
+    )
+    assert "cells" in proc.stderr  # the progress bar
+    # Three cells: N=20 at 40 Hz serves both tables.
+    assert sorted(p.name for p in tmp_path.glob("N*")) == ["N20_100hz", "N20_40hz", "N40_40hz"]
+    for png in ("horizons_distribution.png", "rates_distribution.png"):
+        assert (tmp_path / png).stat().st_size > 10_000
+    table2 = proc.stdout.split("Table II")[1]
+    median_row = next(line for line in table2.splitlines() if line.startswith("| median |"))
+    ours_100 = float(median_row.split("|")[3].split("/")[0])
+    assert ours_100 == pytest.approx(10.0, rel=0.02)
