@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from configs.loader import ConfigError
+from mavlink_bridge.signing import SigningError
 
 EXIT_CONFIG = 2
 EXIT_FLIGHT = 3
@@ -26,6 +27,7 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, help="cut the trajectory phase to this many seconds")
     p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
     p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
+    p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
         p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
         p.add_argument(f"--{side}-jitter-ms", type=float, help=f"{what} jitter: uniform +-ms")
@@ -64,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     veh.add_argument("--seed", type=int)
     veh.add_argument("--out", help="folder for vehicle.mcap (default: no log)")
     veh.add_argument("--max-sim-s", type=float, help="stop after this much sim time")
+    veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
@@ -118,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConnectionError as exc:
         print(f"edgempc: connection error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except SigningError as exc:
+        print(f"edgempc: signing error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     return 1
 
 
@@ -137,12 +143,26 @@ def link_faults_from_args(args: argparse.Namespace):
 def _vehicle(args: argparse.Namespace) -> int:
     from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
+    from mavlink_bridge.link import open_link
+    from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
     from vehicle_sim.server import VehicleServer, serve
 
     cfg = vehicle_config(args.vehicle_config, args.seed)
     fs_cfg = failsafe_config(args.failsafe_config)
-    ep = MavEndpoint.connect(args.connect, cfg.system_id, cfg.component_id)
+    key_file = args.signing_key or cfg.signing_key_file
+    signing = None
+    if key_file:
+        # Unsigned is fine for what cannot move the vehicle: heartbeats and clock requests.
+        signing = SigningKey(load_key(key_file), unsigned_allowed=frozenset({0, 111}))
+    link = open_link(args.connect, max_batch=64)
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
+    print(
+        f"vehicle: sysid {cfg.system_id} on {args.connect}, local UDP port "
+        f"{getattr(link, 'local_port', '-')}, signing {signing.fingerprint if signing else 'off'}",
+        file=sys.stderr,
+        flush=True,
+    )
     run_log = None
     if args.out:
         run_log = McapLog(
@@ -172,6 +192,7 @@ def _edge(args: argparse.Namespace) -> int:
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faults import FaultyLink
     from mavlink_bridge.link import open_link
+    from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
 
     cfg = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
@@ -180,7 +201,8 @@ def _edge(args: argparse.Namespace) -> int:
     link = open_link(args.connect)
     if faults.enabled:
         link = FaultyLink(link, faults)
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id)
+    signing = SigningKey(load_key(args.signing_key)) if args.signing_key else None
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
     run_log = None
     if args.out:
         run_log = McapLog(

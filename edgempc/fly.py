@@ -54,6 +54,10 @@ def fly(args: argparse.Namespace) -> int:
     from edgempc.cli import link_faults_from_args
 
     link_faults_from_args(args)
+    if args.signing_key:
+        from mavlink_bridge.signing import load_key
+
+        load_key(args.signing_key)  # a bad key file fails here, before any process starts
 
     run_dir = (
         Path(args.out)
@@ -67,7 +71,7 @@ def fly(args: argparse.Namespace) -> int:
     vehicle_cmd += _opt("--vehicle-config", args.vehicle_config) + _opt(
         "--failsafe-config", args.failsafe_config
     )
-    vehicle_cmd += _opt("--seed", args.seed)
+    vehicle_cmd += _opt("--seed", args.seed) + _opt("--signing-key", args.signing_key)
     edge_cmd = py + [
         "edge",
         "--connect",
@@ -84,6 +88,7 @@ def fly(args: argparse.Namespace) -> int:
         "--controller-config", args.controller_config
     )
     edge_cmd += _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
+    edge_cmd += _opt("--signing-key", args.signing_key)
     for side in ("uplink", "downlink"):
         for key in ("delay_ms", "jitter_ms", "loss"):
             flag = f"--{side}-{key.replace('_', '-')}"

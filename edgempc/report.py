@@ -74,6 +74,29 @@ def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, n
     return out, series
 
 
+def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
+    """Every transition with its cause, and the time spent in HOLD (vehicle clock)."""
+    events = vehicle.topic("/vehicle/failsafe")
+    transitions = [
+        {"t_s": m["t_vehicle_s"], "from": m["from"], "to": m["to"], "cause": m.get("cause", "")}
+        for m in events
+    ]
+    truth = vehicle.topic("/vehicle/truth")
+    t_end = truth[-1]["t_vehicle_s"] if truth else 0.0
+    hold_s = 0.0
+    for i, tr in enumerate(transitions):
+        if tr["to"] == "HOLD":
+            t_out = transitions[i + 1]["t_s"] if i + 1 < len(transitions) else t_end
+            hold_s += max(0.0, t_out - tr["t_s"])
+    return {"transitions": transitions, "hold_s": hold_s}
+
+
+def refusals(vehicle: RunLog) -> dict[str, int]:
+    """What the vehicle refused, by reason: bad frames and refused commands (last count)."""
+    counters = vehicle.topic("/vehicle/counters")
+    return dict(counters[-1]["refused"]) if counters else {}
+
+
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     vehicle = read_log(run_dir / "vehicle.mcap")
     edge = read_log(run_dir / "edge.mcap")
@@ -84,7 +107,6 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     commands = edge.topic("/edge/command")
     solve = _percentiles([c["solve_ms"] for c in commands])
     track, series = tracking(vehicle, edge)
-    failsafe = vehicle.topic("/vehicle/failsafe")
     summary = {
         "mission": mission["name"],
         "completed": bool(result.get("completed", False)),
@@ -106,9 +128,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "reason": result.get("reason", "edge log has no result (killed?)"),
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
-        "failsafe_transitions": [
-            f"{m['t_vehicle_s']:.2f} s {m['from']}->{m['to']}: {m['reason']}" for m in failsafe
-        ],
+        "failsafe": failsafe_summary(vehicle),
+        "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
     for key in ("waypoints_reached", "waypoints_total"):
@@ -184,12 +205,16 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
         (run_dir / "latency.csv").write_text(latency.csv_table(summary["latency_ms"]))
-    if summary["failsafe_transitions"]:
-        lines += (
-            ["Failsafe transitions:", ""]
-            + [f"- {x}" for x in summary["failsafe_transitions"]]
-            + [""]
-        )
+    fs = summary["failsafe"]
+    if fs["transitions"]:
+        lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
+        lines += [
+            f"- {t['t_s']:.3f} s {t['from']} -> {t['to']}: {t['cause']}" for t in fs["transitions"]
+        ]
+        lines += [""]
+    if summary["refused"]:
+        refused = ", ".join(f"{k} {v}" for k, v in sorted(summary["refused"].items()))
+        lines += [f"Refused by the vehicle: {refused}", ""]
     lines += [f"![{f}]({f})" for f in figures]
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
     return summary

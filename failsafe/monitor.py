@@ -1,9 +1,18 @@
-"""The onboard link-loss monitor as a pure decision function with an injected clock.
+"""The onboard failsafe as a pure decision function with an injected clock.
 
 The vehicle loop calls `evaluate` every physics step with what it knows (time on its own clock,
-when the last valid edge command arrived, whether it is on the ground); `evaluate` returns the
-mode to fly in and, when the mode changes, the reason. No I/O, no clock reads: tests drive it with
-made-up times. Reasons are built from the configured limits, never from a second copy of them.
+whether a valid edge command arrived, how many invalid ones came in a row, the geofence, whether
+it is on the ground); `evaluate` returns the mode to fly in and, when the mode changes, the
+cause. No I/O, no clock reads: tests drive it with made-up times, one rule at a time, the way
+PX4's commander failsafe tests do. Causes are built from the configured limits, never from a
+second copy of the numbers.
+
+    DISARMED -arm-> IDLE -valid command-> EDGE
+    EDGE -(no valid command for link_timeout_s | max_invalid_streak invalid in a row |
+           outside the geofence)-> HOLD            (on the ground: -> IDLE instead)
+    HOLD -valid commands streamed for recover_s, inside the fence-> EDGE (bumpless: the vehicle
+           blends from the hold command to the edge's over handback_s)
+    HOLD -held for hold_timeout_s-> LAND -touchdown-> LANDED -> disarmed by the vehicle
 """
 
 from __future__ import annotations
@@ -18,23 +27,35 @@ class Mode(StrEnum):
     DISARMED = "DISARMED"  # motors off
     IDLE = "IDLE"  # armed on the ground, waiting for the edge's first command
     EDGE = "EDGE"  # edge commands applied
-    HOLD = "HOLD"  # onboard position hold: the edge went quiet
+    HOLD = "HOLD"  # onboard position hold: the edge went quiet or misbehaved
     LAND = "LAND"  # onboard landing after a hold that lasted too long
     LANDED = "LANDED"  # on the ground after an onboard landing; disarms next
 
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    link_timeout_s: float = 0.25  # EDGE -> HOLD after this long without a valid command
+    # EDGE -> HOLD after this long without a valid command. PX4 uses 1 s (COM_OF_LOSS_T) and
+    # ArduPilot 3 s; ours can be tighter because the hold controller is on board.
+    link_timeout_s: float = 0.25
     hold_timeout_s: float = 10.0  # HOLD -> LAND after holding this long
     recover_s: float = 0.5  # HOLD -> EDGE once valid commands have streamed this long
     recover_gap_s: float = 0.1  # a gap longer than this restarts the recover_s count
+    handback_s: float = 0.3  # HOLD -> EDGE blend time from the hold command to the edge's
+    max_invalid_streak: int = 10  # this many refused commands in a row -> HOLD
+    max_command_age_s: float = 0.2  # a command whose state stamp is older is stale (refused)
+    geofence_radius_m: float = 30.0  # horizontal distance from home; beyond it -> HOLD
+    geofence_max_alt_m: float = 15.0  # height above home; above it -> HOLD
 
     def __post_init__(self) -> None:
         check_range("link_timeout_s", self.link_timeout_s, 0.02, 10.0, "s")
         check_range("hold_timeout_s", self.hold_timeout_s, 0.5, 600.0, "s")
         check_range("recover_s", self.recover_s, 0.0, 10.0, "s")
         check_range("recover_gap_s", self.recover_gap_s, 0.01, 5.0, "s")
+        check_range("handback_s", self.handback_s, 0.0, 5.0, "s")
+        check_range("max_invalid_streak", self.max_invalid_streak, 1, 10_000)
+        check_range("max_command_age_s", self.max_command_age_s, 0.01, 10.0, "s")
+        check_range("geofence_radius_m", self.geofence_radius_m, 1.0, 10_000.0, "m")
+        check_range("geofence_max_alt_m", self.geofence_max_alt_m, 0.5, 10_000.0, "m")
 
 
 @dataclass(frozen=True)
@@ -42,7 +63,7 @@ class FailsafeState:
     mode: Mode = Mode.DISARMED
     since_s: float = 0.0  # vehicle time the current mode began
     last_cmd_s: float | None = None  # vehicle time of the last valid edge command
-    stream_start_s: float | None = None  # start of the current unbroken command stream
+    stream_start_s: float | None = None  # start of the current unbroken valid command stream
 
 
 @dataclass(frozen=True)
@@ -50,7 +71,9 @@ class Inputs:
     t_s: float  # vehicle clock (sim time), seconds
     armed: bool
     landed: bool
-    cmd_arrived: bool  # a valid edge command arrived since the last call
+    cmd_arrived: bool = False  # a valid edge command arrived since the last call
+    invalid_streak: int = 0  # commands refused in a row since the last valid one
+    outside_geofence: bool = False
 
 
 @dataclass(frozen=True)
@@ -58,7 +81,7 @@ class Transition:
     old: Mode
     new: Mode
     t_s: float
-    reason: str
+    cause: str
 
 
 def evaluate(
@@ -70,13 +93,11 @@ def evaluate(
         gap_ok = s.last_cmd_s is not None and inp.t_s - s.last_cmd_s <= cfg.recover_gap_s
         s = replace(s, last_cmd_s=inp.t_s, stream_start_s=s.stream_start_s if gap_ok else inp.t_s)
 
-    def go(new: Mode, reason: str) -> tuple[FailsafeState, Transition]:
-        return replace(s, mode=new, since_s=inp.t_s), Transition(s.mode, new, inp.t_s, reason)
+    def go(new: Mode, cause: str) -> tuple[FailsafeState, Transition]:
+        return replace(s, mode=new, since_s=inp.t_s), Transition(s.mode, new, inp.t_s, cause)
 
     if not inp.armed:
-        if s.mode is not Mode.DISARMED:
-            return go(Mode.DISARMED, "disarmed")
-        return s, None
+        return go(Mode.DISARMED, "disarmed") if s.mode is not Mode.DISARMED else (s, None)
     quiet_s = inp.t_s - s.last_cmd_s if s.last_cmd_s is not None else float("inf")
     match s.mode:
         case Mode.DISARMED:
@@ -85,20 +106,19 @@ def evaluate(
             if inp.cmd_arrived:
                 return go(Mode.EDGE, "edge commands arriving")
         case Mode.EDGE:
-            if quiet_s > cfg.link_timeout_s:
+            cause = _edge_fault(inp, quiet_s, cfg)
+            if cause is not None:
                 if inp.landed:
-                    return go(
-                        Mode.IDLE, f"no edge command for {cfg.link_timeout_s} s on the ground"
-                    )
-                return go(Mode.HOLD, f"no valid edge command for {cfg.link_timeout_s} s")
+                    return go(Mode.IDLE, f"{cause}, on the ground")
+                return go(Mode.HOLD, cause)
         case Mode.HOLD:
             streaming = (
                 s.stream_start_s is not None
                 and quiet_s <= cfg.recover_gap_s
                 and inp.t_s - s.stream_start_s >= cfg.recover_s
             )
-            if streaming:
-                return go(Mode.EDGE, f"edge commands streamed for {cfg.recover_s} s")
+            if streaming and not inp.outside_geofence and inp.invalid_streak == 0:
+                return go(Mode.EDGE, f"valid edge commands streamed for {cfg.recover_s} s")
             if inp.t_s - s.since_s >= cfg.hold_timeout_s:
                 return go(Mode.LAND, f"held for {cfg.hold_timeout_s} s without the edge")
         case Mode.LAND:
@@ -107,3 +127,16 @@ def evaluate(
         case Mode.LANDED:
             pass
     return s, None
+
+
+def _edge_fault(inp: Inputs, quiet_s: float, cfg: FailsafeConfig) -> str | None:
+    """Why the edge must not fly the vehicle any more, or None."""
+    if inp.outside_geofence:
+        return (
+            f"left the geofence ({cfg.geofence_radius_m} m radius, {cfg.geofence_max_alt_m} m high)"
+        )
+    if inp.invalid_streak >= cfg.max_invalid_streak:
+        return f"{cfg.max_invalid_streak} invalid commands in a row"
+    if quiet_s > cfg.link_timeout_s:
+        return f"no valid edge command for {cfg.link_timeout_s} s"
+    return None

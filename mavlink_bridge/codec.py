@@ -29,6 +29,7 @@ from mavlink_bridge.messages import (
     Timesync,
     Unhandled,
 )
+from mavlink_bridge.signing import SigningKey, initial_timestamp, signature_valid
 
 _UINT32_MAX = 2**32 - 1
 
@@ -49,12 +50,23 @@ class MavCodec:
     Not thread-safe: one codec per sending thread (the sequence number lives here).
     """
 
-    def __init__(self, system_id: int, component_id: int) -> None:
+    def __init__(
+        self, system_id: int, component_id: int, signing: SigningKey | None = None
+    ) -> None:
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"MAVLink ids out of range: sysid {system_id}, compid {component_id}")
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         # Malformed bytes become MAVLink_bad_data objects instead of exceptions.
         self._mav.robust_parsing = True
+        self.signing = signing
+        if signing is not None:
+            s = self._mav.signing
+            s.secret_key = signing.key
+            s.link_id = signing.link_id
+            s.sign_outgoing = True
+            s.timestamp = initial_timestamp()
+            allowed = signing.unsigned_allowed
+            s.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
         self.system_id = system_id
         self.component_id = component_id
         self.stats = DecodeStats()
@@ -138,11 +150,20 @@ class MavCodec:
 
         Never raises on bad bytes: everything unusable is counted in `self.stats.bad`.
         """
+        bad_before = sum(self.stats.bad.values())
         out = self._parse(data, t_rx_ns)
         if self._mav.buf_len() > 0:
             # A frame cut short inside this datagram: it cannot be completed by the next one.
             self.stats.count_bad("truncated")
             self._reset_parser()
+        # One outcome per datagram, so that what was sent can be accounted for exactly.
+        if out:
+            self.stats.datagrams_ok += 1
+        elif sum(self.stats.bad.values()) > bad_before:
+            self.stats.datagrams_bad += 1
+        else:
+            self.stats.count_bad("empty")
+            self.stats.datagrams_bad += 1
         return out
 
     def decode_stream(self, data: bytes, t_rx_ns: int) -> list[Inbound]:
@@ -151,16 +172,27 @@ class MavCodec:
 
     def _parse(self, data: bytes, t_rx_ns: int) -> list[Inbound]:
         self.stats.datagrams += 1
+        sig = self._mav.signing
+        streams_before = dict(sig.stream_timestamps) if self.signing else None
+        badsig_before, reject_before = sig.badsig_count, sig.reject_count
         try:
             parsed = self._mav.parse_buffer(data) or []
         except Exception as exc:  # pymavlink may still raise on pathological input
             self.stats.count_bad(f"parser:{type(exc).__name__}")
             self._reset_parser()
             return []
+        if self.signing is not None and sig.badsig_count > badsig_before:
+            # pymavlink stored the forged frame's timestamp before rejecting it: undo that.
+            sig.stream_timestamps = streams_before
         out: list[Inbound] = []
         for mav_msg in parsed:
             if mav_msg.get_type() == "BAD_DATA":
-                self.stats.count_bad(_bad_reason(mav_msg))
+                reason = _bad_reason(mav_msg)
+                if reason == "bad_signature":
+                    reason = self._signature_reason(
+                        bytes(mav_msg.data), sig, badsig_before, reject_before
+                    )
+                self.stats.count_bad(reason)
                 continue
             try:
                 msg = _from_mavlink(mav_msg)
@@ -179,6 +211,13 @@ class MavCodec:
                 )
             )
         return out
+
+    def _signature_reason(self, frame: bytes, sig, badsig_before: int, reject_before: int) -> str:
+        """unsigned, wrong_key or replayed: why a frame failed the signature check."""
+        if sig.badsig_count == badsig_before and sig.reject_count > reject_before:
+            return "unsigned"
+        assert self.signing is not None
+        return "replayed" if signature_valid(self.signing.key, frame) else "wrong_key"
 
     def _reset_parser(self) -> None:
         # pymavlink has no public reset; these are the fields its constructor sets.

@@ -5,16 +5,21 @@ from __future__ import annotations
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.link import Link, open_link
 from mavlink_bridge.messages import DecodeStats, Inbound, Message
+from mavlink_bridge.signing import SigningKey
 
 
 class MavEndpoint:
-    def __init__(self, link: Link, system_id: int, component_id: int) -> None:
+    def __init__(
+        self, link: Link, system_id: int, component_id: int, signing: SigningKey | None = None
+    ) -> None:
         self.link = link
-        self.codec = MavCodec(system_id, component_id)
+        self.codec = MavCodec(system_id, component_id, signing)
 
     @classmethod
-    def connect(cls, conn: str, system_id: int, component_id: int) -> MavEndpoint:
-        return cls(open_link(conn), system_id, component_id)
+    def connect(
+        cls, conn: str, system_id: int, component_id: int, signing: SigningKey | None = None
+    ) -> MavEndpoint:
+        return cls(open_link(conn), system_id, component_id, signing)
 
     @property
     def stats(self) -> DecodeStats:

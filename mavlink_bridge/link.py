@@ -13,6 +13,7 @@ Sending never raises on the network's account (a peer not up yet, a full buffer)
 from __future__ import annotations
 
 import collections
+import contextlib
 import select
 import socket
 import struct
@@ -24,6 +25,8 @@ from typing import Protocol
 # Linux value; Python's socket module does not always export it.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
+# Linux: the socket's count of datagrams dropped for a full receive buffer, as ancillary data.
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _MAX_DATAGRAM = 65535
 
 
@@ -90,10 +93,14 @@ class UdpLink:
 
     is_stream = False
 
-    def __init__(self, endpoint: Endpoint) -> None:
+    def __init__(self, endpoint: Endpoint, max_batch: int = 256) -> None:
         self.endpoint = endpoint
+        self.max_batch = max_batch  # datagrams returned by one recv() at most
+        self.kernel_drops = 0  # datagrams the kernel dropped for a full receive buffer
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        with contextlib.suppress(OSError):  # not on every platform; then drops stay 0
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
             self._kernel_stamps = True
@@ -136,23 +143,32 @@ class UdpLink:
             ready, _, _ = select.select([self.sock], [], [], timeout_s)
             if not ready:
                 return out
-        while True:
+        # Bounded: under a flood the caller gets control back to run its own loop (the rest
+        # waits in the socket buffer, and what overflows it is counted in kernel_drops).
+        while len(out) < self.max_batch:
             try:
-                data, anc, _flags, addr = self.sock.recvmsg(_MAX_DATAGRAM, 64)
+                data, anc, _flags, addr = self.sock.recvmsg(_MAX_DATAGRAM, 128)
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError:  # e.g. ICMP port unreachable reported on a later recv
                 continue
-            out.append(Datagram(data, self._stamp(anc)))
+            out.append(Datagram(data, self._ancillary(anc)))
             if self.endpoint.scheme == "udpin":
                 self._peer = addr
+        return out
 
-    def _stamp(self, ancillary: list) -> int:
+    def _ancillary(self, ancillary: list) -> int:
+        """The kernel receive stamp (mapped to CLOCK_MONOTONIC); notes the kernel drop count."""
+        t_ns = None
         for level, kind, payload in ancillary:
-            if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(payload) >= 16:
+            if level != socket.SOL_SOCKET:
+                continue
+            if kind == _SCM_TIMESTAMPNS and len(payload) >= 16:
                 sec, nsec = struct.unpack("qq", payload[:16])
-                return _mono_from_realtime_ns(sec * 1_000_000_000 + nsec)
-        return time.monotonic_ns()
+                t_ns = _mono_from_realtime_ns(sec * 1_000_000_000 + nsec)
+            elif kind == _SO_RXQ_OVFL and len(payload) >= 4:
+                self.kernel_drops = struct.unpack("I", payload[:4])[0]
+        return t_ns if t_ns is not None else time.monotonic_ns()
 
     def close(self) -> None:
         self.sock.close()
@@ -245,11 +261,11 @@ class MemoryLink:
         self.peer_link = None
 
 
-def open_link(conn: str) -> UdpLink | TcpLink:
+def open_link(conn: str, max_batch: int = 256) -> UdpLink | TcpLink:
     endpoint = parse_connection(conn)
     if endpoint.scheme == "tcp":
         return TcpLink(endpoint)
     try:
-        return UdpLink(endpoint)
+        return UdpLink(endpoint, max_batch)
     except OSError as exc:
         raise ConnectionError(f"{conn}: {exc}") from exc

@@ -192,6 +192,8 @@ class DecodeStats:
     """Counts of what arrived and could not be used, per reason."""
 
     datagrams: int = 0
+    datagrams_ok: int = 0  # datagrams that yielded at least one message
+    datagrams_bad: int = 0  # datagrams that yielded none (each counted once, under its reason)
     messages: int = 0
     bad: dict[str, int] = field(default_factory=dict)
 

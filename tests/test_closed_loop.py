@@ -29,7 +29,8 @@ def test_short_circle_tracks_within_bounds(tmp_path):
     assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10
     assert s["solve_ms"]["failures"] == 0
     # The vehicle flew edge commands all the way: no failsafe hold on a clean link.
-    assert not any("HOLD" in t for t in s["failsafe_transitions"])
+    assert not any(t["to"] == "HOLD" for t in s["failsafe"]["transitions"])
+    assert s["failsafe"]["hold_s"] == 0.0 and s["refused"] == {}
     assert f"report: {out / 'report.md'}" in proc.stdout
     for name in (
         "report.md",

@@ -1,5 +1,6 @@
 """The vehicle's MAVLink endpoint over real UDP on loopback: streams, commands, type_mask, hold."""
 
+import dataclasses
 import threading
 import time
 
@@ -109,11 +110,16 @@ def test_arm_unsupported_and_disarm_rules(vehicle):
     assert not server.armed
 
 
-def echo_after(gcs, cmd, seconds=0.3):
+def fresh(server, cmd):
+    """The command stamped with the vehicle's clock now, as the edge does."""
+    return dataclasses.replace(cmd, time_boot_ms=int(server.t_sim_s * 1000))
+
+
+def echo_after(gcs, cmd, seconds=0.3, server=None):
     """The applied command (ATTITUDE_TARGET echo) after streaming `cmd` for `seconds`."""
     got = []
     for _ in range(int(seconds / 0.02)):
-        gcs.send(cmd)
+        gcs.send(fresh(server, cmd) if server else cmd)
         got += collect(gcs, 0.02)
     got += collect(gcs, 0.03)
     return [m.msg for m in got if isinstance(m.msg, AttitudeTarget)][-1]
@@ -124,7 +130,7 @@ def test_type_mask_and_bad_numbers_are_refused_whole(vehicle):
     collect(gcs, 0.3)
     command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,) + (0.0,) * 6)
     good = SetAttitudeTarget(0, LEVEL, 0.3)
-    assert echo_after(gcs, good).thrust_norm == pytest.approx(0.3)
+    assert echo_after(gcs, good, server=server).thrust_norm == pytest.approx(0.3)
     bad = [
         (
             SetAttitudeTarget(
@@ -145,9 +151,9 @@ def test_type_mask_and_bad_numbers_are_refused_whole(vehicle):
         (SetAttitudeTarget(0, LEVEL, 0.45, target_system=9), "wrong_target"),
     ]
     for msg, reason in bad:
-        echo_after(gcs, good, 0.1)
+        echo_after(gcs, good, 0.1, server)
         before = server.counters.refused.get(reason, 0)
-        echo = echo_after(gcs, msg, 0.1)
+        echo = echo_after(gcs, msg, 0.1, server)
         # Nothing of a refused command is applied: neither its thrust nor its attitude.
         assert echo.thrust_norm == pytest.approx(0.3) and echo.q_ned == pytest.approx(LEVEL)
         assert server.counters.refused.get(reason, 0) > before, reason
@@ -159,7 +165,7 @@ def test_link_loss_makes_the_vehicle_hold_its_altitude(start_vehicle):
     command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,) + (0.0,) * 6)
     end = time.monotonic() + 1.5  # climb gently: 6 % above hover thrust
     while time.monotonic() < end:
-        gcs.send(SetAttitudeTarget(0, LEVEL, 0.53))
+        gcs.send(fresh(server, SetAttitudeTarget(0, LEVEL, 0.53)))
         collect(gcs, 0.02)
     t_last_cmd = server.t_sim_s
     z0 = server.state[2]

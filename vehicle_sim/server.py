@@ -124,6 +124,11 @@ class VehicleServer:
         self.applied_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
         self.applied_thrust = 0.0
         self.hold_pos_ned = np.zeros(3)
+        self.home_ned = np.zeros(3)  # where the vehicle was armed: the geofence's centre
+        self.invalid_streak = 0  # commands from the edge refused in a row
+        self.handback_start_s: float | None = None  # HOLD -> EDGE blend under way since
+        self._hold_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # last hold command (blend start)
+        self._hold_thrust = 0.0
         self.step_index = 0
         self._boot_ns = time.monotonic_ns()
         self._stop = threading.Event()
@@ -183,7 +188,33 @@ class VehicleServer:
             next_tick_ns += period_ns
             if max_sim_s is not None and self.t_sim_s >= max_sim_s:
                 break
+        self._log_counters()
         self.log.close()
+
+    def all_refusals(self) -> dict[str, int]:
+        """Bad frames (codec) and refused commands (server), by reason."""
+        out = dict(self.ep.stats.bad)
+        for reason, n in self.counters.refused.items():
+            out[reason] = out.get(reason, 0) + n
+        return out
+
+    def _log_counters(self) -> None:
+        stats = self.ep.stats
+        self.log.log(
+            "/vehicle/counters",
+            {
+                "t_vehicle_s": self.t_sim_s,
+                "refused": self.all_refusals(),
+                "commands_applied": self.counters.commands_applied,
+                "datagrams": stats.datagrams,
+                "datagrams_ok": stats.datagrams_ok,
+                "datagrams_bad": stats.datagrams_bad,
+                "messages": stats.messages,
+                "kernel_drops": getattr(self.ep.link, "kernel_drops", 0),
+                "overruns": self.counters.overruns,
+            },
+            publish_time_ns=int(self.t_sim_s * 1e9),
+        )
 
     def _tick(self) -> None:
         t = self.t_sim_s
@@ -245,6 +276,8 @@ class VehicleServer:
             )
         if self._rate_due(k, self.cfg.heartbeat_rate_hz):
             self._send_heartbeat()
+        if self._rate_due(k, 1.0):
+            self._log_counters()
         if self._rate_due(k, self.cfg.sys_status_rate_hz):
             load = int(1000 * self._busy_ns / max(1, int(self.t_sim_s * 1e9)))
             self.ep.send(
@@ -264,8 +297,22 @@ class VehicleServer:
         )
 
     # ---- failsafe and the command actually flown -------------------------------------------
+    def _outside_geofence(self) -> bool:
+        rel = self.state[dynamics.POS] - self.home_ned
+        return bool(
+            math.hypot(rel[0], rel[1]) > self.fs_cfg.geofence_radius_m
+            or -rel[2] > self.fs_cfg.geofence_max_alt_m
+        )
+
     def _update_failsafe(self, t: float) -> None:
-        inputs = Inputs(t_s=t, armed=self.armed, landed=self.landed, cmd_arrived=self._cmd_arrived)
+        inputs = Inputs(
+            t_s=t,
+            armed=self.armed,
+            landed=self.landed,
+            cmd_arrived=self._cmd_arrived,
+            invalid_streak=self.invalid_streak,
+            outside_geofence=self.armed and self._outside_geofence(),
+        )
         self._cmd_arrived = False
         self.fs, transition = evaluate(self.fs, inputs, self.fs_cfg)
         if transition is not None:
@@ -273,14 +320,16 @@ class VehicleServer:
 
     def _on_transition(self, tr: Transition) -> None:
         if tr.new is Mode.HOLD:
-            self.hold_pos_ned = self.state[dynamics.POS].copy()
+            self.hold_pos_ned = self._inside_fence(self.state[dynamics.POS].copy())
+        if tr.old is Mode.HOLD and tr.new is Mode.EDGE:
+            self.handback_start_s = tr.t_s
         if tr.new is Mode.LANDED:
             self.armed = False
-        text = f"{tr.old.value}->{tr.new.value}: {tr.reason}"
+        text = f"{tr.old.value}->{tr.new.value}: {tr.cause}"
         log.warning("t=%.3f s failsafe %s", tr.t_s, text)
         self.log.log(
             "/vehicle/failsafe",
-            {"t_vehicle_s": tr.t_s, "from": tr.old.value, "to": tr.new.value, "reason": tr.reason},
+            {"t_vehicle_s": tr.t_s, "from": tr.old.value, "to": tr.new.value, "cause": tr.cause},
             publish_time_ns=int(tr.t_s * 1e9),
         )
         severity = MAV_SEVERITY_WARNING if tr.new in (Mode.HOLD, Mode.LAND) else MAV_SEVERITY_INFO
@@ -289,10 +338,21 @@ class VehicleServer:
     def _yaw(self) -> float:
         return frames.quat_to_euler(self.state[dynamics.QUAT])[2]
 
+    def _inside_fence(self, p_ned: np.ndarray) -> np.ndarray:
+        """The nearest point inside the geofence (a hold outside it would be a trap)."""
+        margin = 0.5
+        rel = p_ned - self.home_ned
+        r = math.hypot(rel[0], rel[1])
+        limit = self.fs_cfg.geofence_radius_m - margin
+        if r > limit:
+            rel[:2] *= limit / r
+        rel[2] = max(rel[2], -(self.fs_cfg.geofence_max_alt_m - margin))
+        return self.home_ned + rel
+
     def _command_for_mode(self) -> tuple[tuple[float, ...], float]:
         mode = self.fs.mode
         if mode is Mode.EDGE:
-            return self.cmd_q, self.cmd_thrust
+            return self._handback(self.t_sim_s)
         if mode is Mode.HOLD:
             q, thr = hold_command(
                 self.state[dynamics.POS],
@@ -301,7 +361,8 @@ class VehicleServer:
                 self.hold_pos_ned,
                 self.cfg.hold,
             )
-            return tuple(q), thr
+            self._hold_q, self._hold_thrust = tuple(q), float(thr)
+            return self._hold_q, self._hold_thrust
         if mode is Mode.LAND:
             q, thr = land_command(
                 self.state[dynamics.POS],
@@ -312,6 +373,24 @@ class VehicleServer:
             )
             return tuple(q), thr
         return tuple(frames.euler_to_quat(0.0, 0.0, self._yaw())), 0.0
+
+    def _handback(self, t: float) -> tuple[tuple[float, ...], float]:
+        """The edge's command, blended in from the last hold command after a HOLD -> EDGE
+        hand-back, so that the switch puts no step into thrust or attitude: over handback_s
+        the applied command moves at most |edge - hold| * dt / handback_s per physics step."""
+        if self.handback_start_s is None:
+            return self.cmd_q, self.cmd_thrust
+        dur = self.fs_cfg.handback_s
+        a = 1.0 if dur <= 0 else (t - self.handback_start_s) / dur
+        if a >= 1.0:
+            self.handback_start_s = None
+            return self.cmd_q, self.cmd_thrust
+        q0, q1 = np.asarray(self._hold_q), np.asarray(self.cmd_q)
+        if float(q0 @ q1) < 0.0:  # same rotation, shortest way
+            q1 = -q1
+        q = (1.0 - a) * q0 + a * q1
+        q /= np.linalg.norm(q)
+        return tuple(q), (1.0 - a) * self._hold_thrust + a * self.cmd_thrust
 
     # ---- inbound -------------------------------------------------------------------------
     def _handle(self, inbound: Inbound) -> None:
@@ -327,12 +406,29 @@ class VehicleServer:
             case _:
                 pass
 
+    def _from_edge(self, inbound: Inbound) -> bool:
+        return any(
+            inbound.sysid == sysid and compid in (0, inbound.compid)
+            for sysid, compid in self.cfg.command_senders
+        )
+
     def _on_attitude_target(self, msg: SetAttitudeTarget, inbound: Inbound) -> None:
-        reason = check_attitude_command(msg, self.cfg)
+        t_rx_s = self._mono_to_sim_s(inbound.t_rx_ns)
+        from_edge = self._from_edge(inbound)
+        reason = None if from_edge else "unknown_sender"
+        if reason is None:
+            reason = check_attitude_command(msg, self.cfg)
+        if reason is None:
+            age_s = t_rx_s - msg.time_boot_ms / 1000.0
+            if age_s > self.fs_cfg.max_command_age_s:
+                reason = "stale"
+            elif age_s < -0.05:  # computed from a state we have not produced yet
+                reason = "future_stamp"
         if reason is None and not self.armed:
             reason = "disarmed"
-        t_rx_s = self._mono_to_sim_s(inbound.t_rx_ns)
         if reason is not None:
+            if from_edge and reason != "disarmed":
+                self.invalid_streak += 1
             self.counters.refuse(reason)
             self.log.log(
                 "/vehicle/refused",
@@ -340,6 +436,7 @@ class VehicleServer:
                 publish_time_ns=int(t_rx_s * 1e9),
             )
             return
+        self.invalid_streak = 0
         norm = math.sqrt(sum(c * c for c in msg.q_ned))
         self.cmd_q = tuple(c / norm for c in msg.q_ned)
         self.cmd_thrust = float(msg.thrust_norm)
@@ -365,6 +462,12 @@ class VehicleServer:
         if msg.target_system not in (0, self.cfg.system_id):
             self.counters.refuse("wrong_target")
             return
+        if not all(math.isfinite(p) for p in msg.params):
+            self.counters.refuse("non_finite")
+            self.ep.send(
+                CommandAck(msg.command, int(MavResult.DENIED), inbound.sysid, inbound.compid)
+            )
+            return
         result = MavResult.UNSUPPORTED
         if msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(msg.params[0] >= 0.5, msg.params[1] == ARM_DISARM_FORCE_MAGIC)
@@ -374,6 +477,8 @@ class VehicleServer:
         if arm:
             if not self.armed and not self.landed and not force:
                 return MavResult.DENIED
+            if not self.armed:
+                self.home_ned = self.state[dynamics.POS].copy()
             self.armed = True
             return MavResult.ACCEPTED
         if self.armed and not self.landed and not force:

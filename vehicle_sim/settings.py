@@ -19,6 +19,11 @@ class VehicleConfig:
     sys_status_rate_hz: float = 1.0  # SYS_STATUS
     truth_log_rate_hz: float = 100.0  # true state into vehicle.mcap
     seed: int = 0  # seeds wind and sensor noise (both off by default)
+    # Who may fly the vehicle: (system id, component id) pairs, component 0 = any. Attitude
+    # targets from anyone else are refused as unknown_sender. Default: the edge's ids.
+    command_senders: tuple[tuple[int, int], ...] = ((255, 191),)
+    # MAVLink 2 signing key file (32 bytes raw or 64 hex characters, mode 600); "" = off.
+    signing_key_file: str = ""
     # When the process falls further behind wall-clock time than this (a stalled machine), it
     # stops catching up and lets sim time slip instead of running a burst of physics steps.
     max_catchup_s: float = 0.1
@@ -36,6 +41,10 @@ class VehicleConfig:
         check_range("sys_status_rate_hz", self.sys_status_rate_hz, 0.1, 10.0, "Hz")
         check_range("truth_log_rate_hz", self.truth_log_rate_hz, 1.0, rate, "Hz")
         check_range("max_catchup_s", self.max_catchup_s, 0.0, 5.0, "s")
+        object.__setattr__(self, "command_senders", tuple(tuple(s) for s in self.command_senders))
+        for i, pair in enumerate(self.command_senders):
+            if len(pair) != 2 or not (1 <= pair[0] <= 255 and 0 <= pair[1] <= 255):
+                raise ValueError(f"command_senders[{i}] must be [sysid 1..255, compid 0..255]")
         if abs(self.hold.hover_thrust - self.params.hover_thrust) > 1e-9:
             raise ValueError(
                 f"hold.hover_thrust ({self.hold.hover_thrust}) must equal params.hover_thrust "

@@ -1,0 +1,424 @@
+"""Delay-compensating state estimator: hands the MPC the state at the moment its command acts.
+
+The paper (Section III) notes that the edge MPC acts on x(k - d1), a state already d1 old when
+it arrives, and that its command only takes effect at k + d2 + d_down. This module closes that
+gap: it fuses the delayed, time-stamped full-state measurements with an extended Kalman filter
+(filterpy's ``ExtendedKalmanFilter``) whose prediction is the paper's model integrated with RK4
+through the commands the edge has already sent, and ``predict(t)`` then integrates the newest
+posterior forward to the vehicle time ``t`` at which the next command is expected to apply.
+
+Everything here is pure: no I/O and no clock reads. All times are on the VEHICLE clock, in
+seconds (the caller maps edge times with ``clock_sync``). Measurements are full states in the
+model frame (``edge_controller.model``: [px, py, pz, vx, vy, vz, roll, pitch], z-up).
+
+Why an EKF and not a UKF: the measurement is the full state (H = I), so the update is linear
+and exact in either filter; the only nonlinearity is in the prediction, and over one 20 ms
+measurement interval the model's nonlinearity (sin/cos of tilt angles of a few tenths of a
+radian, multiplied by thrust) is tiny, so linearising it loses nothing measurable. The UKF would
+integrate 2n + 1 = 17 sigma points through RK4 per interval, about 17 times the cost, for no
+gain in accuracy; the EKF integrates one trajectory and propagates the covariance with the
+model's analytic Jacobian, which keeps add_measurement + predict well under 0.5 ms at 50 Hz.
+
+Late and out-of-order measurements: every posterior is stored with its stamp. A measurement that
+lands between stored ones rolls the filter back to the posterior just before it and re-fuses
+the later measurements forward (with the buffered commands), so the result is exactly what
+in-order fusion would have produced; nothing is counted twice. The chain of posteriors is a
+pure function of the sorted set of accepted measurements and the command buffer, which is what
+makes shuffled and in-order fusion agree to rounding (in fact bit for bit).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from configs.loader import check_range
+from edge_controller.model import NU, NX, ModelParams
+
+# Two stamps closer than this are the same measurement (MAVLink stamps are 1 ms or 1 us).
+_STAMP_TOL_S = 1e-6
+_EYE = np.eye(NX)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Settings of the delay-compensating estimator (all times in seconds, vehicle clock).
+
+    The measurement noise defaults are the simulator's sensor noise when it is switched on
+    (``vehicle_sim.disturbances``), so match them to ``configs/vehicle.toml [noise]``; they must
+    stay above zero because they also set the initial covariance (the first measurement seeds
+    the state). The process noise covers what the 8-state model leaves out (thrust lag, the
+    attitude cascade, drag errors, wind): white acceleration on the velocities and white rate
+    noise on roll and pitch.
+    """
+
+    enabled: bool = True  # False: the raw delayed measurement goes to the MPC (for comparison)
+    # Which filterpy filter: only "ekf" (ExtendedKalmanFilter); see the module docstring for why
+    # not the UKF.
+    kind: str = "ekf"
+    pos_std_m: float = 0.02  # measurement noise assumed on each position axis, m
+    vel_std_mps: float = 0.05  # on each velocity axis, m/s
+    att_std_rad: float = 0.01  # on roll and pitch, rad
+    accel_psd: float = 0.5  # white-acceleration process noise PSD per axis, m^2/s^3
+    att_psd: float = 0.01  # white attitude-rate process noise PSD (roll, pitch), rad^2/s
+    history_s: float = 2.0  # late measurements accepted and commands kept this far back, s
+    step_s: float = 0.005  # longest RK4 step of the prediction, s
+    # predict() never integrates further than this past the newest posterior: the node refuses
+    # states that stale anyway (state_timeout_s) and it bounds the cost of one call.
+    max_predict_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"enabled must be true or false, got {self.enabled!r}")
+        if self.kind != "ekf":
+            raise ValueError(
+                f"kind must be 'ekf' (filterpy ExtendedKalmanFilter), got {self.kind!r}"
+            )
+        check_range("pos_std_m", self.pos_std_m, 1e-4, 10.0, "m")
+        check_range("vel_std_mps", self.vel_std_mps, 1e-4, 10.0, "m/s")
+        check_range("att_std_rad", self.att_std_rad, 1e-5, 1.0, "rad")
+        check_range("accel_psd", self.accel_psd, 1e-6, 1e3, "m^2/s^3")
+        check_range("att_psd", self.att_psd, 1e-8, 10.0, "rad^2/s")
+        check_range("history_s", self.history_s, 0.05, 30.0, "s")
+        check_range("step_s", self.step_s, 1e-4, 0.05, "s")
+        check_range("max_predict_s", self.max_predict_s, 0.01, 5.0, "s")
+
+
+@dataclass
+class EstimatorCounters:
+    """What happened to the inputs, for the run log (cumulative until reset())."""
+
+    fused: int = 0  # measurements accepted (with enabled False: stored)
+    duplicates: int = 0  # refused: a measurement with that stamp was already fused
+    too_old: int = 0  # refused: older than history_s before the newest measurement
+    non_finite: int = 0  # refused: NaN/inf in a measurement's stamp or values, or in a command
+    out_of_order: int = 0  # accepted although older than the newest (fused by rolling back)
+    late_commands: int = 0  # commands applying before the newest measurement (re-fused)
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class _ModelEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the state prediction supplied from outside.
+
+    filterpy's ``predict_x`` is the linear x = F x + B u; its docstring says to override it when
+    the next state is computed otherwise. Here it is the RK4 integration of the nonlinear model
+    (through piecewise-constant inputs), done before ``predict()``; ``F`` and ``Q`` are the
+    interval's transition Jacobian and accumulated process noise, which filterpy applies to P.
+    """
+
+    x_next: np.ndarray
+
+    def predict_x(self, u=0) -> None:
+        self.x = self.x_next
+
+
+class DelayedStateEstimator:
+    """Fuses delayed full-state measurements and predicts the state when a command will act.
+
+    Typical use per control tick (vehicle-clock times):
+
+        est.add_measurement(t_stamp, z)        # whenever a state arrives, in any order
+        x0 = est.predict(t_apply_next)         # the state the next command will act on
+        u = mpc.solve(x0, ...)
+        est.add_command(t_apply_next, u)       # the command, from when it takes effect
+
+    ``predict`` raises RuntimeError before the first measurement (see ``ready``).
+    """
+
+    def __init__(self, model: ModelParams, cfg: EstimatorConfig) -> None:
+        self.model = model
+        self.cfg = cfg
+        self._hover = model.hover_input()
+        self._r = np.diag(
+            [cfg.pos_std_m**2] * 3 + [cfg.vel_std_mps**2] * 3 + [cfg.att_std_rad**2] * 2
+        )
+        # The constant part of the Jacobian df/dx; the tilt-dependent entries are filled per step.
+        a0 = np.zeros((NX, NX))
+        a0[0, 3] = a0[1, 4] = a0[2, 5] = 1.0
+        a0[3, 3], a0[4, 4], a0[5, 5] = -model.drag_x, -model.drag_y, -model.drag_z
+        a0[6, 6] = -1.0 / model.tau_roll_s
+        a0[7, 7] = -1.0 / model.tau_pitch_s
+        self._a0 = a0
+        self._q_cache: dict[float, np.ndarray] = {}
+        self._ekf = _ModelEKF(dim_x=NX, dim_z=NX)
+        self._ekf.R = self._r.copy()
+        self.reset()
+
+    # ---------------------------------------------------------------- public API
+
+    def reset(self) -> None:
+        """Forget every measurement, posterior, command and counter (e.g. the vehicle rebooted,
+        so its clock restarted): the estimator is as new."""
+        self._mt: list[float] = []  # stamps of the accepted measurements, sorted
+        self._mz: list[np.ndarray] = []  # the measurements
+        self._px: list[np.ndarray] = []  # posterior state at each stamp
+        self._pp: list[np.ndarray] = []  # posterior covariance at each stamp
+        self._ct: list[float] = []  # command apply times, sorted
+        self._cu: list[np.ndarray] = []  # the commands
+        self.counters = EstimatorCounters()
+
+    @property
+    def ready(self) -> bool:
+        """True once a measurement has been accepted (predict and latest need one)."""
+        return bool(self._mt)
+
+    def add_command(self, t_apply_s: float, u: np.ndarray) -> None:
+        """Buffer the input that takes effect on the vehicle from ``t_apply_s`` (vehicle clock).
+
+        Inputs are piecewise constant between apply times, hover ``u_d`` before the first. A
+        command at an apply time already buffered replaces it. One applying before the newest
+        measurement (it should not: it was sent after that state was taken) is still placed
+        correctly: the measurements after it are re-fused (counted in ``late_commands``).
+        Non-finite commands are refused (counted in ``non_finite``) and never reach the state.
+        """
+        u = np.asarray(u, dtype=float)
+        if u.shape != (NU,):
+            raise ValueError(f"u must have shape ({NU},), got {u.shape}")
+        t = float(t_apply_s)
+        if not (math.isfinite(t) and np.isfinite(u).all()):
+            self.counters.non_finite += 1
+            return
+        i = bisect.bisect_left(self._ct, t - _STAMP_TOL_S)
+        if i < len(self._ct) and abs(self._ct[i] - t) <= _STAMP_TOL_S:
+            self._cu[i] = u.copy()
+        else:
+            self._ct.insert(i, t)
+            self._cu.insert(i, u.copy())
+        # Bound the buffer when no measurement arrives (link loss): a measurement more than
+        # history_s after the previous one restarts the filter, so inputs older than this are
+        # no longer needed once the link is back.
+        self._prune_commands(self._ct[-1] - 2.0 * self.cfg.history_s - self.cfg.max_predict_s)
+        if self.cfg.enabled and self._mt and t < self._mt[-1]:
+            self.counters.late_commands += 1
+            # Posterior j integrated over [t_{j-1}, t_j], so the first one the input changes is
+            # the first with t_j > t (never posterior 0: it is the seed measurement itself).
+            j = max(1, bisect.bisect_right(self._mt, t))
+            self._refit_from(j)
+
+    def add_measurement(self, t_s: float, z: np.ndarray) -> bool:
+        """Fuse a full-state measurement (model frame, 8 values) taken at vehicle time ``t_s``.
+
+        Returns False, and counts why, if it is non-finite, too old (more than history_s before
+        the newest accepted one) or a duplicate (that stamp already fused: a resend changes
+        nothing). A measurement older than the newest but within history_s is fused in its
+        place: the filter rolls back to the posterior before it and re-fuses the later ones.
+        """
+        z = np.asarray(z, dtype=float)
+        if z.shape != (NX,):
+            raise ValueError(f"z must have shape ({NX},), got {z.shape}")
+        t = float(t_s)
+        if not (math.isfinite(t) and np.isfinite(z).all()):
+            self.counters.non_finite += 1
+            return False
+        mt = self._mt
+        if mt and t < mt[-1] - self.cfg.history_s:
+            self.counters.too_old += 1
+            return False
+        i = bisect.bisect_left(mt, t - _STAMP_TOL_S)
+        if i < len(mt) and abs(mt[i] - t) <= _STAMP_TOL_S:
+            self.counters.duplicates += 1
+            return False
+        if i < len(mt):
+            self.counters.out_of_order += 1
+        mt.insert(i, t)
+        self._mz.insert(i, z.copy())
+        self._px.insert(i, z.copy())  # placeholders, computed by _refit_from
+        self._pp.insert(i, self._r)
+        self._refit_from(i)
+        self.counters.fused += 1
+        self._prune()
+        return True
+
+    def predict(self, t_s: float) -> np.ndarray:
+        """The state expected at vehicle time ``t_s`` (e.g. when the next command will apply).
+
+        Integrates the model from the newest posterior at or before ``t_s`` through the
+        buffered commands (at most ``max_predict_s`` ahead of it; before the oldest stored
+        posterior, that posterior). With ``enabled`` False: the newest raw measurement, as is.
+        """
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise ValueError(f"t_s must be finite, got {t_s!r}")
+        if not self._mt:
+            raise RuntimeError("no measurement yet: predict() needs one (see ready)")
+        if not self.cfg.enabled:
+            return self._mz[-1].copy()
+        j = bisect.bisect_right(self._mt, t) - 1
+        if j < 0:
+            return self._px[0].copy()
+        t0 = self._mt[j]
+        t1 = min(t, t0 + self.cfg.max_predict_s)
+        x, _, _ = self._propagate(self._px[j], t0, t1, with_cov=False)
+        return np.array(x)
+
+    def latest(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """(t_s, x, P) of the newest posterior (copies). Disabled: the raw measurement and R."""
+        if not self._mt:
+            raise RuntimeError("no measurement yet: latest() needs one (see ready)")
+        return self._mt[-1], self._px[-1].copy(), self._pp[-1].copy()
+
+    # ---------------------------------------------------------------- internals
+
+    def _refit_from(self, i: int) -> None:
+        """Recompute posteriors i.. from posterior i-1 (the roll back and re-run)."""
+        for j in range(i, len(self._mt)):
+            self._px[j], self._pp[j] = self._fuse_at(j)
+
+    def _fuse_at(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        z = self._mz[j]
+        # The first measurement, or one after a gap longer than history_s (link loss), seeds
+        # the state: a prior integrated open loop that long is worth nothing.
+        if not self.cfg.enabled or j == 0 or self._mt[j] - self._mt[j - 1] > self.cfg.history_s:
+            return z.copy(), self._r.copy()
+        x_next, phi, qd = self._propagate(
+            self._px[j - 1], self._mt[j - 1], self._mt[j], with_cov=True
+        )
+        ekf = self._ekf
+        ekf.x = self._px[j - 1].copy()
+        ekf.P = self._pp[j - 1].copy()
+        ekf.x_next = np.array(x_next)
+        ekf.F = phi
+        ekf.Q = qd
+        ekf.predict()
+        ekf.update(z, _identity_jacobian, _identity)
+        return ekf.x.copy(), ekf.P.copy()
+
+    def _propagate(
+        self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
+    ) -> tuple[list[float], np.ndarray | None, np.ndarray | None]:
+        """Integrate from (t0, x0) to t1 through the buffered piecewise-constant inputs.
+
+        Each stretch between input changes is split into equal RK4 steps no longer than step_s
+        (so the same interval is always integrated the same way). With ``with_cov``, also the
+        interval's transition Jacobian Phi and accumulated discrete process noise Qd, such that
+        P(t1) = Phi P(t0) Phi^T + Qd.
+        """
+        x = [float(v) for v in x0]
+        phi = _EYE.copy() if with_cov else None
+        qd = np.zeros((NX, NX)) if with_cov else None
+        if t1 <= t0:
+            return x, phi, qd
+        ct, cu = self._ct, self._cu
+        k = bisect.bisect_right(ct, t0) - 1
+        u = cu[k] if k >= 0 else self._hover
+        a = t0
+        while a < t1:
+            nxt = ct[k + 1] if k + 1 < len(ct) else math.inf
+            b = min(nxt, t1)
+            if b > a:
+                n = max(1, math.ceil((b - a) / self.cfg.step_s - 1e-9))
+                h = (b - a) / n
+                uf = (float(u[0]), float(u[1]), float(u[2]))
+                q = self._q_step(h) if with_cov else None
+                for _ in range(n):
+                    if with_cov:
+                        f = self._transition(x, uf, h)
+                        phi = f @ phi
+                        qd = f @ qd @ f.T + q
+                    x = _rk4(x, uf, self.model, h)
+            a = b
+            if b == nxt:
+                k += 1
+                u = cu[k]
+        return x, phi, qd
+
+    def _jacobian(self, x: list[float], u: tuple[float, float, float]) -> np.ndarray:
+        """A = df/dx of the model at (x, u), analytic (a test checks it against CasADi's AD)."""
+        thrust = u[0]
+        sr, cr = math.sin(x[6]), math.cos(x[6])
+        sp, cp = math.sin(x[7]), math.cos(x[7])
+        a = self._a0.copy()
+        a[3, 6] = -thrust * sr * sp
+        a[3, 7] = thrust * cr * cp
+        a[4, 6] = -thrust * cr
+        a[5, 6] = -thrust * sr * cp
+        a[5, 7] = -thrust * cr * sp
+        return a
+
+    def _transition(self, x: list[float], u: tuple[float, float, float], h: float) -> np.ndarray:
+        """Second-order discrete transition I + A h + (A h)^2 / 2 of one step h, A at its start.
+
+        Second order because the position rows of A h alone do not see the tilt: the h^2 / 2
+        term is what couples a tilt error into position within the step.
+        """
+        ah = self._jacobian(x, u) * h
+        return _EYE + ah + 0.5 * (ah @ ah)
+
+    def _q_step(self, h: float) -> np.ndarray:
+        """Discrete process noise of one step h: white acceleration (per axis) and attitude."""
+        q = self._q_cache.get(h)
+        if q is None:
+            qa, qt = self.cfg.accel_psd, self.cfg.att_psd
+            q = np.zeros((NX, NX))
+            for i in range(3):
+                q[i, i] = qa * h**3 / 3.0
+                q[i, i + 3] = q[i + 3, i] = qa * h**2 / 2.0
+                q[i + 3, i + 3] = qa * h
+            q[6, 6] = q[7, 7] = qt * h
+            if len(self._q_cache) > 64:
+                self._q_cache.clear()
+            self._q_cache[h] = q
+        return q
+
+    def _prune(self) -> None:
+        """Drop what no acceptable measurement can need: keep the newest posterior at or before
+        (newest - history_s) as the anchor a late measurement rolls back to, and the inputs from
+        the one in effect at the anchor (or at newest - history_s) on."""
+        mt = self._mt
+        a = bisect.bisect_right(mt, mt[-1] - self.cfg.history_s) - 1
+        if a > 0:
+            del mt[:a], self._mz[:a], self._px[:a], self._pp[:a]
+        # Until the window is full, a measurement older than the oldest stored may still come
+        # (and seed the chain): keep the inputs it would integrate through.
+        self._prune_commands(min(mt[0], mt[-1] - self.cfg.history_s))
+
+    def _prune_commands(self, t_keep: float) -> None:
+        """Drop commands superseded before t_keep (the one in effect at t_keep stays)."""
+        k = bisect.bisect_right(self._ct, t_keep) - 1
+        if k > 0:
+            del self._ct[:k], self._cu[:k]
+
+
+def _identity_jacobian(x: np.ndarray) -> np.ndarray:
+    """H = I: the measurement is the full state."""
+    return _EYE
+
+
+def _identity(x: np.ndarray) -> np.ndarray:
+    return x
+
+
+def _f(x: list[float], u: tuple[float, float, float], p: ModelParams) -> list[float]:
+    """The model's f(x, u) on plain floats (``model.f_numpy`` is the reference; a test checks
+    they agree): numpy's per-call overhead on 8-element arrays is ~5x the arithmetic here."""
+    thrust = u[0]
+    cr = math.cos(x[6])
+    return [
+        x[3],
+        x[4],
+        x[5],
+        thrust * cr * math.sin(x[7]) - p.drag_x * x[3],
+        -thrust * math.sin(x[6]) - p.drag_y * x[4],
+        thrust * cr * math.cos(x[7]) - p.g - p.drag_z * x[5],
+        (p.k_roll * u[1] - x[6]) / p.tau_roll_s,
+        (p.k_pitch * u[2] - x[7]) / p.tau_pitch_s,
+    ]
+
+
+def _rk4(x: list[float], u: tuple[float, float, float], p: ModelParams, h: float) -> list[float]:
+    """One classical RK4 step of length h with u held (as ``model.rk4_step_numpy``)."""
+    k1 = _f(x, u, p)
+    k2 = _f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, p)
+    k3 = _f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, p)
+    k4 = _f([a + h * b for a, b in zip(x, k3, strict=True)], u, p)
+    s = h / 6.0
+    return [
+        a + s * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
+    ]
