@@ -86,6 +86,8 @@ class EdgeNode:
         self.pos: Inbound | None = None
         self.att: Inbound | None = None
         self.heartbeat: Heartbeat | None = None
+        self.heartbeat_rx_ns = 0
+        self._armed_ns: int | None = None  # when our arm command was accepted
         self.acks: list[CommandAck] = []
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
@@ -112,6 +114,7 @@ class EdgeNode:
                     self.att = inbound
                 case Heartbeat():
                     self.heartbeat = msg
+                    self.heartbeat_rx_ns = inbound.t_rx_ns
                 case Timesync():
                     sample = self.sync.on_reply(msg, inbound.t_rx_ns)
                     if sample is not None:
@@ -191,8 +194,17 @@ class EdgeNode:
 
     # ---- the flight ----------------------------------------------------------------------
     def _link_counters(self) -> dict:
-        counters = getattr(self.ep.link, "counters", None)
-        return {} if counters is None else {"link_faults": dataclasses.asdict(counters)}
+        link = self.ep.link
+        out = {
+            "link_sent": getattr(link, "sent", None),
+            "link_send_errors": getattr(link, "send_errors", None),
+        }
+        counters = getattr(link, "counters", None)
+        if counters is not None:
+            out["link_faults"] = dataclasses.asdict(counters)
+            inner = getattr(link, "inner", None)
+            out["link_sent"] = getattr(inner, "sent", None)
+        return out
 
     def run(self) -> EdgeResult:
         try:
@@ -224,6 +236,7 @@ class EdgeNode:
             3.0,
         )
         self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming")
+        self._armed_ns = time.monotonic_ns()
         self.progress("edge: armed; taking off")
         pos = self.pos.msg
         start_m = frames.ned_to_model_vec(pos.pos_ned_m)
@@ -245,7 +258,8 @@ class EdgeNode:
             self.result.reason = "stopped by signal"
             return
         if not landed:
-            self.result.reason = "did not land in time"
+            if self.result.reason == "not started":
+                self.result.reason = "did not land in time"
             return
         self._settle_and_disarm()
         self.result.completed = True
@@ -269,8 +283,18 @@ class EdgeNode:
             if now >= next_sync:
                 self.ep.send(self.sync.request(now))
                 next_sync = now + int(1e9 / self.cfg.timesync_rate_hz)
+            hb_after_arm = self._armed_ns is not None and self.heartbeat_rx_ns > self._armed_ns
+            if hb_after_arm and not self.heartbeat.armed:
+                # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
+                self.result.reason = "the vehicle disarmed (its failsafe or a ground station)"
+                return False
             pos_in, att_in = self.pos, self.att
-            if now - pos_in.t_rx_ns > self.cfg.state_timeout_s * 1e9:
+            quiet_ns = now - pos_in.t_rx_ns
+            if quiet_ns > self.cfg.vehicle_lost_s * 1e9:
+                self.result.reason = f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
+                return False
+            if quiet_ns > self.cfg.state_timeout_s * 1e9:
+                # Flying on an old state would be worse than not flying: the vehicle holds.
                 self.result.stale_skips += 1
                 continue
             pos, att = pos_in.msg, att_in.msg

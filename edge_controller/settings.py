@@ -22,6 +22,7 @@ class ControllerConfig:
     heartbeat_timeout_s: float = 20.0  # give up if the vehicle is not heard within this
     state_timeout_s: float = 0.3  # a state older than this is not flown on (the vehicle holds)
     timesync_rate_hz: float = 2.0  # TIMESYNC requests during flight
+    vehicle_lost_s: float = 60.0  # no state for this long: the edge gives the flight up
     landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
     model: ModelParams = field(default_factory=ModelParams)
     mpc: MpcSettings = field(default_factory=MpcSettings)
@@ -36,4 +37,5 @@ class ControllerConfig:
         check_range("heartbeat_timeout_s", self.heartbeat_timeout_s, 0.5, 600.0, "s")
         check_range("state_timeout_s", self.state_timeout_s, 0.02, 5.0, "s")
         check_range("timesync_rate_hz", self.timesync_rate_hz, 0.1, 50.0, "Hz")
+        check_range("vehicle_lost_s", self.vehicle_lost_s, 1.0, 3600.0, "s")
         check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")

@@ -38,6 +38,12 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
         metavar="START_S:LENGTH_S",
         help="link blackout in mission time (from take-off), both directions; repeatable",
     )
+    p.add_argument(
+        "--delay-spike",
+        action="append",
+        metavar="START_S:LENGTH_S:EXTRA_MS",
+        help="extra downlink delay for commands sent in that mission-time window; repeatable",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -137,7 +143,14 @@ def link_faults_from_args(args: argparse.Namespace):
             "loss": getattr(args, f"{name}_loss"),
         }
 
-    return link_faults(args.link_config, side("uplink"), side("downlink"), args.blackout, args.seed)
+    return link_faults(
+        args.link_config,
+        side("uplink"),
+        side("downlink"),
+        args.blackout,
+        args.seed,
+        args.delay_spike,
+    )
 
 
 def _vehicle(args: argparse.Namespace) -> int:

@@ -95,6 +95,8 @@ def fly(args: argparse.Namespace) -> int:
             edge_cmd += _opt(flag, getattr(args, f"{side}_{key}"))
     for window in args.blackout or []:
         edge_cmd += ["--blackout", window]
+    for spike in args.delay_spike or []:
+        edge_cmd += ["--delay-spike", spike]
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
     with (run_dir / "vehicle.log").open("w") as vlog:

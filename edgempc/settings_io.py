@@ -12,7 +12,7 @@ from typing import Any
 from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
 from edge_controller.settings import ControllerConfig
 from failsafe.monitor import FailsafeConfig
-from mavlink_bridge.faults import LinkFaults, parse_blackout
+from mavlink_bridge.faults import LinkFaults, parse_blackout, parse_spike
 from vehicle_sim.settings import VehicleConfig
 
 DEFAULT_VEHICLE = CONFIG_DIR / "vehicle.toml"
@@ -59,6 +59,7 @@ def link_faults(
     downlink: dict[str, float | None] | None = None,
     blackouts: list[str] | None = None,
     seed: int | None = None,
+    spikes: list[str] | None = None,
 ) -> LinkFaults:
     """The link's faults: the file, then the flags (`--uplink-delay-ms` ... `--blackout`)."""
     faults = load(LinkFaults, path or DEFAULT_LINK)
@@ -70,7 +71,21 @@ def link_faults(
             windows = tuple(parse_blackout(b) for b in blackouts)
         except ValueError as exc:
             raise ConfigError(f"--blackout: {exc}") from None
-    return _replace(faults, "link flags", uplink=up, downlink=down, blackouts_s=windows, seed=seed)
+    spike_windows = faults.spikes_s
+    if spikes:
+        try:
+            spike_windows = tuple(parse_spike(s) for s in spikes)
+        except ValueError as exc:
+            raise ConfigError(f"--delay-spike: {exc}") from None
+    return _replace(
+        faults,
+        "link flags",
+        uplink=up,
+        downlink=down,
+        blackouts_s=windows,
+        spikes_s=spike_windows,
+        seed=seed,
+    )
 
 
 def versions() -> dict[str, str]:

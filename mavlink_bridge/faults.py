@@ -141,6 +141,9 @@ class LinkFaults:
     # (start_s, length_s) windows from the link's origin (`FaultyLink.set_origin`); both
     # directions are dropped inside them.
     blackouts_s: tuple[tuple[float, float], ...] = ()
+    # (start_s, length_s, extra_ms) windows from the same origin: downlink datagrams sent inside
+    # one are held back an extra `extra_ms` (a delay spike: a congested or rerouted link).
+    spikes_s: tuple[tuple[float, float, float], ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -153,12 +156,39 @@ class LinkFaults:
             check_range(f"blackouts_s[{i}] length", length, 0.0, MAX_BLACKOUT_S, "s")
             if length <= 0:
                 raise ValueError(f"blackouts_s[{i}] length must be > 0 s, got {length!r}")
+        object.__setattr__(self, "spikes_s", tuple(tuple(w) for w in self.spikes_s))
+        for i, window in enumerate(self.spikes_s):
+            if len(window) != 3:
+                raise ValueError(
+                    f"spikes_s[{i}] must be (start_s, length_s, extra_ms), got {window!r}"
+                )
+            check_range(f"spikes_s[{i}] start", window[0], 0.0, MAX_BLACKOUT_S, "s")
+            check_range(f"spikes_s[{i}] length", window[1], 1e-3, MAX_BLACKOUT_S, "s")
+            check_range(f"spikes_s[{i}] extra", window[2], 0.0, MAX_DELAY_MS, "ms")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
     @property
     def enabled(self) -> bool:
-        return self.uplink.enabled or self.downlink.enabled or bool(self.blackouts_s)
+        return (
+            self.uplink.enabled
+            or self.downlink.enabled
+            or bool(self.blackouts_s)
+            or bool(self.spikes_s)
+        )
+
+
+def parse_spike(text: str) -> tuple[float, float, float]:
+    """'8:1:500' -> (8.0, 1.0, 500.0): from 8 s after the origin, for 1 s, 500 ms extra delay."""
+    parts = text.split(":")
+    try:
+        start, length, extra = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"delay spike {text!r}: expected START_S:LENGTH_S:EXTRA_MS") from None
+    check_range("delay spike start", start, 0.0, MAX_BLACKOUT_S, "s")
+    check_range("delay spike length", length, 1e-3, MAX_BLACKOUT_S, "s")
+    check_range("delay spike extra", extra, 0.0, MAX_DELAY_MS, "ms")
+    return start, length, extra
 
 
 def parse_blackout(text: str) -> tuple[float, float]:
@@ -211,7 +241,9 @@ class _Direction:
         self.bad = False  # Gilbert-Elliott state; starts good
         self.last_due_ns = -(1 << 62)
 
-    def admit(self, data: bytes, t_ns: int, blacked_out: bool) -> list[tuple[int, bytes]]:
+    def admit(
+        self, data: bytes, t_ns: int, blacked_out: bool, extra_ns: int = 0
+    ) -> list[tuple[int, bytes]]:
         """(due_ns, bytes) for each copy to deliver; [] if dropped."""
         f, c = self.faults, self.counters
         c.sent += 1
@@ -219,7 +251,7 @@ class _Direction:
             if blacked_out:
                 c.dropped_blackout += 1
                 return []
-            return [(t_ns, data)]
+            return [(t_ns + extra_ns, data)]
         u = self.rng.random(_DRAWS)
         burst_lost = False
         if f.burst is not None:
@@ -240,7 +272,7 @@ class _Direction:
             buf[int(u[7] * len(buf))] ^= 1 + int(u[8] * 255)
             data = bytes(buf)
             c.corrupted += 1
-        due = t_ns + round(self._delay_ms(u[3]) * _NS_PER_MS)
+        due = t_ns + extra_ns + round(self._delay_ms(u[3]) * _NS_PER_MS)
         if f.preserve_order:
             due = max(due, self.last_due_ns)
             self.last_due_ns = due
@@ -290,8 +322,11 @@ class FaultyLink:
         self._up = _Direction(faults.uplink, faults.seed, 1, self.counters.uplink)
         self._down = _Direction(faults.downlink, faults.seed, 2, self.counters.downlink)
         self._up_active = faults.uplink.enabled or bool(faults.blackouts_s)
-        self._down_active = faults.downlink.enabled or bool(faults.blackouts_s)
+        self._down_active = (
+            faults.downlink.enabled or bool(faults.blackouts_s) or bool(faults.spikes_s)
+        )
         self._windows_ns: tuple[tuple[int, int], ...] = ()
+        self._spikes_ns: tuple[tuple[int, int, int], ...] = ()
         # Heap tie-breaks: equal due times keep the order they were admitted.
         self._up_seq = itertools.count()
         self._down_seq = itertools.count()
@@ -300,7 +335,7 @@ class FaultyLink:
         self._cond = threading.Condition()
         self._closed = False
         self._thread: threading.Thread | None = None
-        if faults.downlink.timed:
+        if faults.downlink.timed or faults.spikes_s:
             self._thread = threading.Thread(
                 target=self._run_downlink, name="faultylink-downlink", daemon=True
             )
@@ -315,6 +350,17 @@ class FaultyLink:
             )
             for start, length in self.faults.blackouts_s
         )
+        self._spikes_ns = tuple(
+            (
+                t_mono_ns + round(start * _NS_PER_S),
+                t_mono_ns + round((start + length) * _NS_PER_S),
+                round(extra * _NS_PER_MS),
+            )
+            for start, length, extra in self.faults.spikes_s
+        )
+
+    def _spike_ns(self, t_ns: int) -> int:
+        return sum(extra for lo, hi, extra in self._spikes_ns if lo <= t_ns < hi)
 
     def _blacked_out(self, t_ns: int) -> bool:
         return any(lo <= t_ns < hi for lo, hi in self._windows_ns)
@@ -331,7 +377,7 @@ class FaultyLink:
             c.delivered += 1
             return ok
         now = self.clock_ns()
-        copies = self._down.admit(data, now, self._blacked_out(now))
+        copies = self._down.admit(data, now, self._blacked_out(now), self._spike_ns(now))
         if self._thread is None:
             ok = True
             for _, copy in copies:
