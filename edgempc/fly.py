@@ -113,8 +113,13 @@ def fly(args: argparse.Namespace) -> int:
         _stop(vehicle)
 
     from edgempc.report import write_report
+    from runlog.reader import LogError
 
-    summary = write_report(run_dir)
+    try:
+        summary = write_report(run_dir)
+    except LogError as exc:
+        print(f"edgempc fly: no report: {exc} (see {run_dir / 'vehicle.log'})", file=sys.stderr)
+        return 130 if interrupted else 1
     t = summary.get("tracking", {})
     print(
         f"edgempc fly: {summary['mission']} completed={summary['completed']} "

@@ -1,0 +1,175 @@
+"""The onboard failsafe over real UDP: blackouts, random and burst loss, and a delay spike.
+
+Blackout and spike windows are in mission time (from take-off), on the edge's side of the link.
+"""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edgempc.report import summarise
+from failsafe.monitor import FailsafeConfig
+from runlog.reader import read_log
+from tests.closed_loop_util import write_mission
+
+pytestmark = pytest.mark.closed_loop
+FS = FailsafeConfig()
+DT = 1 / 400
+
+
+def fly(tmp_path, mission, *args, expect_rc=0):
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "edgempc.cli",
+        "fly",
+        "--out",
+        str(out),
+        "--mission",
+        mission,
+        *args,
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == expect_rc, proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    _, series = summarise(out)
+    return out, s, series, read_log(out / "vehicle.mcap"), read_log(out / "edge.mcap")
+
+
+def truth(v):
+    t = np.array([m["t_vehicle_s"] for m in v.topic("/vehicle/truth")])
+    z = np.array([-m["pos_ned_m"][2] for m in v.topic("/vehicle/truth")])
+    return t, z
+
+
+def t0_of(e):
+    return next(m for m in e.topic("/edge/mission") if m.get("event") == "start")["t0_vehicle_s"]
+
+
+def check_hold_engagement(s, v, t_from, t_to):
+    """The HOLD entered in [t_from, t_to]: on time after the last applied command, and level."""
+    holds = [
+        tr
+        for tr in s["failsafe"]["transitions"]
+        if tr["to"] == "HOLD" and t_from <= tr["t_s"] <= t_to
+    ]
+    assert len(holds) == 1, s["failsafe"]["transitions"]
+    t_hold = holds[0]["t_s"]
+    applied = [c["t_vehicle_s"] for c in v.topic("/vehicle/command") if c["t_vehicle_s"] <= t_hold]
+    assert t_hold - applied[-1] <= FS.link_timeout_s + DT + 1e-6
+    return t_hold
+
+
+def altitude_excursion(v, t_a, t_b):
+    t, z = truth(v)
+    m = (t >= t_a) & (t <= t_b)
+    return np.abs(z[m] - z[m][0]).max()
+
+
+def test_short_blackouts_in_hover_and_mid_trajectory_hold_then_recover(tmp_path):
+    mission = write_mission(
+        tmp_path / "m.toml", name="blackouts", kind="circle", takeoff_s=2.0, hover_s=8.0,
+        duration_s=16.0, brake_s=0.5, land_speed_mps=0.8,
+    )  # fmt: skip
+    windows = [(3.0, 0.3), (5.5, 2.0), (13.0, 0.3), (18.0, 2.0)]  # hover, hover, traj, traj
+    flags = [a for w in windows for a in ("--blackout", f"{w[0]}:{w[1]}")]
+    out, s, series, v, e = fly(tmp_path, mission, *flags)
+    assert s["completed"], s["reason"]
+    t0 = t0_of(e)
+    back = [
+        tr for tr in s["failsafe"]["transitions"] if tr["from"] == "HOLD" and tr["to"] == "EDGE"
+    ]
+    assert len(back) == len(windows)
+    err = np.linalg.norm(series["pos_m"] - series["ref_m"], axis=1)
+    tm = series["t_mission_s"]
+    for (start, length), tr_back in zip(windows, back, strict=True):
+        t_hold = check_hold_engagement(s, v, t0 + start, t0 + start + length + 0.3)
+        assert tr_back["t_s"] > t0 + start + length  # only once the link is back
+        assert altitude_excursion(v, t_hold, tr_back["t_s"]) <= 0.3
+        # Tracking error back under 0.25 m within 3 s of the hand-back (and staying there).
+        m_back = tr_back["t_s"] - t0
+        settle = (tm >= m_back + 3.0) & (tm <= m_back + 4.0)
+        assert settle.any() and err[settle].max() < 0.25, (start, err[settle].max())
+    # Never below 0.2 m between the end of take-off and the start of the landing.
+    t, z = truth(v)
+    airborne = (t >= t0 + 2.5) & (t <= t0 + 26.0)
+    assert z[airborne].min() > 0.2
+
+
+def test_thirty_second_blackout_mid_trajectory_lands_and_disarms(tmp_path):
+    mission = write_mission(
+        tmp_path / "m.toml", name="long_blackout", kind="circle", takeoff_s=2.0, hover_s=1.0,
+        duration_s=40.0,
+    )  # fmt: skip
+    out, s, series, v, e = fly(tmp_path, mission, "--blackout", "6:30", expect_rc=3)
+    chain = [(tr["from"], tr["to"]) for tr in s["failsafe"]["transitions"]]
+    assert chain[-4:] == [
+        ("EDGE", "HOLD"),
+        ("HOLD", "LAND"),
+        ("LAND", "LANDED"),
+        ("LANDED", "DISARMED"),
+    ]
+    t0 = t0_of(e)
+    t_hold = check_hold_engagement(s, v, t0 + 6.0, t0 + 6.5)
+    t_land = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "LAND")
+    assert t_land - t_hold == pytest.approx(FS.hold_timeout_s, abs=0.01)
+    assert altitude_excursion(v, t_hold, t_land) <= 0.3
+    assert v.topic("/vehicle/truth")[-1]["landed"] is True
+    assert "disarmed" in s["reason"]
+    t, z = truth(v)
+    assert z[(t >= t0 + 2.5) & (t <= t_land)].min() > 0.2
+
+
+@pytest.fixture
+def circle30(tmp_path):
+    return write_mission(tmp_path / "c.toml", name="circle30", kind="circle", duration_s=30.0)
+
+
+def test_thirty_percent_loss_each_way_flies_the_circle_without_hold(tmp_path, circle30):
+    out, s, *_ = fly(
+        tmp_path, circle30, "--uplink-loss", "0.3", "--downlink-loss", "0.3", "--seed", "3"
+    )
+    assert s["completed"], s["reason"]
+    assert not [tr for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD"]
+    assert s["tracking"]["max_m"] <= 0.25
+    assert 0.25 < s["commands_lost"] / s["commands"] < 0.35
+
+
+def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circle30):
+    link = tmp_path / "link.toml"
+    link.write_text(
+        "seed = 5\n[downlink.burst]\np_good_to_bad = 0.02\np_bad_to_good = 0.08\n"
+        "loss_good = 0.0\nloss_bad = 1.0\n"
+    )
+    out, s, series, v, e = fly(tmp_path, circle30, "--link-config", str(link))
+    assert s["completed"], s["reason"]
+    applied = np.array([c["t_vehicle_s"] for c in v.topic("/vehicle/command")])
+    gaps = [
+        (a, b)
+        for a, b in zip(applied[:-1], applied[1:], strict=True)
+        if b - a > FS.link_timeout_s + DT
+    ]
+    holds = [tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD"]
+    assert gaps, "the seed should give at least one burst longer than the timeout"
+    # A HOLD inside every long gap, and no HOLD anywhere else.
+    assert len(holds) == len(gaps)
+    for (a, b), h in zip(gaps, holds, strict=True):
+        assert a + FS.link_timeout_s < h <= a + FS.link_timeout_s + DT + 1e-6 and h < b
+
+
+def test_a_500ms_delay_spike_is_refused_as_stale_not_flown_late(tmp_path):
+    mission = write_mission(
+        tmp_path / "m.toml", name="spike", kind="circle", takeoff_s=2.0, hover_s=1.0,
+        duration_s=10.0, brake_s=0.5, land_speed_mps=0.8,
+    )  # fmt: skip
+    out, s, series, v, e = fly(tmp_path, mission, "--delay-spike", "6:1:500")
+    assert s["completed"], s["reason"]
+    assert s["refused"].get("stale", 0) >= 40  # ~1 s of 50 Hz commands arrive 0.5 s late
+    ages = [c["L_total_ms"] for c in v.topic("/vehicle/command")]
+    assert max(ages) <= FS.max_command_age_s * 1000  # nothing was applied late
+    t0 = t0_of(e)
+    check_hold_engagement(s, v, t0 + 6.0, t0 + 7.0)
