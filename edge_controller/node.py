@@ -11,6 +11,7 @@ report can rebuild the reference from the vehicle's own log.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import sys
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge_controller.clock_sync import ClockSync
+from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.settings import ControllerConfig
@@ -83,6 +85,8 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
         self.mpc = Mpc(cfg.model, mpc_settings)
         self.sync = ClockSync()
+        self.estimator = DelayedStateEstimator(cfg.model, cfg.estimator)
+        self._recent_solve_s: collections.deque[float] = collections.deque(maxlen=25)
         self.pos: Inbound | None = None
         self.att: Inbound | None = None
         self.heartbeat: Heartbeat | None = None
@@ -110,8 +114,10 @@ class EdgeNode:
                 case LocalPositionNed():
                     self.pos = inbound
                     self._log_state(inbound)
+                    self._measure()
                 case Attitude():
                     self.att = inbound
+                    self._measure()
                 case Heartbeat():
                     self.heartbeat = msg
                     self.heartbeat_rx_ns = inbound.t_rx_ns
@@ -132,6 +138,25 @@ class EdgeNode:
                         {"severity": msg.severity, "text": msg.text},
                         inbound.t_rx_ns,
                     )
+
+    def _measure(self) -> None:
+        """Position and attitude of one vehicle stamp make one full-state measurement."""
+        if self.pos is None or self.att is None:
+            return
+        pos, att = self.pos.msg, self.att.msg
+        if pos.time_boot_ms != att.time_boot_ms:
+            return
+        z = frames.ned_state_to_model(
+            np.asarray(pos.pos_ned_m), np.asarray(pos.vel_ned_mps), att.roll_rad, att.pitch_rad
+        )
+        self.estimator.add_measurement(pos.time_boot_ms / 1000.0, z)
+
+    def _expected_delays_s(self) -> tuple[float, float]:
+        """(d2, d_down) the next command should expect: recent solve times, half the round trip."""
+        d2 = float(np.median(self._recent_solve_s)) if self._recent_solve_s else 0.002
+        kept = self.sync.kept()
+        d_down = min(s.rtt_ns for s in kept) / 2e9 if kept else 0.0
+        return d2, d_down
 
     def _pump_until(self, deadline_ns: int) -> None:
         while not self._stop.is_set():
@@ -323,10 +348,21 @@ class EdgeNode:
                 return True
             if t_m > give_up_s:
                 return False
-            x0 = frames.ned_state_to_model(
-                np.asarray(pos.pos_ned_m), np.asarray(pos.vel_ned_mps), att.roll_rad, att.pitch_rad
-            )
-            x_ref = mission.state_reference(t_m + offsets_s)
+            d2_s, d_down_s = self._expected_delays_s()
+            if self.cfg.estimator.enabled and self.estimator.ready:
+                # The state when this command will act, and the reference for that moment.
+                t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+                x0 = self.estimator.predict(t_x0)
+            else:
+                t_x0 = t_state_s
+                x0 = frames.ned_state_to_model(
+                    np.asarray(pos.pos_ned_m),
+                    np.asarray(pos.vel_ned_mps),
+                    att.roll_rad,
+                    att.pitch_rad,
+                )
+            t_ref = t_x0 - t0
+            x_ref = mission.state_reference(t_ref + offsets_s)
             res = self.mpc.step(x0, x_ref, self._u_prev)
             q, thrust = frames.model_input_to_attitude_target(
                 res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
@@ -348,6 +384,8 @@ class EdgeNode:
             self._u_prev = np.array(
                 [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]
             )
+            self._recent_solve_s.append(res.solve_time_s)
+            self.estimator.add_command(self.sync.to_vehicle_s(t_send) + d_down_s, self._u_prev)
             self.log.log(
                 "/edge/command",
                 {
@@ -358,6 +396,7 @@ class EdgeNode:
                     "thrust_norm": thrust,
                     "q_ned": q,
                     "x0": x0,
+                    "t_x0_vehicle_s": t_x0,  # the vehicle time x0 stands for
                     "x_ref0": x_ref[0],
                     "source": res.source,
                     "status": res.status,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from configs.loader import check_range
+from edge_controller.estimator import EstimatorConfig
 from edge_controller.model import ModelParams
 from edge_controller.mpc import MpcSettings
 
@@ -25,6 +26,7 @@ class ControllerConfig:
     vehicle_lost_s: float = 60.0  # no state for this long: the edge gives the flight up
     landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
     model: ModelParams = field(default_factory=ModelParams)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcSettings = field(default_factory=MpcSettings)
 
     def __post_init__(self) -> None:

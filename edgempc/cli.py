@@ -28,6 +28,11 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
     p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
+    p.add_argument(
+        "--compensation",
+        choices=("on", "off"),
+        help="delay compensation: the estimator predicts the state at the command's apply time",
+    )
     for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
         p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
         p.add_argument(f"--{side}-jitter-ms", type=float, help=f"{what} jitter: uniform +-ms")
@@ -62,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument(
         "--port", type=int, default=0, help="UDP port of the edge (default: a free one)"
     )
+    fly.add_argument(
+        "--sensor-noise", choices=("on", "off"), help="noise on the vehicle's telemetry"
+    )
 
     veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
     veh.add_argument(
@@ -73,6 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     veh.add_argument("--out", help="folder for vehicle.mcap (default: no log)")
     veh.add_argument("--max-sim-s", type=float, help="stop after this much sim time")
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
+    veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
@@ -133,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
+def on_off(value: str | None) -> bool | None:
+    return None if value is None else value == "on"
+
+
 def link_faults_from_args(args: argparse.Namespace):
     from edgempc.settings_io import link_faults
 
@@ -161,7 +174,7 @@ def _vehicle(args: argparse.Namespace) -> int:
     from runlog.writer import McapLog
     from vehicle_sim.server import VehicleServer, serve
 
-    cfg = vehicle_config(args.vehicle_config, args.seed)
+    cfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
     fs_cfg = failsafe_config(args.failsafe_config)
     key_file = args.signing_key or cfg.signing_key_file
     signing = None
@@ -208,7 +221,9 @@ def _edge(args: argparse.Namespace) -> int:
     from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
 
-    cfg = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
+    cfg = controller_config(
+        args.controller_config, args.horizon, args.rate, args.solver, on_off(args.compensation)
+    )
     mission = load_mission(args.mission)
     faults = link_faults_from_args(args)
     link = open_link(args.connect)

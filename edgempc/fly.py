@@ -47,8 +47,12 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 def fly(args: argparse.Namespace) -> int:
     # Validate everything here first: a typo should fail before any process starts.
-    ctrl = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
-    vehicle_config(args.vehicle_config, args.seed)
+    from edgempc.cli import on_off
+
+    ctrl = controller_config(
+        args.controller_config, args.horizon, args.rate, args.solver, on_off(args.compensation)
+    )
+    vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
     failsafe_config(args.failsafe_config)
     load_mission(args.mission)
     from edgempc.cli import link_faults_from_args
@@ -72,6 +76,7 @@ def fly(args: argparse.Namespace) -> int:
         "--failsafe-config", args.failsafe_config
     )
     vehicle_cmd += _opt("--seed", args.seed) + _opt("--signing-key", args.signing_key)
+    vehicle_cmd += _opt("--sensor-noise", args.sensor_noise)
     edge_cmd = py + [
         "edge",
         "--connect",
@@ -88,7 +93,7 @@ def fly(args: argparse.Namespace) -> int:
         "--controller-config", args.controller_config
     )
     edge_cmd += _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
-    edge_cmd += _opt("--signing-key", args.signing_key)
+    edge_cmd += _opt("--signing-key", args.signing_key) + _opt("--compensation", args.compensation)
     for side in ("uplink", "downlink"):
         for key in ("delay_ms", "jitter_ms", "loss"):
             flag = f"--{side}-{key.replace('_', '-')}"

@@ -74,6 +74,33 @@ def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, n
     return out, series
 
 
+def estimator_summary(vehicle: RunLog, edge: RunLog, ctrl: dict, series: dict) -> dict[str, Any]:
+    """How far the state handed to the MPC was from the truth at the time it stands for
+    (the predicted apply time with compensation on; the measurement's stamp with it off),
+    over the trajectory phase."""
+    enabled = bool(ctrl.get("estimator", {}).get("enabled", False))
+    cmds = [
+        c
+        for c in edge.topic("/edge/command")
+        if "t_x0_vehicle_s" in c and c.get("phase") == "trajectory"
+    ]
+    truth = vehicle.topic("/vehicle/truth")
+    if not cmds or not truth:
+        return {"enabled": enabled, "pos_rms_m": math.nan}
+    t_truth = np.array([m["t_vehicle_s"] for m in truth])
+    p_truth = np.array([frames.ned_to_model_vec(m["pos_ned_m"]) for m in truth])
+    t_x0 = np.array([c["t_x0_vehicle_s"] for c in cmds])
+    inside = (t_x0 >= t_truth[0]) & (t_x0 <= t_truth[-1])
+    p_true = np.column_stack([np.interp(t_x0[inside], t_truth, p_truth[:, i]) for i in range(3)])
+    p_est = np.array([c["x0"][:3] for c in cmds])[inside]
+    err = np.linalg.norm(p_est - p_true, axis=1)
+    return {
+        "enabled": enabled,
+        "pos_rms_m": float(np.sqrt(np.mean(err**2))),
+        "pos_max_m": float(err.max()),
+    }
+
+
 def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
     """Every transition with its cause, and the time spent in HOLD (vehicle clock)."""
     events = vehicle.topic("/vehicle/failsafe")
@@ -129,6 +156,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
         "failsafe": failsafe_summary(vehicle),
+        "estimator": estimator_summary(vehicle, edge, ctrl, series),
+        "lockstep": edge.metadata.get("run", {}).get("lockstep", "false") == "true",
         "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }

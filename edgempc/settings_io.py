@@ -13,6 +13,7 @@ from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
 from edge_controller.settings import ControllerConfig
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.faults import LinkFaults, parse_blackout, parse_spike
+from vehicle_sim.disturbances import SensorNoiseConfig
 from vehicle_sim.settings import VehicleConfig
 
 DEFAULT_VEHICLE = CONFIG_DIR / "vehicle.toml"
@@ -36,8 +37,12 @@ def controller_config(
     horizon: int | None = None,
     rate_hz: float | None = None,
     solver: str | None = None,
+    compensation: bool | None = None,
 ) -> ControllerConfig:
     cfg = load(ControllerConfig, path or DEFAULT_CONTROLLER)
+    cfg = dataclasses.replace(
+        cfg, estimator=_replace(cfg.estimator, "--compensation", enabled=compensation)
+    )
     mpc = _replace(cfg.mpc, "command line", horizon=horizon, solver=solver)
     cfg = _replace(cfg, "command line", rate_hz=rate_hz)
     # The warm start shifts and the fallback walks the plan by one control period.
@@ -45,8 +50,20 @@ def controller_config(
     return dataclasses.replace(cfg, mpc=mpc)
 
 
-def vehicle_config(path: str | Path | None = None, seed: int | None = None) -> VehicleConfig:
-    return _replace(load(VehicleConfig, path or DEFAULT_VEHICLE), "command line", seed=seed)
+# `--sensor-noise on` when the file has none: plausible EKF-output noise for a small quadrotor,
+# and what the edge's estimator assumes by default (EstimatorConfig).
+DEFAULT_SENSOR_NOISE = SensorNoiseConfig(pos_std_m=0.02, vel_std_mps=0.05, att_std_rad=0.01)
+
+
+def vehicle_config(
+    path: str | Path | None = None, seed: int | None = None, sensor_noise: bool | None = None
+) -> VehicleConfig:
+    cfg = _replace(load(VehicleConfig, path or DEFAULT_VEHICLE), "command line", seed=seed)
+    if sensor_noise is False:
+        cfg = dataclasses.replace(cfg, noise=SensorNoiseConfig())
+    elif sensor_noise and cfg.noise == SensorNoiseConfig():
+        cfg = dataclasses.replace(cfg, noise=DEFAULT_SENSOR_NOISE)
+    return cfg
 
 
 def failsafe_config(path: str | Path | None = None) -> FailsafeConfig:
