@@ -441,6 +441,11 @@ class Mpc:
             iterations=out.iterations,
         )
 
+    def replay_fallback(self, x0: np.ndarray) -> MpcResult:
+        """What step() returns after a failed or late solve, without solving: for replaying a
+        log in which that happened (the plan walk and its counters advance the same way)."""
+        return self._fallback(_checked("x0", x0, (NX,)), "replayed fallback", 0.0, 0)
+
     def _fallback(self, x0: np.ndarray, status: str, solve_time: float, iters: int) -> MpcResult:
         """Next input of the previous plan if any is left, otherwise hover."""
         n = self.settings.horizon

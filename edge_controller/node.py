@@ -363,7 +363,8 @@ class EdgeNode:
                 )
             t_ref = t_x0 - t0
             x_ref = mission.state_reference(t_ref + offsets_s)
-            res = self.mpc.step(x0, x_ref, self._u_prev)
+            u_prev = self._u_prev
+            res = self.mpc.step(x0, x_ref, u_prev)
             q, thrust = frames.model_input_to_attitude_target(
                 res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
             )
@@ -397,6 +398,8 @@ class EdgeNode:
                     "q_ned": q,
                     "x0": x0,
                     "t_x0_vehicle_s": t_x0,  # the vehicle time x0 stands for
+                    "t_ref_s": t_ref,  # mission time of the reference rows' origin
+                    "u_prev": u_prev,
                     "x_ref0": x_ref[0],
                     "source": res.source,
                     "status": res.status,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from configs.loader import ConfigError
 from mavlink_bridge.signing import SigningError
+from runlog.reader import LogError
 
 EXIT_CONFIG = 2
 EXIT_FLIGHT = 3
@@ -94,6 +95,11 @@ def _parser() -> argparse.ArgumentParser:
     swp = sub.add_parser("sweep", help="the paper's two latency experiments, with its tables")
     add_sweep_arguments(swp)
 
+    from edgempc.replay import add_arguments as add_replay_arguments
+
+    rpl = sub.add_parser("replay", help="re-solve or re-fly a recorded run from its MCAP")
+    add_replay_arguments(rpl)
+
     rep = sub.add_parser("report", help="summary.json, tables and figures for a run folder")
     rep.add_argument("run", help="run folder with vehicle.mcap and edge.mcap")
     return ap
@@ -116,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
                 from edgempc.fly import fly
 
                 return fly(args)
+            case "replay":
+                from edgempc.replay import run as replay
+
+                return replay(args)
             case "sweep":
                 from edgempc.sweep import sweep
 
@@ -135,6 +145,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     except ConnectionError as exc:
         print(f"edgempc: connection error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except LogError as exc:
+        print(f"edgempc: log error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except SigningError as exc:
         print(f"edgempc: signing error: {exc}", file=sys.stderr)

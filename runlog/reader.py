@@ -52,6 +52,14 @@ def read_log(path: str | Path) -> RunLog:
                     out.metadata[record.name] = dict(record.metadata)
         except (McapError, EOFError, ValueError, struct.error) as exc:
             if not out.messages and not channels:
+                with path.open("rb") as fh:
+                    magic_ok = fh.read(8) == b"\x89MCAP0\r\n"
+                if magic_ok:
+                    size = path.stat().st_size
+                    raise LogError(
+                        f"{path}: truncated MCAP: the file ends after {size} bytes, before any "
+                        "channel or message (the writer was killed at once?)"
+                    ) from None
                 raise LogError(f"{path}: not a readable MCAP file ({exc})") from None
             out.truncated = True
     return out
