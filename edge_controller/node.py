@@ -72,16 +72,24 @@ class EdgeNode:
         run_log: McapLog | NullLog | None = None,
         cut_s: float | None = None,
         progress: Callable[[str], None] | None = None,
+        lockstep_delays_s: tuple[float, float, float] | None = None,
     ) -> None:
         self.cfg = cfg
         self.mission_cfg = mission_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
         self.cut_s = cut_s
+        # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
+        self.lockstep_delays_s = lockstep_delays_s
+        self._phase: str | None = None
         self.progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
         self.period_ns = int(round(1e9 / cfg.rate_hz))
         mpc_settings = cfg.mpc
-        if mpc_settings.deadline_s is None:
+        if lockstep_delays_s is not None:
+            # Sim time waits for the solver, so a slow solve is not late: and a deadline on
+            # wall time would make a run depend on the machine's load, not only on its seed.
+            mpc_settings = dataclasses.replace(mpc_settings, deadline_s=None)
+        elif mpc_settings.deadline_s is None:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
         self.mpc = Mpc(cfg.model, mpc_settings)
         self.sync = ClockSync()
@@ -278,7 +286,9 @@ class EdgeNode:
              "t_land_end_s": mission.t_land_end_s},
             publish_time_ns=time.monotonic_ns(),
         )  # fmt: skip
-        landed = self._control_loop(mission, t0)
+        self._offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, self.mpc.settings.horizon + 1)
+        loop = self._lockstep_loop if self.lockstep_delays_s is not None else self._control_loop
+        landed = loop(mission, t0)
         if self._stop.is_set():
             self.result.reason = "stopped by signal"
             return
@@ -292,12 +302,9 @@ class EdgeNode:
         self.progress("edge: landed and disarmed")
 
     def _control_loop(self, mission: Mission, t0: float) -> bool:
-        n = self.mpc.settings.horizon
-        offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, n + 1)
+        """Real time: one step per control period on our clock, on the latest state."""
         next_tick = time.monotonic_ns()
         next_sync = next_tick
-        phase = None
-        give_up_s = mission.t_land_end_s + 10.0
         while not self._stop.is_set():
             self._pump_until(next_tick)
             now = time.monotonic_ns()
@@ -313,8 +320,7 @@ class EdgeNode:
                 # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
                 self.result.reason = "the vehicle disarmed (its failsafe or a ground station)"
                 return False
-            pos_in, att_in = self.pos, self.att
-            quiet_ns = now - pos_in.t_rx_ns
+            quiet_ns = now - self.pos.t_rx_ns
             if quiet_ns > self.cfg.vehicle_lost_s * 1e9:
                 self.result.reason = f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
                 return False
@@ -322,117 +328,157 @@ class EdgeNode:
                 # Flying on an old state would be worse than not flying: the vehicle holds.
                 self.result.stale_skips += 1
                 continue
-            pos, att = pos_in.msg, att_in.msg
-            t_state_s = pos.time_boot_ms / 1000.0
-            t_m = t_state_s - t0
-            new_phase = mission.phase_at(t_m)
-            if new_phase != phase:
-                phase = new_phase
-                self.progress(f"edge: t={t_m:6.1f} s  {phase}")
-                self.log.log(
-                    "/edge/mission",
-                    {
-                        "event": "phase",
-                        "phase": phase,
-                        "t_mission_s": t_m,
-                        "t_vehicle_s": t_state_s,
-                    },
-                    publish_time_ns=now,
-                )
-            height_m = -pos.pos_ned_m[2] - mission.start_m[2]
-            if (
-                t_m >= mission.t_land_end_s - 1.0
-                and height_m < self.cfg.landed_height_m
-                and abs(pos.vel_ned_mps[2]) < 0.15
-            ):
-                return True
-            if t_m > give_up_s:
-                return False
             d2_s, d_down_s = self._expected_delays_s()
-            if self.cfg.estimator.enabled and self.estimator.ready:
-                # The state when this command will act, and the reference for that moment.
-                t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-                x0 = self.estimator.predict(t_x0)
-            else:
-                t_x0 = t_state_s
-                x0 = frames.ned_state_to_model(
-                    np.asarray(pos.pos_ned_m),
-                    np.asarray(pos.vel_ned_mps),
-                    att.roll_rad,
-                    att.pitch_rad,
-                )
-            t_ref = t_x0 - t0
-            x_ref = mission.state_reference(t_ref + offsets_s)
-            u_prev = self._u_prev
-            res = self.mpc.step(x0, x_ref, u_prev)
-            q, thrust = frames.model_input_to_attitude_target(
-                res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
+            t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+            done = self._step(
+                mission, t0, t_x0, d_down_s, lambda t_send: self.sync.to_vehicle_s(t_send)
             )
-            # Stamped before the send call: once the datagram is out this thread may wait for
-            # the GIL, and the vehicle's kernel stamp would then precede ours.
-            t_send = time.monotonic_ns()
-            self.ep.send(
-                SetAttitudeTarget(
-                    time_boot_ms=pos.time_boot_ms,
-                    q_ned=tuple(q),
-                    thrust_norm=thrust,
-                    target_system=self.cfg.target_system,
-                    target_component=self.cfg.target_component,
-                )
-            )
-            self.result.commands_sent += 1
-            # What the vehicle will really get: thrust clipped to the wire's 0..1.
-            self._u_prev = np.array(
-                [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]
-            )
-            self._recent_solve_s.append(res.solve_time_s)
-            self.estimator.add_command(self.sync.to_vehicle_s(t_send) + d_down_s, self._u_prev)
+            if done is not None:
+                return done
+        return False
+
+    def _lockstep_loop(self, mission: Mission, t0: float) -> bool:
+        """Lockstep: one step per state the vehicle sends; the vehicle waits for our answer
+        before it advances, and simulates the link's delays in its own time. The delays we
+        expect are the link model's (configured), not measured ones."""
+        d1_s, d2_s, d_down_s = self.lockstep_delays_s
+        last_stamp = None
+        deadline = time.monotonic() + self.cfg.vehicle_lost_s
+        while not self._stop.is_set():
+            self._pump(0.05)
+            pos, att = self.pos, self.att
+            stamp = pos.msg.time_boot_ms
+            if stamp == last_stamp or att.msg.time_boot_ms != stamp:
+                if time.monotonic() > deadline:
+                    self.result.reason = (
+                        f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
+                    )
+                    return False
+                continue
+            last_stamp = stamp
+            deadline = time.monotonic() + self.cfg.vehicle_lost_s
+            t_state_s = stamp / 1000.0
+            t_x0 = t_state_s + d1_s + d2_s + d_down_s
+            t_send_v = t_state_s + d1_s + d2_s  # when the vehicle's model says we answered
+            done = self._step(mission, t0, t_x0, d_down_s, lambda _t, t=t_send_v: t)
+            if done is not None:
+                return done
+        return False
+
+    def _step(
+        self, mission: Mission, t0: float, t_x0: float, d_down_s: float, send_time_vehicle
+    ) -> bool | None:
+        """One control step on the latest state. `t_x0` is the vehicle time the command is
+        expected to take effect; `send_time_vehicle(t_send_ns)` maps our send time onto the
+        vehicle clock. Returns True when landed, False to give up, None to go on."""
+        pos_in, att_in = self.pos, self.att
+        pos, att = pos_in.msg, att_in.msg
+        now = time.monotonic_ns()
+        t_state_s = pos.time_boot_ms / 1000.0
+        t_m = t_state_s - t0
+        new_phase = mission.phase_at(t_m)
+        if new_phase != self._phase:
+            self._phase = new_phase
+            self.progress(f"edge: t={t_m:6.1f} s  {new_phase}")
             self.log.log(
-                "/edge/command",
+                "/edge/mission",
+                {
+                    "event": "phase",
+                    "phase": new_phase,
+                    "t_mission_s": t_m,
+                    "t_vehicle_s": t_state_s,
+                },
+                publish_time_ns=now,
+            )
+        height_m = -pos.pos_ned_m[2] - mission.start_m[2]
+        if (
+            t_m >= mission.t_land_end_s - 1.0
+            and height_m < self.cfg.landed_height_m
+            and abs(pos.vel_ned_mps[2]) < 0.15
+        ):
+            return True
+        if t_m > mission.t_land_end_s + 10.0:
+            return False
+        if self.cfg.estimator.enabled and self.estimator.ready:
+            # The state when this command will act, and the reference for that moment.
+            x0 = self.estimator.predict(t_x0)
+        else:
+            t_x0 = t_state_s
+            x0 = frames.ned_state_to_model(
+                np.asarray(pos.pos_ned_m), np.asarray(pos.vel_ned_mps), att.roll_rad, att.pitch_rad
+            )
+        t_ref = t_x0 - t0
+        x_ref = mission.state_reference(t_ref + self._offsets_s)
+        u_prev = self._u_prev
+        res = self.mpc.step(x0, x_ref, u_prev)
+        q, thrust = frames.model_input_to_attitude_target(
+            res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
+        )
+        # Stamped before the send call: once the datagram is out this thread may wait for
+        # the GIL, and the vehicle's kernel stamp would then precede ours.
+        t_send = time.monotonic_ns()
+        self.ep.send(
+            SetAttitudeTarget(
+                time_boot_ms=pos.time_boot_ms,
+                q_ned=tuple(q),
+                thrust_norm=thrust,
+                target_system=self.cfg.target_system,
+                target_component=self.cfg.target_component,
+            )
+        )
+        self.result.commands_sent += 1
+        # What the vehicle will really get: thrust clipped to the wire's 0..1.
+        self._u_prev = np.array(
+            [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]
+        )
+        self._recent_solve_s.append(res.solve_time_s)
+        self.estimator.add_command(send_time_vehicle(t_send) + d_down_s, self._u_prev)
+        self.log.log(
+            "/edge/command",
+            {
+                "time_boot_ms": pos.time_boot_ms,
+                "t_mission_s": t_m,
+                "phase": self._phase,
+                "u": res.u,
+                "thrust_norm": thrust,
+                "q_ned": q,
+                "x0": x0,
+                "t_x0_vehicle_s": t_x0,  # the vehicle time x0 stands for
+                "t_ref_s": t_ref,  # mission time of the reference rows' origin
+                "u_prev": u_prev,
+                "x_ref0": x_ref[0],
+                "source": res.source,
+                "status": res.status,
+                "success": res.success,
+                "iterations": res.iterations,
+                "solve_ms": res.solve_time_s * 1e3,
+                "d2_ms": (t_send - pos_in.t_rx_ns) / 1e6,
+                "t_state_rx_ns": pos_in.t_rx_ns,
+                "t_send_ns": t_send,
+                "seq": self.ep.codec.last_seq,
+            },
+            publish_time_ns=t_send,
+        )
+        self.log.log(
+            "/edge/pose",
+            pose_in_frame(t_state_s, "model", x0[:3], frames.euler_to_quat(x0[6], x0[7], 0.0)),
+            publish_time_ns=pos_in.t_rx_ns,
+            schema=POSE_IN_FRAME,
+        )
+        self._n_logged += 1
+        if self._n_logged % self.prediction_log_every == 0:
+            self.log.log(
+                "/edge/prediction",
                 {
                     "time_boot_ms": pos.time_boot_ms,
-                    "t_mission_s": t_m,
-                    "phase": phase,
-                    "u": res.u,
-                    "thrust_norm": thrust,
-                    "q_ned": q,
-                    "x0": x0,
-                    "t_x0_vehicle_s": t_x0,  # the vehicle time x0 stands for
-                    "t_ref_s": t_ref,  # mission time of the reference rows' origin
-                    "u_prev": u_prev,
-                    "x_ref0": x_ref[0],
-                    "source": res.source,
-                    "status": res.status,
-                    "success": res.success,
-                    "iterations": res.iterations,
-                    "solve_ms": res.solve_time_s * 1e3,
-                    "d2_ms": (t_send - pos_in.t_rx_ns) / 1e6,
-                    "t_state_rx_ns": pos_in.t_rx_ns,
-                    "t_send_ns": t_send,
-                    "seq": self.ep.codec.last_seq,
+                    "dt_pred_s": self.mpc.settings.dt_pred_s,
+                    "x_plan": res.x_plan,
+                    "u_plan": res.u_plan,
+                    "x_ref": x_ref,
                 },
                 publish_time_ns=t_send,
             )
-            self.log.log(
-                "/edge/pose",
-                pose_in_frame(t_state_s, "model", x0[:3], frames.euler_to_quat(x0[6], x0[7], 0.0)),
-                publish_time_ns=pos_in.t_rx_ns,
-                schema=POSE_IN_FRAME,
-            )
-            self._n_logged += 1
-            if self._n_logged % self.prediction_log_every == 0:
-                self.log.log(
-                    "/edge/prediction",
-                    {
-                        "time_boot_ms": pos.time_boot_ms,
-                        "dt_pred_s": self.mpc.settings.dt_pred_s,
-                        "x_plan": res.x_plan,
-                        "u_plan": res.u_plan,
-                        "x_ref": x_ref,
-                    },
-                    publish_time_ns=t_send,
-                )
-        return False
+        return None
 
     def _settle_and_disarm(self) -> None:
         """Motors to idle on the ground, then disarm (the vehicle refuses a disarm in the air)."""
