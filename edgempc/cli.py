@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument(
         "--sensor-noise", choices=("on", "off"), help="noise on the vehicle's telemetry"
     )
+    from edgempc.fleet import add_fleet_arguments
+
+    add_fleet_arguments(fly)
 
     veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
     veh.add_argument(
@@ -119,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         match args.cmd:
             case "fly":
+                if args.vehicles > 1:
+                    from edgempc.fleet import fly_fleet_from_args
+
+                    return fly_fleet_from_args(args)
                 from edgempc.fly import fly
 
                 return fly(args)

@@ -67,6 +67,19 @@ def _comment_of(rest: str) -> str:
     return ""
 
 
+def _bracket_balance(text: str) -> int:
+    """'[' minus ']' outside strings and comments (to skip multi-line arrays)."""
+    balance, in_str = 0, False
+    for ch in text:
+        if ch == '"':
+            in_str = not in_str
+        elif not in_str:
+            if ch == "#":
+                break
+            balance += (ch == "[") - (ch == "]")
+    return balance
+
+
 def set_toml_keys(text: str, changes: Mapping[str, Any]) -> str:
     """`text` with the given top-level keys set: replaced in place, or added before the first
     table. Comments, order and the tables are kept. Only top-level keys; checked by re-parsing."""
@@ -75,20 +88,27 @@ def set_toml_keys(text: str, changes: Mapping[str, Any]) -> str:
     lines = text.splitlines()
     todo = dict(changes)
     first_table = len(lines)
+    depth = 0  # open brackets of a multi-line array value
     for n, line in enumerate(lines):
         stripped = line.strip()
+        if depth:
+            depth += _bracket_balance(stripped)
+            continue
         if stripped.startswith("["):
             first_table = n
             break
         m = _KEY_LINE.match(stripped)
+        if m:
+            depth = _bracket_balance(m["rest"])
         if m and m["key"] in todo:
             key = m["key"]
             lines[n] = f"{key} = {toml_value(todo.pop(key))}{_comment_of(m['rest'])}"
     added = [f"{key} = {toml_value(value)}" for key, value in todo.items()]
-    # Keep a blank line between the added keys and the first table, as the files have.
-    if added and first_table < len(lines) and first_table > 0 and lines[first_table - 1].strip():
-        added.append("")
-    lines[first_table:first_table] = added
+    # After the last top-level line, so the blank line before the first table stays.
+    at = first_table
+    while at > 0 and not lines[at - 1].strip():
+        at -= 1
+    lines[at:at] = added
     out = "\n".join(lines) + "\n"
     parsed = tomllib.loads(out)
     for key, value in changes.items():
@@ -207,6 +227,7 @@ def fly_fleet(
     vehicles: list[subprocess.Popen] = []
     logs = []
     interrupted = False
+    vehicle_died: dict[int, int] = {}
     t0 = time.monotonic()
     try:
         # The edges bind first so no vehicle's first heartbeat is lost to a closed port.
@@ -219,13 +240,18 @@ def fly_fleet(
             fh = (run_dir / "vehicle.log").open("w")
             logs.append(fh)
             vehicles.append(subprocess.Popen(veh_cmd, stdout=fh, stderr=subprocess.STDOUT))
-        for e in edges:
-            left = None if timeout_s is None else max(0.1, timeout_s - (time.monotonic() - t0))
-            try:
-                e.wait(left)
-            except subprocess.TimeoutExpired:
+        # Wait for every edge. A vehicle that dies while its edge flies (a crash, a bad
+        # config) stops that edge at once rather than after its heartbeat timeout.
+        while any(e.poll() is None for e in edges):
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
                 _progress("edgempc fleet: timeout, stopping the fleet", quiet)
                 break
+            for (sysid, *_), e, v in zip(pairs, edges, vehicles, strict=True):
+                if e.poll() is None and v.poll() is not None and sysid not in vehicle_died:
+                    vehicle_died[sysid] = v.returncode
+                    _progress(f"edgempc fleet: vehicle {sysid} exited ({v.returncode})", quiet)
+                    _stop_all([e])
+            time.sleep(0.2)
     except KeyboardInterrupt:
         interrupted = True
         _progress("edgempc fleet: interrupted, stopping the fleet", quiet)
@@ -248,6 +274,10 @@ def fly_fleet(
             tail = (run_dir / "edge.log").read_text(errors="replace")[-1500:]
             s = {"completed": False, "error": f"{type(exc).__name__}: {exc}", "edge_log": tail}
         s.update(vehicle=sysid, port=port, run_dir=str(run_dir), edge_rc=e.returncode)
+        if sysid in vehicle_died:
+            s["completed"] = False
+            s["vehicle_exit"] = vehicle_died[sysid]
+            s.setdefault("error", f"vehicle process exited ({vehicle_died[sysid]}) mid-flight")
         summaries.append(s)
     fleet = {
         "vehicles": k,
@@ -306,9 +336,12 @@ def fleet_rows(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    line = lambda cells: "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True))  # noqa: E731
-    out = [line(header) + " |", "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-    out += [line(r) + " |" for r in rows]
+
+    def line(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(c.rjust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
+    out = [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    out += [line(r) for r in rows]
     return "\n".join(out)
 
 
@@ -342,17 +375,45 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _edge_passthrough(args: argparse.Namespace) -> list[str]:
-    """The `fly` flags that go to every edge unchanged (all but configs, ports and seed)."""
-    extra = _opt("--solver", getattr(args, "solver", None))
-    extra += _opt("--link-config", getattr(args, "link_config", None))
-    extra += _opt("--signing-key", getattr(args, "signing_key", None))
-    for side in ("uplink", "downlink"):
-        for key in ("delay_ms", "jitter_ms", "loss"):
-            extra += _opt(f"--{side}-{key.replace('_', '-')}", getattr(args, f"{side}_{key}", None))
-    for window in getattr(args, "blackout", None) or []:
-        extra += ["--blackout", window]
-    return extra
+# Flags fly_fleet sets per vehicle itself; every other flag of `edgempc edge` / `edgempc vehicle`
+# that `fly` was given goes to every edge / vehicle unchanged.
+_EDGE_OWN = {
+    "connect",
+    "out",
+    "mission",
+    "horizon",
+    "rate",
+    "duration",
+    "controller_config",
+    "seed",
+}
+_VEHICLE_OWN = {"connect", "out", "vehicle_config", "seed", "max_sim_s"}
+
+
+def _passthrough(args: argparse.Namespace, command: str, own: set[str]) -> list[str]:
+    """The flags of `edgempc COMMAND` that `args` (a parsed `fly`) sets, as argv, less `own`.
+
+    Read from the CLI's parser, so a flag added to `edge` or `vehicle` (and to `fly`) reaches the
+    fleet's children without a change here."""
+    from edgempc.cli import _parser
+
+    sub = next(a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction))
+    argv: list[str] = []
+    for action in sub.choices[command]._actions:
+        if not action.option_strings or action.dest in own or action.dest == "help":
+            continue
+        value = getattr(args, action.dest, None)
+        if value is None or value is False or value == action.default:
+            continue
+        flag = action.option_strings[-1]
+        if isinstance(action, argparse._AppendAction):
+            for v in value:
+                argv += [flag, str(v)]
+        elif action.nargs == 0:
+            argv.append(flag)
+        else:
+            argv += [flag, str(value)]
+    return argv
 
 
 def fly_fleet_from_args(args: argparse.Namespace) -> int:
@@ -377,15 +438,14 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
         from mavlink_bridge.signing import load_key
 
         load_key(args.signing_key)
-    out = (
-        Path(args.out)
-        if args.out
-        else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz).with_name(
-            default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz).name + f"_x{k}"
-        )
-    )
-    veh_extra = _opt("--failsafe-config", args.failsafe_config)
-    veh_extra += _opt("--signing-key", args.signing_key)
+    if args.out:
+        out = Path(args.out)
+    else:
+        single = default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+        out = single.with_name(f"{single.name}_x{k}")
+    from edgempc.cli import link_faults_from_args
+
+    link_faults_from_args(args)  # a bad fault flag fails here, before any process starts
     try:
         summaries = fly_fleet(
             k,
@@ -394,8 +454,8 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
             args.horizon,
             args.rate,
             args.duration,
-            _edge_passthrough(args),
-            veh_extra,
+            _passthrough(args, "edge", _EDGE_OWN),
+            _passthrough(args, "vehicle", _VEHICLE_OWN),
             vehicle_config=args.vehicle_config,
             controller_config=args.controller_config,
             base_port=getattr(args, "port", 0) or 0,

@@ -111,7 +111,12 @@ class UdpLink:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self.sock.bind((endpoint.host, endpoint.port))
         else:
-            self._peer = (endpoint.host, endpoint.port)
+            # Resolved once: sendto with a host name would look it up for every datagram.
+            try:
+                host = socket.gethostbyname(endpoint.host)
+            except OSError as exc:
+                raise ConnectionError(f"udpout:{endpoint.host}:{endpoint.port}: {exc}") from exc
+            self._peer = (host, endpoint.port)
             self.sock.bind(("", 0))
         self.sock.setblocking(False)
         self.send_errors = 0

@@ -1,0 +1,1 @@
+"""Deployment files (Dockerfiles, Kubernetes manifests) and the generator of the manifests."""
