@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from configs.loader import to_dict
 from edge_controller.clock_sync import ClockSync
 from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.missions import Mission, MissionConfig
@@ -73,6 +74,7 @@ class EdgeNode:
         cut_s: float | None = None,
         progress: Callable[[str], None] | None = None,
         lockstep_delays_s: tuple[float, float, float] | None = None,
+        bus=None,
     ) -> None:
         self.cfg = cfg
         self.mission_cfg = mission_cfg
@@ -82,6 +84,9 @@ class EdgeNode:
         # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
         self.lockstep_delays_s = lockstep_delays_s
         self._phase: str | None = None
+        self.bus = bus  # an edgempc.bus.EdgeBus, or None: the bus is never needed to fly
+        self._next_status_ns = 0
+        self._last_hb_key: tuple | None = None
         self.progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
         self.period_ns = int(round(1e9 / cfg.rate_hz))
         mpc_settings = cfg.mpc
@@ -179,7 +184,7 @@ class EdgeNode:
         d1_ms = None
         if self.sync.synced:
             d1_ms = (inbound.t_rx_ns - self.sync.to_edge_ns(msg.time_boot_ms / 1000)) / 1e6
-        self.log.log(
+        self._record(
             "/edge/state",
             {
                 "time_boot_ms": msg.time_boot_ms,
@@ -288,7 +293,8 @@ class EdgeNode:
         )  # fmt: skip
         self._offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, self.mpc.settings.horizon + 1)
         loop = self._lockstep_loop if self.lockstep_delays_s is not None else self._control_loop
-        landed = loop(mission, t0)
+        self._mission, self._t0 = mission, t0
+        landed = loop()
         if self._stop.is_set():
             self.result.reason = "stopped by signal"
             return
@@ -301,7 +307,77 @@ class EdgeNode:
         self.result.reason = "mission complete"
         self.progress("edge: landed and disarmed")
 
-    def _control_loop(self, mission: Mission, t0: float) -> bool:
+    # ---- the bus (optional): telemetry out, missions in ------------------------------------
+    def _record(self, topic: str, payload: dict, publish_time_ns: int, schema=None) -> None:
+        """Into the MCAP log, and onto the bus as edgempc/<vehicle>/<last part of topic>."""
+        self.log.log(topic, payload, publish_time_ns, schema=schema)
+        if self.bus is not None:
+            self.bus.publish(topic.rsplit("/", 1)[-1], payload, publish_time_ns)
+
+    def _bus_tick(self) -> None:
+        if self.bus is None:
+            return
+        new = self.bus.poll_mission()
+        if new is not None:
+            self._switch_mission(new)
+        now = time.monotonic_ns()
+        if now >= self._next_status_ns:
+            self._next_status_ns = now + 200_000_000
+            self.bus.set_status(
+                {
+                    "phase": self._phase,
+                    "mission": self._mission.config.name,
+                    "commands_sent": self.result.commands_sent,
+                    "armed": bool(self.heartbeat and self.heartbeat.armed),
+                    "custom_mode": self.heartbeat.custom_mode if self.heartbeat else None,
+                    "mpc_misses": self.mpc.misses,
+                    "bus": self.bus.stats(),
+                }
+            )
+        if self.heartbeat is not None:
+            key = (self.heartbeat.armed, self.heartbeat.custom_mode, self.heartbeat.system_status)
+            if key != self._last_hb_key:
+                self._last_hb_key = key
+                self.bus.publish(
+                    "failsafe",
+                    {"armed": key[0], "custom_mode": key[1], "system_status": key[2]},
+                    now,
+                )
+
+    def _switch_mission(self, cfg: MissionConfig) -> None:
+        """Fly a mission sent over the bus from where the vehicle is: its hover point is here,
+        and after a second's hover its trajectory begins. Not during take-off or landing."""
+        pos = self.pos.msg
+        t_state_s = pos.time_boot_ms / 1000.0
+        if self._mission.phase_at(t_state_s - self._t0) in ("takeoff", "land"):
+            self.progress(f"edge: bus mission {cfg.name!r} ignored during take-off or landing")
+            self.log.log(
+                "/edge/mission", {"event": "switch_ignored", "name": cfg.name}, time.monotonic_ns()
+            )
+            return
+        here = frames.ned_to_model_vec(pos.pos_ned_m)
+        start_m = here - np.array([0.0, 0.0, cfg.takeoff_alt_m])
+        mission = Mission(cfg, start_m)
+        t0 = t_state_s - cfg.takeoff_s - max(0.0, cfg.hover_s - 1.0)
+        self._mission, self._t0 = mission, t0
+        self.progress(f"edge: flying mission {cfg.name!r} from the bus")
+        self.log.log(
+            "/edge/mission",
+            {
+                "event": "switch",
+                "mission": to_dict(cfg),
+                "t0_vehicle_s": t0,
+                "t_switch_vehicle_s": t_state_s,
+                "start_m": start_m,
+                "cut_s": None,
+                "t_traj_start_s": mission.t_traj_start_s,
+                "t_traj_end_s": mission.t_traj_end_s,
+                "t_land_end_s": mission.t_land_end_s,
+            },
+            publish_time_ns=time.monotonic_ns(),
+        )
+
+    def _control_loop(self) -> bool:
         """Real time: one step per control period on our clock, on the latest state."""
         next_tick = time.monotonic_ns()
         next_sync = next_tick
@@ -330,14 +406,12 @@ class EdgeNode:
                 continue
             d2_s, d_down_s = self._expected_delays_s()
             t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-            done = self._step(
-                mission, t0, t_x0, d_down_s, lambda t_send: self.sync.to_vehicle_s(t_send)
-            )
+            done = self._step(t_x0, d_down_s, lambda t_send: self.sync.to_vehicle_s(t_send))
             if done is not None:
                 return done
         return False
 
-    def _lockstep_loop(self, mission: Mission, t0: float) -> bool:
+    def _lockstep_loop(self) -> bool:
         """Lockstep: one step per state the vehicle sends; the vehicle waits for our answer
         before it advances, and simulates the link's delays in its own time. The delays we
         expect are the link model's (configured), not measured ones."""
@@ -360,17 +434,17 @@ class EdgeNode:
             t_state_s = stamp / 1000.0
             t_x0 = t_state_s + d1_s + d2_s + d_down_s
             t_send_v = t_state_s + d1_s + d2_s  # when the vehicle's model says we answered
-            done = self._step(mission, t0, t_x0, d_down_s, lambda _t, t=t_send_v: t)
+            done = self._step(t_x0, d_down_s, lambda _t, t=t_send_v: t)
             if done is not None:
                 return done
         return False
 
-    def _step(
-        self, mission: Mission, t0: float, t_x0: float, d_down_s: float, send_time_vehicle
-    ) -> bool | None:
+    def _step(self, t_x0: float, d_down_s: float, send_time_vehicle) -> bool | None:
         """One control step on the latest state. `t_x0` is the vehicle time the command is
         expected to take effect; `send_time_vehicle(t_send_ns)` maps our send time onto the
         vehicle clock. Returns True when landed, False to give up, None to go on."""
+        self._bus_tick()
+        mission, t0 = self._mission, self._t0
         pos_in, att_in = self.pos, self.att
         pos, att = pos_in.msg, att_in.msg
         now = time.monotonic_ns()
@@ -433,7 +507,7 @@ class EdgeNode:
         )
         self._recent_solve_s.append(res.solve_time_s)
         self.estimator.add_command(send_time_vehicle(t_send) + d_down_s, self._u_prev)
-        self.log.log(
+        self._record(
             "/edge/command",
             {
                 "time_boot_ms": pos.time_boot_ms,
@@ -467,7 +541,7 @@ class EdgeNode:
         )
         self._n_logged += 1
         if self._n_logged % self.prediction_log_every == 0:
-            self.log.log(
+            self._record(
                 "/edge/prediction",
                 {
                     "time_boot_ms": pos.time_boot_ms,

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from configs.loader import ConfigError
+from edgempc.bus import BusError
 from mavlink_bridge.signing import SigningError
 from runlog.reader import LogError
 
@@ -71,6 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     fly.add_argument(
         "--sensor-noise", choices=("on", "off"), help="noise on the vehicle's telemetry"
     )
+    fly.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
+    fly.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
     from edgempc.fleet import add_fleet_arguments
 
     add_fleet_arguments(fly)
@@ -92,8 +95,18 @@ def _parser() -> argparse.ArgumentParser:
     _add_edge_args(edge)
     edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
     edge.add_argument("--seed", type=int, help="seed for link faults")
+    edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
+    edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
+    edge.add_argument("--vehicle-id", help="name on the bus (default vehicle<target_system>)")
 
+    from edgempc import record as record_tool
+    from edgempc import watch as watch_tool
     from edgempc.sweep import add_arguments as add_sweep_arguments
+
+    wat = sub.add_parser("watch", help="live table of every vehicle on the Zenoh bus")
+    watch_tool.add_arguments(wat)
+    rec = sub.add_parser("record", help="record the Zenoh bus into an MCAP file")
+    record_tool.add_arguments(rec)
 
     swp = sub.add_parser("sweep", help="the paper's two latency experiments, with its tables")
     add_sweep_arguments(swp)
@@ -133,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
                 from edgempc.replay import run as replay
 
                 return replay(args)
+            case "watch":
+                from edgempc import watch as watch_tool
+
+                return watch_tool.run(args)
+            case "record":
+                from edgempc import record as record_tool
+
+                return record_tool.run(args)
             case "sweep":
                 from edgempc.sweep import sweep
 
@@ -152,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     except ConnectionError as exc:
         print(f"edgempc: connection error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except BusError as exc:
+        print(f"edgempc: bus error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except LogError as exc:
         print(f"edgempc: log error: {exc}", file=sys.stderr)
@@ -184,6 +208,17 @@ def link_faults_from_args(args: argparse.Namespace):
         args.seed,
         args.delay_spike,
     )
+
+
+def _open_bus(args: argparse.Namespace, target_system: int):
+    """The Zenoh bus if enabled (file or --bus on); a failure to open it is an error, not a hang."""
+    from edgempc.bus import EdgeBus, load_bus_config
+
+    cfg = load_bus_config(getattr(args, "bus_config", None))
+    flag = on_off(getattr(args, "bus", None))
+    if not (cfg.enabled if flag is None else flag):
+        return None
+    return EdgeBus(args.vehicle_id or f"vehicle{target_system}", cfg)
 
 
 def _vehicle(args: argparse.Namespace) -> int:
@@ -268,14 +303,19 @@ def _edge(args: argparse.Namespace) -> int:
                 "versions": versions(),
             },
         )
-    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration)
+    bus = _open_bus(args, cfg.target_system)
+    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration, bus=bus)
 
     def _on_signal(signum: int, _frame: object) -> None:
         node.stop()
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
-    result = node.run()
+    try:
+        result = node.run()
+    finally:
+        if bus is not None:
+            bus.close()
     if run_log is not None:
         run_log.close()
     ep.close()

@@ -58,6 +58,9 @@ def fly(args: argparse.Namespace) -> int:
     from edgempc.cli import link_faults_from_args
 
     link_faults_from_args(args)
+    from edgempc.bus import load_bus_config
+
+    load_bus_config(args.bus_config)
     if args.signing_key:
         from mavlink_bridge.signing import load_key
 
@@ -100,6 +103,7 @@ def fly(args: argparse.Namespace) -> int:
             edge_cmd += _opt(flag, getattr(args, f"{side}_{key}"))
     for window in args.blackout or []:
         edge_cmd += ["--blackout", window]
+    edge_cmd += _opt("--bus", args.bus) + _opt("--bus-config", args.bus_config)
     for spike in args.delay_spike or []:
         edge_cmd += ["--delay-spike", spike]
 

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from configs.loader import from_dict
-from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.settings import ControllerConfig
+from edgempc.report import mission_segments
 from edgempc.settings_io import controller_config
 from runlog.reader import LogError, RunLog, read_log
 
@@ -51,9 +51,7 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
         ControllerConfig, json.loads(log.metadata["controller_config"]["json"]), "log"
     )
     cfg = cfg or logged_cfg
-    mission_cfg = from_dict(MissionConfig, json.loads(log.metadata["mission"]["json"]), "log")
-    start = next(m for m in log.topic("/edge/mission") if m.get("event") == "start")
-    mission = Mission(mission_cfg, np.asarray(start["start_m"]), cut_s=start.get("cut_s"))
+    segments = mission_segments(log)  # the flight's mission, then any switched to on the bus
     # Timing is not replayable: no deadline, so every step is the solver's own answer.
     mpc = Mpc(cfg.model, dataclasses.replace(cfg.mpc, deadline_s=None))
     same = cfg == logged_cfg
@@ -61,6 +59,8 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
     offsets = cfg.mpc.dt_pred_s * np.arange(1, cfg.mpc.horizon + 1)
     logged, new, fallbacks = [], [], 0
     for c in log.topic("/edge/command"):
+        t_state_s = c["time_boot_ms"] / 1000.0
+        mission = next(m for t_begin, m, _ in reversed(segments) if t_begin <= t_state_s)
         x_ref = mission.state_reference(c["t_ref_s"] + offsets)
         x0 = np.asarray(c["x0"])
         if same and c.get("source") != "solve":

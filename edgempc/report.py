@@ -35,28 +35,51 @@ def _meta_json(log: RunLog, name: str) -> dict[str, Any]:
     return json.loads(entry["json"])
 
 
+def mission_segments(edge: RunLog) -> list[tuple[float, Mission, float]]:
+    """(vehicle time it began, mission, its t0) for the flight's mission and each one
+    switched to over the bus, in order."""
+    base = from_dict(MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata")
+    out = []
+    for m in edge.topic("/edge/mission"):
+        if m.get("event") == "start":
+            mission = Mission(base, np.asarray(m["start_m"]), cut_s=m.get("cut_s"))
+            out.append((-math.inf, mission, m["t0_vehicle_s"]))
+        elif m.get("event") == "switch" and out:
+            cfg = from_dict(MissionConfig, m["mission"], where=f"{edge.path} /edge/mission")
+            out.append(
+                (m["t_switch_vehicle_s"], Mission(cfg, np.asarray(m["start_m"])), m["t0_vehicle_s"])
+            )
+    return out
+
+
 def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Tracking figures and the aligned series (for plots)."""
-    mission_cfg = from_dict(
-        MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata"
-    )
-    starts = [m for m in edge.topic("/edge/mission") if m.get("event") == "start"]
+    """Tracking figures and the aligned series (for plots). With missions switched over the
+    bus, each stretch of the flight is measured against the mission flown then."""
+    segments = mission_segments(edge)
     truth = vehicle.topic("/vehicle/truth")
-    if not starts or not truth:
+    if not segments or not truth:
         return {}, {}
-    start = starts[0]
-    mission = Mission(mission_cfg, np.asarray(start["start_m"]), cut_s=start.get("cut_s"))
     t_v = np.array([m["t_vehicle_s"] for m in truth])
     p_model = np.array([frames.ned_to_model_vec(m["pos_ned_m"]) for m in truth])
-    t_m = t_v - start["t0_vehicle_s"]
-    ref, _ = mission.reference(t_m)
-    in_traj = (t_m >= mission.t_traj_start_s) & (t_m < mission.t_traj_end_s)
+    t_m = t_v - segments[0][2]  # one time axis: mission time of the first mission
+    ref = np.empty_like(p_model)
+    in_traj = np.zeros(t_v.size, dtype=bool)
+    flown_s = 0.0
+    for k, (t_begin, mission, t0) in enumerate(segments):
+        t_end = segments[k + 1][0] if k + 1 < len(segments) else math.inf
+        seg = (t_v >= t_begin) & (t_v < t_end)
+        tm = t_v[seg] - t0
+        ref[seg], _ = mission.reference(tm)
+        traj = (tm >= mission.t_traj_start_s) & (tm < mission.t_traj_end_s)
+        in_traj[seg] = traj
+        if traj.any():
+            flown_s += float(tm[traj][-1] - tm[traj][0])
+    mission_cfg, mission = segments[0][1].config, segments[0][1]
     series = {"t_mission_s": t_m, "pos_m": p_model, "ref_m": ref, "in_traj": in_traj}
     if not in_traj.any():
         return {}, series
     err = p_model[in_traj] - ref[in_traj]
     dist = np.linalg.norm(err, axis=1)
-    flown_s = float(t_m[in_traj][-1] - mission.t_traj_start_s)
     out = {
         "rms_m": float(np.sqrt(np.mean(dist**2))),
         "max_m": float(dist.max()),
@@ -65,6 +88,7 @@ def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, n
         "samples": int(in_traj.sum()),
         "flown_s": flown_s,
         "planned_s": mission.traj_duration_s,
+        "missions": [seg[1].config.name for seg in segments],
     }
     if mission_cfg.kind == "waypoints":
         pts = mission.waypoint_points()
