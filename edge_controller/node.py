@@ -75,6 +75,7 @@ class EdgeNode:
         progress: Callable[[str], None] | None = None,
         lockstep_delays_s: tuple[float, float, float] | None = None,
         bus=None,
+        bus_metadata: dict[str, dict[str, str]] | None = None,
     ) -> None:
         self.cfg = cfg
         self.mission_cfg = mission_cfg
@@ -86,6 +87,9 @@ class EdgeNode:
         self._phase: str | None = None
         self.bus = bus  # an edgempc.bus.EdgeBus, or None: the bus is never needed to fly
         self._next_status_ns = 0
+        self._next_meta_ns = 0
+        self._start_event: dict | None = None  # re-sent on the bus for late recorders
+        self.bus_metadata = bus_metadata or {}
         self._last_hb_key: tuple | None = None
         self.progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
         self.period_ns = int(round(1e9 / cfg.rate_hz))
@@ -284,13 +288,16 @@ class EdgeNode:
         set_origin = getattr(self.ep.link, "set_origin", None)
         if set_origin is not None:  # fault injection: blackout windows count from take-off
             set_origin(time.monotonic_ns())
-        self.log.log(
-            "/edge/mission",
-            {"event": "start", "t0_vehicle_s": t0, "start_m": start_m, "cut_s": self.cut_s,
-             "t_traj_start_s": mission.t_traj_start_s, "t_traj_end_s": mission.t_traj_end_s,
-             "t_land_end_s": mission.t_land_end_s},
-            publish_time_ns=time.monotonic_ns(),
-        )  # fmt: skip
+        self._start_event = {
+            "event": "start",
+            "t0_vehicle_s": t0,
+            "start_m": start_m,
+            "cut_s": self.cut_s,
+            "t_traj_start_s": mission.t_traj_start_s,
+            "t_traj_end_s": mission.t_traj_end_s,
+            "t_land_end_s": mission.t_land_end_s,
+        }
+        self._record("/edge/mission", self._start_event, publish_time_ns=time.monotonic_ns())
         self._offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, self.mpc.settings.horizon + 1)
         loop = self._lockstep_loop if self.lockstep_delays_s is not None else self._control_loop
         self._mission, self._t0 = mission, t0
@@ -308,11 +315,17 @@ class EdgeNode:
         self.progress("edge: landed and disarmed")
 
     # ---- the bus (optional): telemetry out, missions in ------------------------------------
-    def _record(self, topic: str, payload: dict, publish_time_ns: int, schema=None) -> None:
+    def _record(
+        self, topic: str, payload: dict, publish_time_ns: int, schema=None, bus_topic=None
+    ) -> None:
         """Into the MCAP log, and onto the bus as edgempc/<vehicle>/<last part of topic>."""
         self.log.log(topic, payload, publish_time_ns, schema=schema)
         if self.bus is not None:
-            self.bus.publish(topic.rsplit("/", 1)[-1], payload, publish_time_ns)
+            name = bus_topic or topic.rsplit("/", 1)[-1]
+            # "mission" on the bus is the steering key: our mission events go beside it.
+            self.bus.publish(
+                "mission_event" if name == "mission" else name, payload, publish_time_ns
+            )
 
     def _bus_tick(self) -> None:
         if self.bus is None:
@@ -321,6 +334,12 @@ class EdgeNode:
         if new is not None:
             self._switch_mission(new)
         now = time.monotonic_ns()
+        if self.bus_metadata and now >= self._next_meta_ns:
+            # Settings for a recorder that joins late: `record` writes them as file metadata.
+            self._next_meta_ns = now + 5_000_000_000
+            self.bus.publish("run", self.bus_metadata, now)
+            if self._start_event is not None:
+                self.bus.publish("mission_event", self._start_event, now)
         if now >= self._next_status_ns:
             self._next_status_ns = now + 200_000_000
             self.bus.set_status(
@@ -361,7 +380,7 @@ class EdgeNode:
         t0 = t_state_s - cfg.takeoff_s - max(0.0, cfg.hover_s - 1.0)
         self._mission, self._t0 = mission, t0
         self.progress(f"edge: flying mission {cfg.name!r} from the bus")
-        self.log.log(
+        self._record(
             "/edge/mission",
             {
                 "event": "switch",

@@ -286,25 +286,21 @@ def _edge(args: argparse.Namespace) -> int:
         link = FaultyLink(link, faults)
     signing = SigningKey(load_key(args.signing_key)) if args.signing_key else None
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
-    run_log = None
-    if args.out:
-        run_log = McapLog(
-            Path(args.out) / "edge.mcap",
-            metadata={
-                "controller_config": as_metadata(cfg),
-                "link_faults": as_metadata(faults),
-                "mission": as_metadata(mission),
-                "run": {
-                    "host": platform.node(),
-                    "connect": args.connect,
-                    "duration_cut_s": str(args.duration),
-                    "argv": " ".join(sys.argv),
-                },
-                "versions": versions(),
-            },
-        )
+    metadata = {
+        "controller_config": as_metadata(cfg),
+        "link_faults": as_metadata(faults),
+        "mission": as_metadata(mission),
+        "run": {
+            "host": platform.node(),
+            "connect": args.connect,
+            "duration_cut_s": str(args.duration),
+            "argv": " ".join(sys.argv),
+        },
+        "versions": versions(),
+    }
+    run_log = McapLog(Path(args.out) / "edge.mcap", metadata=metadata) if args.out else None
     bus = _open_bus(args, cfg.target_system)
-    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration, bus=bus)
+    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration, bus=bus, bus_metadata=metadata)
 
     def _on_signal(signum: int, _frame: object) -> None:
         node.stop()

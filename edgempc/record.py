@@ -45,6 +45,8 @@ from runlog.writer import McapLog
 
 def mcap_topic(vehicle: str, topic: str, src: str | None, with_vehicle: bool) -> str:
     """The MCAP channel for one bus sample (see the module docstring)."""
+    # The edge's mission events travel as "mission_event" (its "mission" key is for steering).
+    topic = "mission" if topic == "mission_event" else topic
     name = f"/{src or 'bus'}/{topic}"
     return f"/{vehicle}{name}" if with_vehicle else name
 
@@ -68,6 +70,7 @@ class Recorder:
         self.counts: dict[str, int] = {}
         self.lost: dict[str, int] = {}
         self._last_seq: dict[str, int] = {}
+        self._meta_seen: set[str] = set()
         self._lock = threading.Lock()
         self._t_start_ns = time.time_ns()
         key = f"{self.prefix}/{vehicle}/**"
@@ -92,6 +95,13 @@ class Recorder:
             payload, bus = decode_sample(sample.payload.to_bytes())
         except ValueError:
             self.bad_samples += 1
+            return
+        if topic == "run":  # the edge's settings: the file's metadata, as in the process log
+            with self._lock:
+                for meta_name, data in payload.items():
+                    if isinstance(data, dict) and meta_name not in self._meta_seen:
+                        self._meta_seen.add(meta_name)
+                        self.log.add_metadata(meta_name, data)
             return
         name = mcap_topic(vid, topic, bus.get("src"), self.with_vehicle)
         seq = bus.get("seq")

@@ -39,17 +39,20 @@ def mission_segments(edge: RunLog) -> list[tuple[float, Mission, float]]:
     """(vehicle time it began, mission, its t0) for the flight's mission and each one
     switched to over the bus, in order."""
     base = from_dict(MissionConfig, _meta_json(edge, "mission"), where=f"{edge.path} metadata")
-    out = []
-    for m in edge.topic("/edge/mission"):
-        if m.get("event") == "start":
-            mission = Mission(base, np.asarray(m["start_m"]), cut_s=m.get("cut_s"))
-            out.append((-math.inf, mission, m["t0_vehicle_s"]))
-        elif m.get("event") == "switch" and out:
+    events = edge.topic("/edge/mission")
+    start = next((m for m in events if m.get("event") == "start"), None)
+    if start is None:
+        return []
+    first = Mission(base, np.asarray(start["start_m"]), cut_s=start.get("cut_s"))
+    out = [(-math.inf, first, start["t0_vehicle_s"])]
+    seen = set()
+    for m in events:  # a bus recording may hold an event twice, and out of order
+        if m.get("event") == "switch" and m["t_switch_vehicle_s"] not in seen:
+            seen.add(m["t_switch_vehicle_s"])
             cfg = from_dict(MissionConfig, m["mission"], where=f"{edge.path} /edge/mission")
-            out.append(
-                (m["t_switch_vehicle_s"], Mission(cfg, np.asarray(m["start_m"])), m["t0_vehicle_s"])
-            )
-    return out
+            mission = Mission(cfg, np.asarray(m["start_m"]))
+            out.append((m["t_switch_vehicle_s"], mission, m["t0_vehicle_s"]))
+    return sorted(out, key=lambda seg: seg[0])
 
 
 def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
