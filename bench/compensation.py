@@ -73,8 +73,10 @@ def main(argv: list[str] | None = None) -> int:
         on, off = r["on"], r["off"]
         print(
             f"{r['delay_ms_each_way']:>10g} {on['L_total_median_ms'] or float('nan'):>10.1f} "
-            f"{on['rms_m']:>10.3f} {on['max_m']:>10.3f} {off['rms_m']:>10.3f} {off['max_m']:>10.3f} "
-            f"{(r['rms_reduction'] or float('nan')) * 100:>9.0f}% {on['estimator_pos_rms_m']:>10.3f}"
+            f"{on['rms_m']:>10.3f} {on['max_m']:>10.3f} "
+            f"{off['rms_m']:>10.3f} {off['max_m']:>10.3f} "
+            f"{(r['rms_reduction'] or float('nan')) * 100:>9.0f}% "
+            f"{on['estimator_pos_rms_m']:>10.3f}"
         )
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
