@@ -16,13 +16,21 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge.messages import (
     Attitude,
     AttitudeTarget,
+    AutopilotVersion,
     CommandAck,
+    CommandInt,
     CommandLong,
     DecodeStats,
+    ExtendedSysState,
     Heartbeat,
+    HomePosition,
     Inbound,
     LocalPositionNed,
     Message,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
     SetAttitudeTarget,
     StatusText,
     SysStatus,
@@ -142,6 +150,40 @@ class MavCodec:
                 )
             case StatusText():
                 return m.statustext_encode(msg.severity, msg.text.encode()[:50])
+            case CommandInt():
+                return m.command_int_encode(
+                    msg.target_system, msg.target_component, msg.frame, msg.command, 0, 0,
+                    *map(float, msg.params), int(msg.x), int(msg.y), float(msg.z),
+                )  # fmt: skip
+            case ExtendedSysState():
+                return m.extended_sys_state_encode(msg.vtol_state, msg.landed_state)
+            case AutopilotVersion():
+                return m.autopilot_version_encode(
+                    msg.capabilities, msg.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                    msg.vendor_id, msg.product_id, msg.uid,
+                )  # fmt: skip
+            case HomePosition():
+                x, y, z = map(float, msg.pos_ned_m)
+                return m.home_position_encode(
+                    0, 0, 0, x, y, z, [float(c) for c in msg.q], 0.0, 0.0, 0.0, msg.time_usec
+                )
+            case ParamRequestList():
+                return m.param_request_list_encode(msg.target_system, msg.target_component)
+            case ParamRequestRead():
+                return m.param_request_read_encode(
+                    msg.target_system, msg.target_component, _param_id(msg.param_id),
+                    msg.param_index,
+                )  # fmt: skip
+            case ParamSet():
+                return m.param_set_encode(
+                    msg.target_system, msg.target_component, _param_id(msg.param_id),
+                    float(msg.value), msg.param_type,
+                )  # fmt: skip
+            case ParamValue():
+                return m.param_value_encode(
+                    _param_id(msg.param_id), float(msg.value), msg.param_type, msg.param_count,
+                    msg.param_index,
+                )  # fmt: skip
         raise TypeError(f"cannot encode {type(msg).__name__}")
 
     # ---- decoding -------------------------------------------------------------------------
@@ -227,6 +269,16 @@ class MavCodec:
         self._mav.have_prefix_error = False
 
 
+def _param_id(name: str) -> bytes:
+    """A parameter name on the wire: at most 16 bytes, NUL-padded (no terminator at 16)."""
+    return name.encode("ascii")[:16]
+
+
+def _text(field: str | bytes) -> str:
+    text = field if isinstance(field, str) else bytes(field).decode("utf-8", "replace")
+    return text.rstrip("\x00")
+
+
 def _bad_reason(bad: mavlink2.MAVLink_bad_data) -> str:
     reason = str(getattr(bad, "reason", "bad data")).lower()
     if "crc" in reason:
@@ -287,8 +339,40 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
         case "COMMAND_ACK":
             return CommandAck(m.command, m.result, m.target_system, m.target_component)
         case "STATUSTEXT":
-            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
-            return StatusText(m.severity, text.rstrip("\x00"))
+            return StatusText(m.severity, _text(m.text))
+        case "COMMAND_INT":
+            return CommandInt(
+                command=m.command,
+                params=(m.param1, m.param2, m.param3, m.param4),
+                x=m.x,
+                y=m.y,
+                z=m.z,
+                frame=m.frame,
+                target_system=m.target_system,
+                target_component=m.target_component,
+            )
+        case "EXTENDED_SYS_STATE":
+            return ExtendedSysState(m.landed_state, m.vtol_state)
+        case "AUTOPILOT_VERSION":
+            return AutopilotVersion(
+                m.capabilities, m.flight_sw_version, m.uid, m.vendor_id, m.product_id
+            )
+        case "HOME_POSITION":
+            return HomePosition((m.x, m.y, m.z), _tuple(m.q), m.time_usec)  # type: ignore[arg-type]
+        case "PARAM_REQUEST_LIST":
+            return ParamRequestList(m.target_system, m.target_component)
+        case "PARAM_REQUEST_READ":
+            return ParamRequestRead(
+                _text(m.param_id), m.param_index, m.target_system, m.target_component
+            )
+        case "PARAM_SET":
+            return ParamSet(
+                _text(m.param_id), m.param_value, m.param_type, m.target_system, m.target_component
+            )
+        case "PARAM_VALUE":
+            return ParamValue(
+                _text(m.param_id), m.param_value, m.param_type, m.param_count, m.param_index
+            )
     return Unhandled(m.get_type())
 
 

@@ -15,13 +15,50 @@ MAV_TYPE_QUADROTOR = 2
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_GENERIC = 0
 MAV_AUTOPILOT_INVALID = 8
+MAV_AUTOPILOT_PX4 = 12
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
+MAV_MODE_FLAG_STABILIZE_ENABLED = 16
+MAV_MODE_FLAG_GUIDED_ENABLED = 8
+MAV_MODE_FLAG_AUTO_ENABLED = 4
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
 MAV_STATE_CRITICAL = 5
 
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_GET_HOME_POSITION = 410  # deprecated in favour of REQUEST_MESSAGE, still sent by some GCSs
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+
+# Message ids (for SET_MESSAGE_INTERVAL / REQUEST_MESSAGE).
+MSG_ID_HEARTBEAT = 0
+MSG_ID_SYS_STATUS = 1
+MSG_ID_ATTITUDE = 30
+MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_ATTITUDE_TARGET = 83
+MSG_ID_AUTOPILOT_VERSION = 148
+MSG_ID_HOME_POSITION = 242
+MSG_ID_EXTENDED_SYS_STATE = 245
+
+MAV_LANDED_STATE_UNDEFINED = 0
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+MAV_LANDED_STATE_TAKEOFF = 3
+MAV_LANDED_STATE_LANDING = 4
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+
+MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT = 2
+MAV_PROTOCOL_CAPABILITY_COMMAND_INT = 8
+MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET = 64
+MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 16  # how PX4 packs INT32 params
 # param2 of ARM_DISARM that forces a disarm in flight (MAVLink's documented magic number).
 ARM_DISARM_FORCE_MAGIC = 21196.0
 
@@ -153,6 +190,76 @@ class StatusText:
 
 
 @dataclass(frozen=True)
+class CommandInt:
+    """COMMAND_INT: like COMMAND_LONG but x/y are scaled integers (lat/lon * 1e7) and z a float."""
+
+    command: int
+    params: tuple[float, float, float, float] = (0.0,) * 4
+    x: int = 0
+    y: int = 0
+    z: float = 0.0
+    frame: int = 0
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class ExtendedSysState:
+    landed_state: int  # MAV_LANDED_STATE
+    vtol_state: int = 0  # MAV_VTOL_STATE_UNDEFINED: not a VTOL
+
+
+@dataclass(frozen=True)
+class AutopilotVersion:
+    capabilities: int
+    flight_sw_version: int  # PX4 layout: major << 24 | minor << 16 | patch << 8 | type
+    uid: int = 0
+    vendor_id: int = 0
+    product_id: int = 0
+
+
+@dataclass(frozen=True)
+class HomePosition:
+    """Home in the local NED frame (the simulator has no global position: lat/lon/alt are 0)."""
+
+    pos_ned_m: tuple[float, float, float]
+    q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    time_usec: int = 0
+
+
+@dataclass(frozen=True)
+class ParamRequestList:
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class ParamRequestRead:
+    param_id: str  # used when param_index is -1
+    param_index: int = -1
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class ParamSet:
+    param_id: str
+    value: float  # as on the wire: an INT32 parameter's bits packed into the float (PX4)
+    param_type: int
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class ParamValue:
+    param_id: str
+    value: float  # as on the wire (see ParamSet)
+    param_type: int
+    param_count: int
+    param_index: int
+
+
+@dataclass(frozen=True)
 class Unhandled:
     """A well-formed MAVLink message of a type we do not model."""
 
@@ -169,7 +276,15 @@ Message = (
     | Timesync
     | CommandLong
     | CommandAck
+    | CommandInt
     | StatusText
+    | ExtendedSysState
+    | AutopilotVersion
+    | HomePosition
+    | ParamRequestList
+    | ParamRequestRead
+    | ParamSet
+    | ParamValue
     | Unhandled
 )
 

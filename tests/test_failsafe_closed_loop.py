@@ -153,12 +153,24 @@ def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circl
         for a, b in zip(applied[:-1], applied[1:], strict=True)
         if b - a > FS.link_timeout_s + DT
     ]
-    holds = [tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD"]
+    transitions = s["failsafe"]["transitions"]
+    holds = [tr["t_s"] for tr in transitions if tr["to"] == "HOLD"]
     assert gaps, "the seed should give at least one burst longer than the timeout"
-    # A HOLD inside every long gap, and no HOLD anywhere else.
-    assert len(holds) == len(gaps)
-    for (a, b), h in zip(gaps, holds, strict=True):
-        assert a + FS.link_timeout_s < h <= a + FS.link_timeout_s + DT + 1e-6 and h < b
+
+    def mode_at(t):
+        return [tr["to"] for tr in transitions if tr["t_s"] <= t][-1]
+
+    # Every burst longer than the timeout ends with the vehicle holding (it entered HOLD in
+    # that gap, on time, or was still holding from the previous one) ...
+    for a, b in gaps:
+        assert mode_at(b - 1e-6) == "HOLD", (a, b)
+        entered = [h for h in holds if a < h < b]
+        if entered:
+            # (a command counts from the physics step it is applied in: up to one step early)
+            assert a + FS.link_timeout_s - DT < entered[0] <= a + FS.link_timeout_s + DT + 1e-6
+    # ... and every HOLD began inside such a burst: none without one.
+    for h in holds:
+        assert any(a < h < b for a, b in gaps), h
 
 
 def test_a_500ms_delay_spike_is_refused_as_stale_not_flown_late(tmp_path):

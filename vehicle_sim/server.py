@@ -4,10 +4,16 @@ Clocks: the vehicle's clock is its sim time `t_sim_s` (MAVLink `time_boot_ms` = 
 in this real-time mode advances with CLOCK_MONOTONIC from the moment the process booted. The
 physics runs at `physics_rate_hz`; telemetry goes out on the physics ticks it falls on, stamped
 with the sim time of the state it carries.
+
+To MAVLink tools the vehicle is a PX4 autopilot (vehicle_sim/px4.py: modes and flags,
+vehicle_sim/commands.py: COMMAND_LONG, vehicle_sim/params_protocol.py: parameters). HEARTBEAT
+goes out at 1 Hz on the wall clock (not on physics ticks, so a loop that falls behind and lets
+sim time slip does not slow it) and at once whenever the mode, armed state or status changes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import signal
@@ -22,22 +28,38 @@ from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transi
 from mavlink_bridge import frames
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import (
-    ARM_DISARM_FORCE_MAGIC,
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_AUTOPILOT_PX4,
+    MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+    MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+    MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+    MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
+    MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
     MAV_STATE_ACTIVE,
     MAV_STATE_CRITICAL,
     MAV_STATE_STANDBY,
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_EXTENDED_SYS_STATE,
+    MSG_ID_HEARTBEAT,
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_SYS_STATUS,
     Attitude,
     AttitudeTarget,
     AttitudeTypeMask,
+    AutopilotVersion,
     CommandAck,
+    CommandInt,
     CommandLong,
+    ExtendedSysState,
     Heartbeat,
+    HomePosition,
     Inbound,
     LocalPositionNed,
     MavResult,
+    Message,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
     SetAttitudeTarget,
     StatusText,
     SysStatus,
@@ -45,15 +67,35 @@ from mavlink_bridge.messages import (
 )
 from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from runlog.writer import McapLog, NullLog
-from vehicle_sim import dynamics
+from vehicle_sim import commands, dynamics, params_protocol, px4
+from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.disturbances import SensorNoise, WindModel
+from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
 
 log = logging.getLogger("edgempc.vehicle")
 
-MODE_NUMBER = {m: i for i, m in enumerate(Mode)}  # HEARTBEAT custom_mode (ours, not PX4's yet)
+# HEARTBEAT custom_mode (PX4's) of each failsafe mode when no onboard mode is requested.
+MODE_NUMBER = px4.FAILSAFE_MODE
 MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_INFO = 6
+# Streams SET_MESSAGE_INTERVAL can change (HEARTBEAT stays at heartbeat_rate_hz: the link's
+# liveness signal is not the client's to tune).
+STREAMS = (
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_SYS_STATUS,
+    MSG_ID_EXTENDED_SYS_STATE,
+)
+CAPABILITIES = (
+    MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # edgempc 0.1.0, release (PX4 layout)
 
 
 @dataclass
@@ -129,6 +171,18 @@ class VehicleServer:
         self.handback_start_s: float | None = None  # HOLD -> EDGE blend under way since
         self._hold_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # last hold command (blend start)
         self._hold_thrust = 0.0
+        # What a ground station asked for by command (see vehicle_sim/px4.py).
+        self.requested = Requested.NONE
+        self.takeoff_start_ned = np.zeros(3)  # where the onboard take-off began
+        self.takeoff_goal_z_ned = 0.0
+        self.takeoff_start_s = 0.0
+        # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
+        # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
+        self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
+        self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
+        self._hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
+        self._hb_period_ns = 1_000_000_000
+        self._next_hb_ns = 0
         self.step_index = 0
         self._boot_ns = time.monotonic_ns()
         self._stop = threading.Event()
@@ -164,14 +218,17 @@ class VehicleServer:
         # Step k -> k+1 runs when the wall clock reaches (k+1) * dt, so a state is never sent
         # before its own stamp: stamps equal the wall time of sending, within the loop's latency.
         next_tick_ns = self._boot_ns + period_ns
+        self._hb_period_ns = int(round(1e9 / self.cfg.heartbeat_rate_hz))
+        self._next_hb_ns = self._boot_ns + self._hb_period_ns
         self._log_clock("boot")
         self._send_heartbeat()
         while not self._stop.is_set():
-            now = time.monotonic_ns()
-            wait_s = (next_tick_ns - now) / 1e9
+            now = self._heartbeat_if_due()
+            wait_s = (min(next_tick_ns, self._next_hb_ns) - now) / 1e9
             busy_start = time.monotonic_ns()
             for inbound in self.ep.poll(max(0.0, wait_s)):
                 self._handle(inbound)
+                self._heartbeat_if_due()  # a flood of requests must not delay it
             now = time.monotonic_ns()
             if now < next_tick_ns:
                 continue
@@ -190,6 +247,17 @@ class VehicleServer:
                 break
         self._log_counters()
         self.log.close()
+
+    def _heartbeat_if_due(self) -> int:
+        """HEARTBEAT on the wall clock, not on physics ticks: a fixed cadence even while the loop
+        lags and sim time slips. Never a burst: a missed beat is skipped. Returns now (ns)."""
+        now = time.monotonic_ns()
+        if now >= self._next_hb_ns:
+            self._send_heartbeat()
+            self._next_hb_ns += self._hb_period_ns
+            if self._next_hb_ns <= now:
+                self._next_hb_ns = now + self._hb_period_ns
+        return now
 
     def all_refusals(self) -> dict[str, int]:
         """Bad frames (codec) and refused commands (server), by reason."""
@@ -219,6 +287,9 @@ class VehicleServer:
     def _tick(self) -> None:
         t = self.t_sim_s
         self._update_failsafe(t)
+        self._update_requested(t)
+        if self._heartbeat_key() != self._hb_key:
+            self._send_heartbeat()  # a mode change shows at once, not up to 1 s later
         q_cmd, thrust = self._command_for_mode()
         self.applied_q, self.applied_thrust = tuple(q_cmd), float(thrust)
         wind = self.wind.step(self.dt_s)
@@ -234,21 +305,62 @@ class VehicleServer:
 
     def _rate_due(self, k: int, rate_hz: float) -> bool:
         """True on the physics ticks where a stream of `rate_hz` falls due (tick k)."""
+        if rate_hz <= 0.0:  # a stream switched off by SET_MESSAGE_INTERVAL -1
+            return False
         per = self.p.physics_rate_hz / rate_hz
         return int(k / per) != int((k - 1) / per)
 
-    def _emit(self, k: int) -> None:
+    def stream_rate_hz(self, msg_id: int) -> float:
+        """The rate a stream goes out at: SET_MESSAGE_INTERVAL's, else the configured one."""
+        if msg_id in self.stream_rate_override:
+            return self.stream_rate_override[msg_id]
+        if msg_id == MSG_ID_SYS_STATUS:
+            return self.cfg.sys_status_rate_hz
+        if msg_id == MSG_ID_EXTENDED_SYS_STATE:
+            return self.cfg.extended_sys_state_rate_hz
+        return self.cfg.telemetry_rate_hz
+
+    def stream_message(self, msg_id: int) -> Message | None:
+        """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
         t_ms = int(round(self.t_sim_s * 1000))
-        if self._rate_due(k, self.cfg.telemetry_rate_hz):
+        if msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
             p, v, q = self.noise.apply(
                 self.state[dynamics.POS], self.state[dynamics.VEL], self.state[dynamics.QUAT]
             )
+            if msg_id == MSG_ID_LOCAL_POSITION_NED:
+                return LocalPositionNed(t_ms, tuple(p), tuple(v))
             roll, pitch, yaw = frames.quat_to_euler(q)
-            w = self.state[dynamics.OMEGA]
+            return Attitude(t_ms, roll, pitch, yaw, tuple(self.state[dynamics.OMEGA]))
+        if msg_id == MSG_ID_ATTITUDE_TARGET:
+            return AttitudeTarget(t_ms, tuple(self.applied_q), self.applied_thrust)
+        if msg_id == MSG_ID_SYS_STATUS:
+            load = int(1000 * self._busy_ns / max(1, int(self.t_sim_s * 1e9)))
+            return SysStatus(
+                load_permille=min(1000, load),
+                errors_comm=sum(self.counters.refused.values()) % 65536,
+            )
+        if msg_id == MSG_ID_EXTENDED_SYS_STATE:
+            return ExtendedSysState(px4.landed_state(self.flight_mode(), self.armed, self.landed))
+        return None
+
+    def _emit(self, k: int) -> None:
+        if self._rate_due(k, self.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)):
+            # Position and attitude of one tick share one noise draw when both are due.
+            p, v, q = self.noise.apply(
+                self.state[dynamics.POS], self.state[dynamics.VEL], self.state[dynamics.QUAT]
+            )
+            t_ms = int(round(self.t_sim_s * 1000))
             self.ep.send(LocalPositionNed(t_ms, tuple(p), tuple(v)))
-            self.ep.send(Attitude(t_ms, roll, pitch, yaw, tuple(w)))
-            self.ep.send(AttitudeTarget(t_ms, tuple(self.applied_q), self.applied_thrust))
+            if self._rate_due(k, self.stream_rate_hz(MSG_ID_ATTITUDE)):
+                roll, pitch, yaw = frames.quat_to_euler(q)
+                w = self.state[dynamics.OMEGA]
+                self.ep.send(Attitude(t_ms, roll, pitch, yaw, tuple(w)))
             self.counters.telemetry_sent += 1
+        elif self._rate_due(k, self.stream_rate_hz(MSG_ID_ATTITUDE)):
+            self.ep.send(self.stream_message(MSG_ID_ATTITUDE))
+        for msg_id in (MSG_ID_ATTITUDE_TARGET, MSG_ID_SYS_STATUS, MSG_ID_EXTENDED_SYS_STATE):
+            if self._rate_due(k, self.stream_rate_hz(msg_id)):
+                self.ep.send(self.stream_message(msg_id))
         if self._rate_due(k, self.cfg.truth_log_rate_hz):
             s = self.state
             roll, pitch, yaw = frames.quat_to_euler(s[dynamics.QUAT])
@@ -274,27 +386,42 @@ class VehicleServer:
                 publish_time_ns=int(self.t_sim_s * 1e9),
                 schema=POSE_IN_FRAME,
             )
-        if self._rate_due(k, self.cfg.heartbeat_rate_hz):
-            self._send_heartbeat()
         if self._rate_due(k, 1.0):
             self._log_counters()
-        if self._rate_due(k, self.cfg.sys_status_rate_hz):
-            load = int(1000 * self._busy_ns / max(1, int(self.t_sim_s * 1e9)))
-            self.ep.send(
-                SysStatus(
-                    load_permille=min(1000, load),
-                    errors_comm=sum(self.counters.refused.values()) % 65536,
-                )
-            )
 
-    def _send_heartbeat(self) -> None:
-        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+    # ---- what the vehicle says it is ---------------------------------------------------------
+    def flight_mode(self) -> int:
+        """PX4 custom_mode of what is flown now."""
+        return px4.flight_mode(self.fs.mode, self.requested)
+
+    def _heartbeat_key(self) -> tuple[int, int, int]:
+        mode = self.flight_mode()
         status = MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
         if self.fs.mode in (Mode.HOLD, Mode.LAND):
             status = MAV_STATE_CRITICAL
-        self.ep.send(
-            Heartbeat(base_mode=base, custom_mode=MODE_NUMBER[self.fs.mode], system_status=status)
+        return px4.base_mode(mode, self.armed), mode, status
+
+    def heartbeat(self) -> Heartbeat:
+        base, mode, status = self._heartbeat_key()
+        return Heartbeat(
+            autopilot=MAV_AUTOPILOT_PX4, base_mode=base, custom_mode=mode, system_status=status
         )
+
+    def _send_heartbeat(self) -> None:
+        self._hb_key = self._heartbeat_key()
+        self.ep.send(self.heartbeat())
+
+    def autopilot_version(self) -> AutopilotVersion:
+        return AutopilotVersion(
+            CAPABILITIES, FLIGHT_SW_VERSION, uid=0x4544_4745_0000_0000 | self.cfg.system_id
+        )
+
+    def home_position(self) -> HomePosition:
+        return HomePosition(tuple(self.home_ned), time_usec=int(self.t_sim_s * 1e6))
+
+    def _status(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
+        log.info("t=%.3f s %s", self.t_sim_s, text)
+        self.ep.send(StatusText(severity, text[:50]))
 
     # ---- failsafe and the command actually flown -------------------------------------------
     def _outside_geofence(self) -> bool:
@@ -325,6 +452,8 @@ class VehicleServer:
             self.handback_start_s = tr.t_s
         if tr.new is Mode.LANDED:
             self.armed = False
+        if tr.old is Mode.EDGE and self.requested is Requested.OFFBOARD:
+            self.requested = Requested.NONE  # like PX4: after an offboard loss, re-select it
         text = f"{tr.old.value}->{tr.new.value}: {tr.cause}"
         log.warning("t=%.3f s failsafe %s", tr.t_s, text)
         self.log.log(
@@ -351,6 +480,14 @@ class VehicleServer:
 
     def _command_for_mode(self) -> tuple[tuple[float, ...], float]:
         mode = self.fs.mode
+        req = self.requested
+        if req is Requested.TAKEOFF:
+            return self._hold(self._takeoff_target())
+        if req is Requested.LAND:
+            return self._land()
+        if req is Requested.LOITER or (mode is Mode.IDLE and not self.landed):
+            # IDLE in the air is the failsafe parked under an onboard mode: never cut thrust.
+            return self._hold(self.hold_pos_ned)
         if mode is Mode.EDGE:
             return self._handback(self.t_sim_s)
         if mode is Mode.HOLD:
@@ -364,15 +501,122 @@ class VehicleServer:
             self._hold_q, self._hold_thrust = tuple(q), float(thr)
             return self._hold_q, self._hold_thrust
         if mode is Mode.LAND:
-            q, thr = land_command(
-                self.state[dynamics.POS],
-                self.state[dynamics.VEL],
-                self._yaw(),
-                self.hold_pos_ned[:2],
-                self.cfg.hold,
-            )
-            return tuple(q), thr
+            return self._land()
         return tuple(frames.euler_to_quat(0.0, 0.0, self._yaw())), 0.0
+
+    def _hold(self, target_ned: np.ndarray) -> tuple[tuple[float, ...], float]:
+        s = self.state
+        q, thr = hold_command(
+            s[dynamics.POS], s[dynamics.VEL], self._yaw(), target_ned, self.cfg.hold
+        )
+        return tuple(q), float(thr)
+
+    def _land(self) -> tuple[tuple[float, ...], float]:
+        s, xy = self.state, self.hold_pos_ned[:2]
+        q, thr = land_command(s[dynamics.POS], s[dynamics.VEL], self._yaw(), xy, self.cfg.hold)
+        return tuple(q), float(thr)
+
+    def _takeoff_target(self) -> np.ndarray:
+        """The take-off's hold target: straight up from where it began, its height ramped at
+        takeoff_speed_mps so that the climb rate is bounded by the ramp, not by the P gains."""
+        climbed = self.cfg.takeoff_speed_mps * (self.t_sim_s - self.takeoff_start_s)
+        target = self.takeoff_start_ned.copy()
+        target[2] = max(self.takeoff_goal_z_ned, target[2] - climbed)
+        return target
+
+    # ---- onboard modes a ground station asked for ---------------------------------------------
+    def _update_requested(self, t: float) -> None:
+        if not self.armed:
+            self.requested = Requested.NONE
+            return
+        z, vz = self.state[dynamics.POS][2], self.state[dynamics.VEL][2]
+        if self.requested is Requested.TAKEOFF:
+            ramp_done = self._takeoff_target()[2] <= self.takeoff_goal_z_ned
+            if ramp_done and abs(z - self.takeoff_goal_z_ned) < 0.1 and abs(vz) < 0.3:
+                self.hold_pos_ned = self._takeoff_target()
+                self.requested = Requested.LOITER  # PX4 too loiters when a take-off is done
+                self._status("Takeoff complete, loitering")
+        elif self.requested is Requested.LAND and self.landed:
+            self.armed = False  # PX4 disarms after an auto landing
+            self.requested = Requested.NONE
+            self._status("Landed, disarmed")
+
+    def request(self, req: Requested, cause: str) -> Outcome:
+        """Fly an onboard mode (or NONE: back to the failsafe's). The failsafe, if it was watching
+        the edge (EDGE, HOLD), is parked in IDLE: the ground station now flies the vehicle."""
+        if self.fs.mode in (Mode.LAND, Mode.LANDED) and req is not Requested.LAND:
+            return denied("failsafe landing in progress")
+        if req in (Requested.TAKEOFF, Requested.LOITER, Requested.LAND):
+            if req is not Requested.TAKEOFF and self.requested is not Requested.LOITER:
+                here = self.state[dynamics.POS].copy()
+                self.hold_pos_ned = self.hold_pos_ned if self.fs.mode is Mode.HOLD else here
+                self.hold_pos_ned = self._inside_fence(self.hold_pos_ned)
+            if self.fs.mode in (Mode.EDGE, Mode.HOLD):
+                old, t = self.fs.mode, self.t_sim_s
+                self.fs = dataclasses.replace(self.fs, mode=Mode.IDLE, since_s=t)
+                self._on_transition(Transition(old, Mode.IDLE, t, cause))
+        self.requested = req
+        return accepted()
+
+    def takeoff(self, height_m: float | None) -> Outcome:
+        """NAV_TAKEOFF flown on board. param7 is read as height above home: the simulator has
+        no global frame, so PX4's AMSL altitude has no meaning here. NaN = MIS_TAKEOFF_ALT."""
+        if not self.armed:
+            return denied("takeoff: disarmed")
+        if not self.landed:
+            return denied("takeoff: already flying")
+        height = self.cfg.takeoff_alt_m if height_m is None else height_m
+        ceiling = self.fs_cfg.geofence_max_alt_m - 0.5
+        if not 0.5 <= height <= ceiling:
+            return denied(f"takeoff: height {height:.1f} m not in [0.5, {ceiling:.1f}]")
+        out = self.request(Requested.TAKEOFF, "GCS: AUTO.TAKEOFF")
+        if out.result is MavResult.ACCEPTED:
+            self.takeoff_start_ned = self.state[dynamics.POS].copy()
+            self.takeoff_goal_z_ned = self.home_ned[2] - height
+            self.takeoff_start_s = self.t_sim_s
+        return out
+
+    def land(self) -> Outcome:
+        if not self.armed or self.landed:
+            return denied("land: not flying")
+        return self.request(Requested.LAND, "GCS: AUTO.LAND")
+
+    def offboard(self) -> Outcome:
+        """DO_SET_MODE OFFBOARD: like PX4, only while valid setpoints are streaming."""
+        if not self.armed:
+            return denied("offboard: disarmed")
+        if self.fs.mode in (Mode.LAND, Mode.LANDED):
+            return denied("failsafe landing in progress")
+        pending = self.pending_cmd
+        if pending is None or self.t_sim_s - pending[2] > self.fs_cfg.link_timeout_s:
+            return denied("offboard: no setpoints streaming")
+        self.requested = Requested.OFFBOARD
+        if self.fs.mode is Mode.IDLE:
+            # Fly the stream's latest setpoint now: the failsafe takes IDLE -> EDGE next tick
+            # and from then on watches the stream (EDGE -> HOLD when it stops).
+            self.cmd_q, self.cmd_thrust = pending[0], pending[1]
+            self._cmd_arrived = True
+        return accepted()
+
+    def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
+        """SET_MESSAGE_INTERVAL: -1 disables, 0 restores the default, else the period in us
+        (at most the physics rate: telemetry goes out on physics ticks)."""
+        if math.isnan(msg_id) or math.isnan(interval_us):
+            return denied("interval: NaN")
+        mid = int(msg_id)
+        if mid == MSG_ID_HEARTBEAT:
+            return denied("HEARTBEAT rate is fixed")
+        if mid not in STREAMS:
+            return denied(f"interval: message {mid} is not a stream")
+        if interval_us == 0:
+            self.stream_rate_override.pop(mid, None)
+        elif interval_us == -1:
+            self.stream_rate_override[mid] = 0.0
+        elif interval_us > 0 and 1e6 / interval_us <= self.p.physics_rate_hz:
+            self.stream_rate_override[mid] = 1e6 / interval_us
+        else:
+            return denied(f"interval: {interval_us:.0f} us (> {self.p.physics_rate_hz:.0f} Hz)")
+        return accepted()
 
     def _handback(self, t: float) -> tuple[tuple[float, ...], float]:
         """The edge's command, blended in from the last hold command after a HOLD -> EDGE
@@ -399,18 +643,26 @@ class VehicleServer:
             case SetAttitudeTarget():
                 self._on_attitude_target(msg, inbound)
             case CommandLong():
-                self._on_command_long(msg, inbound)
+                self._on_command(msg.command, msg.params, msg, inbound)
+            case CommandInt():
+                params = (*msg.params, float(msg.x), float(msg.y), msg.z)
+                self._on_command(msg.command, params, msg, inbound)
+            case ParamRequestList() | ParamRequestRead() | ParamSet():
+                self._on_param(msg)
             case Timesync() if msg.tc1_ns == 0:
                 t_rx_ns = int(self._mono_to_sim_s(inbound.t_rx_ns) * 1e9)
                 self.ep.send(Timesync(tc1_ns=max(1, t_rx_ns), ts1_ns=msg.ts1_ns))
             case _:
                 pass
 
-    def _from_edge(self, inbound: Inbound) -> bool:
+    @staticmethod
+    def _listed(inbound: Inbound, senders: tuple[tuple[int, ...], ...]) -> bool:
         return any(
-            inbound.sysid == sysid and compid in (0, inbound.compid)
-            for sysid, compid in self.cfg.command_senders
+            inbound.sysid == sysid and compid in (0, inbound.compid) for sysid, compid in senders
         )
+
+    def _from_edge(self, inbound: Inbound) -> bool:
+        return self._listed(inbound, self.cfg.command_senders)
 
     def _on_attitude_target(self, msg: SetAttitudeTarget, inbound: Inbound) -> None:
         t_rx_s = self._mono_to_sim_s(inbound.t_rx_ns)
@@ -418,7 +670,10 @@ class VehicleServer:
         reason = None if from_edge else "unknown_sender"
         if reason is None:
             reason = check_attitude_command(msg, self.cfg)
-        if reason is None:
+        vehicle_clock = from_edge and self._listed(inbound, self.cfg.vehicle_clock_senders)
+        if reason is None and vehicle_clock:
+            # Only senders that stamp with our clock can be checked for staleness; the rest
+            # (MAVSDK: its own boot time) are guarded by the arrival-time link timeout alone.
             age_s = t_rx_s - msg.time_boot_ms / 1000.0
             if age_s > self.fs_cfg.max_command_age_s:
                 reason = "stale"
@@ -438,7 +693,15 @@ class VehicleServer:
             return
         self.invalid_streak = 0
         norm = math.sqrt(sum(c * c for c in msg.q_ned))
-        self.cmd_q = tuple(c / norm for c in msg.q_ned)
+        q = tuple(c / norm for c in msg.q_ned)
+        self.pending_cmd = (q, float(msg.thrust_norm), t_rx_s)
+        # The edge flies unless a ground station asked for an onboard mode; anyone else only
+        # once it has selected OFFBOARD (as on PX4). Others' setpoints are kept, not flown.
+        req = self.requested
+        if not (req is Requested.OFFBOARD or (req is Requested.NONE and vehicle_clock)):
+            self.counters.refuse("not_offboard")
+            return
+        self.cmd_q = q
         self.cmd_thrust = float(msg.thrust_norm)
         self.cmd_state_stamp_ms = msg.time_boot_ms
         self._cmd_arrived = True
@@ -453,38 +716,68 @@ class VehicleServer:
                 "q_ned": self.cmd_q,
                 "thrust_norm": self.cmd_thrust,
                 # The whole loop on the vehicle's own clock: state stamp -> this command applied.
-                "L_total_ms": t_rx_s * 1000.0 - msg.time_boot_ms,
+                "L_total_ms": t_rx_s * 1000.0 - msg.time_boot_ms if vehicle_clock else None,
             },
             publish_time_ns=int(t_rx_s * 1e9),
         )
 
-    def _on_command_long(self, msg: CommandLong, inbound: Inbound) -> None:
-        if msg.target_system not in (0, self.cfg.system_id):
-            self.counters.refuse("wrong_target")
+    def _on_command(
+        self,
+        command: int,
+        params: tuple[float, ...],
+        msg: CommandLong | CommandInt,
+        inbound: Inbound,
+    ) -> None:
+        """One COMMAND_LONG/COMMAND_INT for us: exactly one COMMAND_ACK, then any reply."""
+        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
+            0,
+            self.cfg.component_id,
+        ):
+            self.counters.refuse("wrong_target")  # another system's or component's
             return
-        if not all(math.isfinite(p) for p in msg.params):
-            self.counters.refuse("non_finite")
-            self.ep.send(
-                CommandAck(msg.command, int(MavResult.DENIED), inbound.sysid, inbound.compid)
-            )
-            return
-        result = MavResult.UNSUPPORTED
-        if msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
-            result = self._arm_disarm(msg.params[0] >= 0.5, msg.params[1] == ARM_DISARM_FORCE_MAGIC)
-        self.ep.send(CommandAck(msg.command, int(result), inbound.sysid, inbound.compid))
+        outcome = commands.handle(self, command, params)
+        if outcome.result is MavResult.UNSUPPORTED:
+            self.counters.refuse("unsupported_command")
+        elif outcome.result is not MavResult.ACCEPTED:
+            self.counters.refuse("command_denied")
+        self.ep.send(CommandAck(command, int(outcome.result), inbound.sysid, inbound.compid))
+        if outcome.reason:
+            self._status(outcome.reason, MAV_SEVERITY_WARNING)
+        for reply in outcome.then:
+            self.ep.send(reply)
 
-    def _arm_disarm(self, arm: bool, force: bool) -> MavResult:
+    def arm_disarm(self, arm: bool, force: bool) -> Outcome:
         if arm:
             if not self.armed and not self.landed and not force:
-                return MavResult.DENIED
+                return denied("arm: not on the ground")
             if not self.armed:
                 self.home_ned = self.state[dynamics.POS].copy()
-            self.armed = True
-            return MavResult.ACCEPTED
+                self.armed = True
+                return accepted(self.home_position())  # PX4 sends the new home on arming
+            return accepted()
         if self.armed and not self.landed and not force:
-            return MavResult.DENIED  # never cut the motors in the air unless forced
+            return denied("disarm: in the air (force needed)")  # never cut motors in flight
         self.armed = False
-        return MavResult.ACCEPTED
+        self.requested = Requested.NONE
+        return accepted()
+
+    def _on_param(self, msg: ParamRequestList | ParamRequestRead | ParamSet) -> None:
+        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
+            0,
+            self.cfg.component_id,
+        ):
+            return
+        settings = params_protocol.Settings(self.cfg, self.fs_cfg)
+        new, replies = params_protocol.handle(msg, settings)
+        if new is not settings:
+            self.cfg, self.fs_cfg = new.vehicle, new.failsafe
+            self.log.log(
+                "/vehicle/param_set",
+                {"t_vehicle_s": self.t_sim_s, "name": msg.param_id, "value": replies[0].value},
+                publish_time_ns=int(self.t_sim_s * 1e9),
+            )
+        for reply in replies:
+            self.ep.send(reply)
 
 
 def serve(server: VehicleServer, max_sim_s: float | None = None) -> None:

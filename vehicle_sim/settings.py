@@ -17,16 +17,29 @@ class VehicleConfig:
     telemetry_rate_hz: float = 50.0  # LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_TARGET
     heartbeat_rate_hz: float = 1.0  # HEARTBEAT (MAVLink expects 1 Hz)
     sys_status_rate_hz: float = 1.0  # SYS_STATUS
+    extended_sys_state_rate_hz: float = 2.0  # EXTENDED_SYS_STATE (landed state), as PX4 streams
     truth_log_rate_hz: float = 100.0  # true state into vehicle.mcap
     seed: int = 0  # seeds wind and sensor noise (both off by default)
     # Who may fly the vehicle: (system id, component id) pairs, component 0 = any. Attitude
-    # targets from anyone else are refused as unknown_sender. Default: the edge's ids.
-    command_senders: tuple[tuple[int, int], ...] = ((255, 191),)
+    # targets from anyone else are refused as unknown_sender. Default: the edge's ids and
+    # MAVSDK's defaults for a ground station (sysid 245, compid 190, MAV_COMP_ID_MISSIONPLANNER).
+    command_senders: tuple[tuple[int, int], ...] = ((255, 191), (245, 190))
+    # Those of command_senders that speak the edge's protocol: SET_ATTITUDE_TARGET.time_boot_ms
+    # is the vehicle stamp of the state the command was computed from, so it is checked against
+    # max_command_age_s (stale / future_stamp), and their commands fly from IDLE without a mode
+    # change. Every other sender is a PX4-style offboard client (MAVSDK, QGroundControl): its
+    # time_boot_ms is its own clock and is not compared with ours, and its setpoints fly only
+    # after DO_SET_MODE OFFBOARD; freshness is then guarded by the arrival-time link timeout.
+    vehicle_clock_senders: tuple[tuple[int, int], ...] = ((255, 191),)
     # MAVLink 2 signing key file (32 bytes raw or 64 hex characters, mode 600); "" = off.
     signing_key_file: str = ""
     # When the process falls further behind wall-clock time than this (a stalled machine), it
     # stops catching up and lets sim time slip instead of running a burst of physics steps.
     max_catchup_s: float = 0.1
+    # Onboard take-off (NAV_TAKEOFF): height above home when the command gives none (PX4's
+    # MIS_TAKEOFF_ALT), and the climb rate of the ramped height target (PX4's MPC_TKO_SPEED).
+    takeoff_alt_m: float = 2.5
+    takeoff_speed_mps: float = 1.0
     params: VehicleParams = field(default_factory=VehicleParams)
     hold: HoldParams = field(default_factory=HoldParams)
     wind: WindConfig = field(default_factory=WindConfig)
@@ -40,11 +53,21 @@ class VehicleConfig:
         check_range("heartbeat_rate_hz", self.heartbeat_rate_hz, 0.2, 10.0, "Hz")
         check_range("sys_status_rate_hz", self.sys_status_rate_hz, 0.1, 10.0, "Hz")
         check_range("truth_log_rate_hz", self.truth_log_rate_hz, 1.0, rate, "Hz")
+        check_range("extended_sys_state_rate_hz", self.extended_sys_state_rate_hz, 0.2, 10.0, "Hz")
         check_range("max_catchup_s", self.max_catchup_s, 0.0, 5.0, "s")
-        object.__setattr__(self, "command_senders", tuple(tuple(s) for s in self.command_senders))
-        for i, pair in enumerate(self.command_senders):
-            if len(pair) != 2 or not (1 <= pair[0] <= 255 and 0 <= pair[1] <= 255):
-                raise ValueError(f"command_senders[{i}] must be [sysid 1..255, compid 0..255]")
+        check_range("takeoff_alt_m", self.takeoff_alt_m, 0.5, 100.0, "m")
+        check_range(
+            "takeoff_speed_mps", self.takeoff_speed_mps, 0.1, self.hold.max_speed_z_mps, "m/s"
+        )
+        for name in ("command_senders", "vehicle_clock_senders"):
+            pairs = tuple(tuple(s) for s in getattr(self, name))
+            object.__setattr__(self, name, pairs)
+            for i, pair in enumerate(pairs):
+                if len(pair) != 2 or not (1 <= pair[0] <= 255 and 0 <= pair[1] <= 255):
+                    raise ValueError(f"{name}[{i}] must be [sysid 1..255, compid 0..255]")
+        for pair in self.vehicle_clock_senders:
+            if pair not in self.command_senders:
+                raise ValueError(f"vehicle_clock_senders {list(pair)} is not in command_senders")
         if abs(self.hold.hover_thrust - self.params.hover_thrust) > 1e-9:
             raise ValueError(
                 f"hold.hover_thrust ({self.hold.hover_thrust}) must equal params.hover_thrust "

@@ -69,6 +69,8 @@ spec:
             - "/secrets/key"
             - "--out"
             - "/data/run"
+            - "--bus-config"
+            - "/config/bus-cluster.toml"
           ports:
             - name: mavlink
               containerPort: 14540
