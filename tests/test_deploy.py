@@ -315,7 +315,8 @@ def test_the_pods_command_lines_fly_here(tmp_path):
         "brake_s = 0.5\nland_speed_mps = 0.8\n"
     )
     edge_args = remap(_pod(deps["edge-vehicle-1"])["containers"][0]["args"])
-    edge_args += ["--mission", str(mission), "--horizon", "20"]
+    # No zenoh router here: the pod's bus is switched off for this local flight.
+    edge_args += ["--mission", str(mission), "--horizon", "20", "--bus", "off"]
     veh = _pod(deps["vehicle-sim-1"])["containers"][0]
     env = dict(
         os.environ,
