@@ -28,12 +28,24 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
     p.add_argument("--duration", type=float, help="cut the trajectory phase to this many seconds")
     p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
-    p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     p.add_argument(
         "--compensation",
         choices=("on", "off"),
         help="delay compensation: the estimator predicts the state at the command's apply time",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="sim time waits for the controller; link delays simulated (repeatable, fast)",
+    )
+    _add_link_args(p)
+
+
+def _add_link_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
+    p.add_argument(
+        "--lockstep-d2-ms", type=float, default=2.0, help="lockstep: the solve time charged, ms"
     )
     for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
         p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
@@ -89,6 +101,10 @@ def _parser() -> argparse.ArgumentParser:
     veh.add_argument("--max-sim-s", type=float, help="stop after this much sim time")
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")
+    veh.add_argument(
+        "--lockstep-rate", type=float, help="lockstep at this control rate (Hz); the link model"
+    )
+    _add_link_args(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
@@ -238,6 +254,7 @@ def _vehicle(args: argparse.Namespace) -> int:
         signing = SigningKey(load_key(key_file), unsigned_allowed=frozenset({0, 111}))
     link = open_link(args.connect, max_batch=64)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
+    lockstep = args.lockstep_rate is not None
     print(
         f"vehicle: sysid {cfg.system_id} on {args.connect}, local UDP port "
         f"{getattr(link, 'local_port', '-')}, signing {signing.fingerprint if signing else 'off'}",
@@ -260,7 +277,20 @@ def _vehicle(args: argparse.Namespace) -> int:
                 "versions": versions(),
             },
         )
-    server = VehicleServer(cfg, fs_cfg, ep, run_log)
+    if lockstep:
+        from vehicle_sim.lockstep import LockstepError, LockstepVehicle
+
+        try:
+            server = LockstepVehicle(
+                cfg, fs_cfg, ep, run_log,
+                control_rate_hz=args.lockstep_rate,
+                link=link_faults_from_args(args),
+                d2_s=args.lockstep_d2_ms / 1000.0,
+            )  # fmt: skip
+        except LockstepError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        server = VehicleServer(cfg, fs_cfg, ep, run_log)
     serve(server, max_sim_s=args.max_sim_s)
     ep.close()
     return 0
@@ -282,7 +312,15 @@ def _edge(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     faults = link_faults_from_args(args)
     link = open_link(args.connect)
-    if faults.enabled:
+    lockstep_delays = None
+    if args.lockstep:
+        # The vehicle simulates the link; we only expect its mean delays.
+        lockstep_delays = (
+            faults.uplink.delay_ms / 1000.0,
+            args.lockstep_d2_ms / 1000.0,
+            faults.downlink.delay_ms / 1000.0,
+        )
+    elif faults.enabled:
         link = FaultyLink(link, faults)
     signing = SigningKey(load_key(args.signing_key)) if args.signing_key else None
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
@@ -294,13 +332,17 @@ def _edge(args: argparse.Namespace) -> int:
             "host": platform.node(),
             "connect": args.connect,
             "duration_cut_s": str(args.duration),
+            "lockstep": str(bool(args.lockstep)).lower(),
             "argv": " ".join(sys.argv),
         },
         "versions": versions(),
     }
     run_log = McapLog(Path(args.out) / "edge.mcap", metadata=metadata) if args.out else None
     bus = _open_bus(args, cfg.target_system)
-    node = EdgeNode(cfg, mission, ep, run_log, cut_s=args.duration, bus=bus, bus_metadata=metadata)
+    node = EdgeNode(
+        cfg, mission, ep, run_log,
+        cut_s=args.duration, bus=bus, bus_metadata=metadata, lockstep_delays_s=lockstep_delays,
+    )  # fmt: skip
 
     def _on_signal(signum: int, _frame: object) -> None:
         node.stop()

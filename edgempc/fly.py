@@ -80,6 +80,19 @@ def fly(args: argparse.Namespace) -> int:
     )
     vehicle_cmd += _opt("--seed", args.seed) + _opt("--signing-key", args.signing_key)
     vehicle_cmd += _opt("--sensor-noise", args.sensor_noise)
+    link_flags = _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
+    for side in ("uplink", "downlink"):
+        for key in ("delay_ms", "jitter_ms", "loss"):
+            flag = f"--{side}-{key.replace('_', '-')}"
+            link_flags += _opt(flag, getattr(args, f"{side}_{key}"))
+    for window in args.blackout or []:
+        link_flags += ["--blackout", window]
+    for spike in args.delay_spike or []:
+        link_flags += ["--delay-spike", spike]
+    link_flags += ["--lockstep-d2-ms", str(args.lockstep_d2_ms)]
+    if args.lockstep:
+        # The vehicle simulates the link in sim time; the edge only needs its expected delays.
+        vehicle_cmd += ["--lockstep-rate", str(ctrl.rate_hz)] + link_flags
     edge_cmd = py + [
         "edge",
         "--connect",
@@ -95,17 +108,9 @@ def fly(args: argparse.Namespace) -> int:
     edge_cmd += _opt("--duration", args.duration) + _opt(
         "--controller-config", args.controller_config
     )
-    edge_cmd += _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
     edge_cmd += _opt("--signing-key", args.signing_key) + _opt("--compensation", args.compensation)
-    for side in ("uplink", "downlink"):
-        for key in ("delay_ms", "jitter_ms", "loss"):
-            flag = f"--{side}-{key.replace('_', '-')}"
-            edge_cmd += _opt(flag, getattr(args, f"{side}_{key}"))
-    for window in args.blackout or []:
-        edge_cmd += ["--blackout", window]
     edge_cmd += _opt("--bus", args.bus) + _opt("--bus-config", args.bus_config)
-    for spike in args.delay_spike or []:
-        edge_cmd += ["--delay-spike", spike]
+    edge_cmd += link_flags + (["--lockstep"] if args.lockstep else [])
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
     with (run_dir / "vehicle.log").open("w") as vlog:

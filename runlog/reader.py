@@ -33,6 +33,8 @@ def read_log(path: str | Path) -> RunLog:
     path = Path(path)
     if not path.exists():
         raise LogError(f"{path}: no such log file")
+    if path.stat().st_size == 0:
+        raise LogError(f"{path}: empty file (its writer died before writing anything?)")
     out = RunLog(path)
     channels: dict[int, Channel] = {}
     with path.open("rb") as fh:

@@ -343,13 +343,19 @@ def test_wind_and_noise_are_exactly_zero_by_default():
         np.testing.assert_array_equal(qn, q)
 
 
-def test_random_stream_consumption_does_not_depend_on_config():
-    on_rng, off_rng = np.random.default_rng(5), np.random.default_rng(5)
-    on_w = WindModel(WindConfig(sigma_mps=(1.0, 1.0, 0.5)), on_rng)
-    on_n = SensorNoise(SensorNoiseConfig(0.1, 0.05, 0.01), on_rng)
-    off_w, off_n = WindModel(WindConfig(), off_rng), SensorNoise(SensorNoiseConfig(), off_rng)
+def test_calm_wind_draws_nothing_and_noise_draws_the_same_on_or_off():
+    rng = np.random.default_rng(5)
+    before = rng.bit_generator.state
+    calm = WindModel(WindConfig(mean_ned=(1.0, 0.0, 0.0)), rng)
     for _ in range(10):
-        on_w.step(0.01), off_w.step(0.01)
+        np.testing.assert_array_equal(calm.step(0.01), [1.0, 0.0, 0.0])
+    assert rng.bit_generator.state == before  # the physics loop pays nothing for no wind
+    on_rng, off_rng = np.random.default_rng(5), np.random.default_rng(5)
+    on_n, off_n = (
+        SensorNoise(SensorNoiseConfig(0.1, 0.05, 0.01), on_rng),
+        SensorNoise(SensorNoiseConfig(), off_rng),
+    )
+    for _ in range(10):
         on_n.sample(), off_n.sample()
     assert on_rng.bit_generator.state == off_rng.bit_generator.state
 

@@ -73,6 +73,7 @@ class WindModel:
         self._rng = rng
         self._gust = np.zeros(3)
         self._mean = np.asarray(config.mean_ned, dtype=float)
+        self._calm = not any(config.sigma_mps)
 
     @property
     def wind_ned(self) -> np.ndarray:
@@ -80,7 +81,13 @@ class WindModel:
         return self._mean + self._gust
 
     def step(self, dt: float) -> np.ndarray:
-        """Advance by ``dt`` and return the new wind velocity in NED, m/s."""
+        """Advance by ``dt`` and return the new wind velocity in NED, m/s.
+
+        With no gusts configured nothing is drawn: give each random source its own generator
+        (``Generator.spawn``), so that switching one off cannot shift another's stream.
+        """
+        if self._calm:
+            return self._mean
         self._gust = wind_gust_step(self._gust, self.config, dt, self._rng)
         return self.wind_ned
 

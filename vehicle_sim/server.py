@@ -151,9 +151,10 @@ class VehicleServer:
         self.log = run_log or NullLog()
         self.p = cfg.params
         self.dt_s = 1.0 / self.p.physics_rate_hz
-        rng = np.random.default_rng(cfg.seed)
-        self.wind = WindModel(cfg.wind, rng)
-        self.noise = SensorNoise(cfg.noise, rng)
+        # One generator per random source, so switching one off cannot shift another's stream.
+        wind_rng, noise_rng = np.random.default_rng(cfg.seed).spawn(2)
+        self.wind = WindModel(cfg.wind, wind_rng)
+        self.noise = SensorNoise(cfg.noise, noise_rng)
         self.state = dynamics.make_state()
         self.landed = True
         self.armed = False

@@ -1,0 +1,176 @@
+"""The vehicle in lockstep: sim time advances one control period at a time, and only once the
+edge has answered the state it was sent, as PX4 and Gazebo lockstep do.
+
+Same process, same MAVLink, same failsafe; what changes is time. Nothing is paced to the wall
+clock, and the link's delays (d1, d2, d_down) and losses are simulated in sim time from the
+configured link model (`mavlink_bridge.faults.SimulatedLink`), so a run is repeatable for a
+given seed and runs as fast as the two processes can compute:
+
+    at t_k:  d1 <- link model;  send the state of t_k - d1 (stamped with that time)
+             wait for the edge's command computed from that stamp (wall time, bounded)
+             d_down <- link model;  the command takes effect at t_k + d2 + d_down
+    then:    physics from t_k to t_k+1, applying commands at their effect times
+
+Before arming, sim time stands still at 0 while the vehicle answers requests (arming, clock
+sync, parameters) and repeats its telemetry on the wall clock, so the edge can connect.
+"""
+
+from __future__ import annotations
+
+import collections
+import heapq
+import itertools
+import time
+
+import numpy as np
+
+from mavlink_bridge import frames
+from mavlink_bridge.faults import LinkFaults, SimulatedLink
+from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAttitudeTarget
+from vehicle_sim import dynamics
+from vehicle_sim.server import VehicleServer
+
+
+class LockstepError(ValueError):
+    pass
+
+
+class LockstepVehicle(VehicleServer):
+    def __init__(
+        self,
+        *args,
+        control_rate_hz: float,
+        link: LinkFaults | None = None,
+        d2_s: float = 0.002,
+        answer_timeout_s: float = 10.0,
+        **kwargs,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        per = self.p.physics_rate_hz / control_rate_hz
+        if abs(per - round(per)) > 1e-9:
+            raise LockstepError(
+                f"lockstep needs the physics rate ({self.p.physics_rate_hz:g} Hz) to be a whole "
+                f"multiple of the control rate ({control_rate_hz:g} Hz)"
+            )
+        self.steps_per_period = round(per)
+        self.link = SimulatedLink(link or LinkFaults())
+        self.d2_s = d2_s  # the solve time the model charges (the real one costs no sim time)
+        self.answer_timeout_s = answer_timeout_s
+        self._history: collections.deque = collections.deque(maxlen=int(4 * self.p.physics_rate_hz))
+        self._pending: list = []  # (t_effect_s, order, inbound): commands in flight
+        self._order = itertools.count()
+        self._rx_s = 0.0  # the simulated arrival time of what _handle is processing now
+        self.unanswered = 0  # states the edge did not answer within answer_timeout_s
+
+    # The base class stamps arrivals from the wall clock; here they arrive when the model says.
+    def _mono_to_sim_s(self, t_mono_ns: int) -> float:
+        return self._rx_s
+
+    def _emit(self, k: int) -> None:
+        """Logs and heartbeats on sim time; states go out only once per control period."""
+        if self._rate_due(k, self.cfg.truth_log_rate_hz):
+            self._log_truth()
+        if self._rate_due(k, self.cfg.heartbeat_rate_hz):
+            self._send_heartbeat()
+        if self._rate_due(k, 1.0):
+            self._log_counters()
+
+    def _log_truth(self) -> None:
+        s = self.state
+        self.log.log(
+            "/vehicle/truth",
+            {
+                "t_vehicle_s": self.t_sim_s,
+                "pos_ned_m": s[dynamics.POS],
+                "vel_ned_mps": s[dynamics.VEL],
+                "q_ned": s[dynamics.QUAT],
+                "rpy_ned_rad": list(frames.quat_to_euler(s[dynamics.QUAT])),
+                "omega_frd_radps": s[dynamics.OMEGA],
+                "thrust_norm": float(s[dynamics.THRUST]),
+                "thrust_cmd_norm": self.applied_thrust,
+                "landed": self.landed,
+                "mode": self.fs.mode.value,
+            },
+            publish_time_ns=int(round(self.t_sim_s * 1e9)),
+        )
+
+    def _send_state(self, t_state_s: float, state: np.ndarray) -> int:
+        stamp_ms = int(round(t_state_s * 1000))
+        p, v, q = self.noise.apply(state[dynamics.POS], state[dynamics.VEL], state[dynamics.QUAT])
+        roll, pitch, yaw = frames.quat_to_euler(q)
+        self.ep.send(LocalPositionNed(stamp_ms, tuple(p), tuple(v)))
+        self.ep.send(Attitude(stamp_ms, roll, pitch, yaw, tuple(state[dynamics.OMEGA])))
+        return stamp_ms
+
+    def _state_at(self, t_s: float) -> tuple[float, np.ndarray]:
+        """The newest recorded state no later than t_s (the physics grid's resolution)."""
+        for t, x in reversed(self._history):
+            if t <= t_s + 1e-9:
+                return t, x
+        return self._history[0]
+
+    # ---- the loop ------------------------------------------------------------------------
+    def run(self, max_sim_s: float | None = None) -> None:
+        self._log_clock("boot")
+        self._history.append((0.0, self.state.copy()))
+        next_hb = time.monotonic()
+        while not self._stop.is_set():
+            if not self.armed:
+                next_hb = self._preflight(next_hb)
+                continue
+            self._period()
+            if max_sim_s is not None and self.t_sim_s >= max_sim_s:
+                break
+        self._log_counters()
+        self.log.close()
+
+    def _preflight(self, next_hb: float) -> float:
+        """Disarmed: time stands still; answer requests, repeat telemetry on the wall clock."""
+        self._rx_s = self.t_sim_s
+        for inbound in self.ep.poll(0.02):
+            self._handle(inbound)
+        self._update_failsafe(self.t_sim_s)
+        if time.monotonic() >= next_hb:
+            self._send_heartbeat()
+            self._send_state(self.t_sim_s, self.state)
+            next_hb = time.monotonic() + 0.1
+        return next_hb
+
+    def _period(self) -> None:
+        t_k = self.t_sim_s
+        d1 = self.link.uplink_delay_s(t_k)
+        if d1 is not None:
+            t_state, state = self._state_at(t_k - d1)
+            stamp_ms = self._send_state(t_state, state)
+            answer = self._wait_answer(stamp_ms, t_k)
+            if answer is not None:
+                d_down = self.link.downlink_delay_s(t_k + self.d2_s)
+                if d_down is not None:
+                    t_effect = t_k + self.d2_s + d_down
+                    heapq.heappush(self._pending, (t_effect, next(self._order), answer))
+        for _ in range(self.steps_per_period):
+            t = self.t_sim_s
+            while self._pending and self._pending[0][0] <= t + 1e-9:
+                t_effect, _, inbound = heapq.heappop(self._pending)
+                self._rx_s = t_effect
+                self._handle(inbound)
+            self._rx_s = t
+            self._tick()
+            self._history.append((self.t_sim_s, self.state.copy()))
+            if not self.armed:
+                return
+
+    def _wait_answer(self, stamp_ms: int, t_k: float) -> Inbound | None:
+        """The edge's command for this state; other messages are handled as they come."""
+        deadline = time.monotonic() + self.answer_timeout_s
+        while not self._stop.is_set() and (left := deadline - time.monotonic()) > 0:
+            for inbound in self.ep.poll(min(left, 0.05)):
+                msg = inbound.msg
+                if isinstance(msg, SetAttitudeTarget) and msg.time_boot_ms == stamp_ms:
+                    return inbound
+                self._rx_s = t_k
+                self._handle(inbound)  # commands, clock sync, late answers (refused as stale)
+                if not self.armed:
+                    return None
+        self.unanswered += 1
+        return None
