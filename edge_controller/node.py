@@ -441,7 +441,8 @@ class EdgeNode:
             self._pump(0.05)
             pos, att = self.pos, self.att
             stamp = pos.msg.time_boot_ms
-            if stamp == last_stamp or att.msg.time_boot_ms != stamp:
+            # Stamp 0 is the vehicle's pre-flight telemetry: lockstep states start after it.
+            if stamp in (last_stamp, 0) or att.msg.time_boot_ms != stamp:
                 if time.monotonic() > deadline:
                     self.result.reason = (
                         f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
@@ -574,19 +575,40 @@ class EdgeNode:
         return None
 
     def _settle_and_disarm(self) -> None:
-        """Motors to idle on the ground, then disarm (the vehicle refuses a disarm in the air)."""
+        """Motors to idle on the ground for settle_s, then disarm (the vehicle refuses a disarm
+        in the air). In lockstep the settling is counted in the vehicle's states, not on our
+        clock, so that a run stays repeatable to the end."""
+        settle_s = 0.3
         level_q = tuple(frames.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
-        end = time.monotonic_ns() + 300_000_000
-        while time.monotonic_ns() < end and not self._stop.is_set():
-            stamp = self.pos.msg.time_boot_ms if self.pos else 0
+
+        def idle(stamp_ms: int) -> None:
             self.ep.send(
                 SetAttitudeTarget(
-                    stamp,
+                    stamp_ms,
                     level_q,
                     0.0,
                     target_system=self.cfg.target_system,
                     target_component=self.cfg.target_component,
                 )
             )
-            self._pump_until(time.monotonic_ns() + self.period_ns)
+
+        if self.lockstep_delays_s is not None:
+            first = last = self.pos.msg.time_boot_ms
+            idle(last)
+            end = time.monotonic() + 10.0
+            while (
+                last < first + settle_s * 1000
+                and time.monotonic() < end
+                and not self._stop.is_set()
+            ):
+                self._pump(0.05)
+                stamp = self.pos.msg.time_boot_ms
+                if stamp != last and self.att.msg.time_boot_ms == stamp:
+                    last = stamp
+                    idle(stamp)
+        else:
+            end = time.monotonic_ns() + int(settle_s * 1e9)
+            while time.monotonic_ns() < end and not self._stop.is_set():
+                idle(self.pos.msg.time_boot_ms if self.pos else 0)
+                self._pump_until(time.monotonic_ns() + self.period_ns)
         self._command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming")

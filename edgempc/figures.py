@@ -47,7 +47,8 @@ def axes_and_error(t, p, r) -> Figure:
 def latency_per_step(lat: LatencySeries) -> Figure:
     fig, axes = plt.subplots(2, 1, figsize=(10, 6))
     axes[0].plot(lat.t_command_vehicle_s, lat.L_total, ".", ms=2, label="L_total")
-    axes[0].plot(lat.t_command_vehicle_s, lat.d_down, ".", ms=2, label="d_down")
+    if lat.d_down.size == lat.t_command_vehicle_s.size:  # (not measured in lockstep)
+        axes[0].plot(lat.t_command_vehicle_s, lat.d_down, ".", ms=2, label="d_down")
     axes[0].set_xlabel("vehicle time [s]")
     axes[0].set_ylabel("latency per command [ms]")
     axes[0].legend(loc="upper right")

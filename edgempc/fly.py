@@ -15,6 +15,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from configs.loader import ConfigError
 from edge_controller.missions import load_mission
 from edgempc.settings_io import controller_config, failsafe_config, vehicle_config
 
@@ -52,7 +53,13 @@ def fly(args: argparse.Namespace) -> int:
     ctrl = controller_config(
         args.controller_config, args.horizon, args.rate, args.solver, on_off(args.compensation)
     )
-    vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
+    vcfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
+    per = vcfg.params.physics_rate_hz / ctrl.rate_hz
+    if args.lockstep and abs(per - round(per)) > 1e-9:
+        raise ConfigError(
+            f"--lockstep needs the physics rate ({vcfg.params.physics_rate_hz:g} Hz) to be a whole "
+            f"multiple of the control rate ({ctrl.rate_hz:g} Hz)"
+        )
     failsafe_config(args.failsafe_config)
     load_mission(args.mission)
     from edgempc.cli import link_faults_from_args

@@ -7,6 +7,7 @@ during the trajectory phase only.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -195,6 +196,11 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if commands:
         clock = latency.clock_info(vehicle, edge)
         lat = latency.latency_series(vehicle, edge, clock)
+        if summary["lockstep"]:
+            # Sim time and wall time are unrelated here: d1 and d_down were simulated (the
+            # link model), not measured; L_total and the interval are on the vehicle's clock.
+            lat.d1 = lat.d_down = lat.identity_error = np.array([])
+            clock = dataclasses.replace(clock, source="lockstep: delays simulated, not measured")
         summary["latency_ms"] = latency.latency_table(lat)
         ts = clock.timesync_offset_ms
         summary["clock"] = {
@@ -205,7 +211,7 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             "timesync_error_ms": None if ts is None else ts - clock.offset_ns / 1e6,
         }
         ident = lat.identity_error
-        summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else None
+        summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)
     series["latency"] = lat
     return summary, series

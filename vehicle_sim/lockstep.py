@@ -94,9 +94,11 @@ class LockstepVehicle(VehicleServer):
             publish_time_ns=int(round(self.t_sim_s * 1e9)),
         )
 
-    def _send_state(self, t_state_s: float, state: np.ndarray) -> int:
+    def _send_state(self, t_state_s: float, state: np.ndarray, noisy: bool = True) -> int:
         stamp_ms = int(round(t_state_s * 1000))
-        p, v, q = self.noise.apply(state[dynamics.POS], state[dynamics.VEL], state[dynamics.QUAT])
+        p, v, q = state[dynamics.POS], state[dynamics.VEL], state[dynamics.QUAT]
+        if noisy:  # pre-flight repeats on the wall clock must not consume the noise stream
+            p, v, q = self.noise.apply(p, v, q)
         roll, pitch, yaw = frames.quat_to_euler(q)
         self.ep.send(LocalPositionNed(stamp_ms, tuple(p), tuple(v)))
         self.ep.send(Attitude(stamp_ms, roll, pitch, yaw, tuple(state[dynamics.OMEGA])))
@@ -132,15 +134,21 @@ class LockstepVehicle(VehicleServer):
         self._update_failsafe(self.t_sim_s)
         if time.monotonic() >= next_hb:
             self._send_heartbeat()
-            self._send_state(self.t_sim_s, self.state)
+            self._send_state(self.t_sim_s, self.state, noisy=False)
             next_hb = time.monotonic() + 0.1
         return next_hb
 
     def _period(self) -> None:
+        """Physics over one control period, then the exchange at its end. Pre-flight telemetry
+        is stamped 0 (time stands still before arming); flight states never are: the first is
+        at least one physics step in, so the edge can tell the two apart."""
+        self._advance()
+        if not self.armed:
+            return
         t_k = self.t_sim_s
         d1 = self.link.uplink_delay_s(t_k)
         if d1 is not None:
-            t_state, state = self._state_at(t_k - d1)
+            t_state, state = self._state_at(max(self.dt_s, t_k - d1))
             stamp_ms = self._send_state(t_state, state)
             answer = self._wait_answer(stamp_ms, t_k)
             if answer is not None:
@@ -148,6 +156,8 @@ class LockstepVehicle(VehicleServer):
                 if d_down is not None:
                     t_effect = t_k + self.d2_s + d_down
                     heapq.heappush(self._pending, (t_effect, next(self._order), answer))
+
+    def _advance(self) -> None:
         for _ in range(self.steps_per_period):
             t = self.t_sim_s
             while self._pending and self._pending[0][0] <= t + 1e-9:
