@@ -32,6 +32,9 @@ from mavlink_bridge import frames
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_MAIN_MODE_OFFBOARD,
     Attitude,
     CommandAck,
     CommandLong,
@@ -42,6 +45,7 @@ from mavlink_bridge.messages import (
     SetAttitudeTarget,
     StatusText,
     Timesync,
+    px4_main_mode,
 )
 from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from runlog.writer import McapLog, NullLog
@@ -109,6 +113,7 @@ class EdgeNode:
         self.heartbeat: Heartbeat | None = None
         self.heartbeat_rx_ns = 0
         self._armed_ns: int | None = None  # when our arm command was accepted
+        self._out_of_offboard_ns = 0  # since when the vehicle's heartbeat shows another mode
         self.acks: list[CommandAck] = []
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
@@ -279,6 +284,7 @@ class EdgeNode:
         )
         self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming")
         self._armed_ns = time.monotonic_ns()
+        self._request_offboard()
         self.progress("edge: armed; taking off")
         pos = self.pos.msg
         start_m = frames.ned_to_model_vec(pos.pos_ned_m)
@@ -415,6 +421,15 @@ class EdgeNode:
                 # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
                 self.result.reason = "the vehicle disarmed (its failsafe or a ground station)"
                 return False
+            if hb_after_arm and px4_main_mode(self.heartbeat.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
+                self._out_of_offboard_ns = self._out_of_offboard_ns or now
+                if now - self._out_of_offboard_ns > self.cfg.offboard_wait_s * 1e9:
+                    self.result.reason = (
+                        f"the vehicle left OFFBOARD for {self.cfg.offboard_wait_s} s"
+                    )
+                    return False
+            else:
+                self._out_of_offboard_ns = 0
             quiet_ns = now - self.pos.t_rx_ns
             if quiet_ns > self.cfg.vehicle_lost_s * 1e9:
                 self.result.reason = f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
@@ -573,6 +588,37 @@ class EdgeNode:
                 publish_time_ns=t_send,
             )
         return None
+
+    def _request_offboard(self) -> None:
+        """The PX4 offboard handshake: stream idle setpoints first, then ask for OFFBOARD with
+        DO_SET_MODE and wait for its ACK. A vehicle that flies edge commands without it (ours
+        does, for the sender it knows) accepts the request all the same."""
+        if self.lockstep_delays_s is not None:
+            return  # in lockstep nothing streams on the wall clock
+        level_q = tuple(frames.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
+        end = time.monotonic_ns() + int(self.cfg.offboard_prestream_s * 1e9)
+        while time.monotonic_ns() < end and not self._stop.is_set():
+            self.ep.send(
+                SetAttitudeTarget(
+                    self.pos.msg.time_boot_ms,
+                    level_q,
+                    0.0,
+                    target_system=self.cfg.target_system,
+                    target_component=self.cfg.target_component,
+                )
+            )
+            self._pump_until(time.monotonic_ns() + self.period_ns)
+        params = (
+            float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(PX4_MAIN_MODE_OFFBOARD),
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        self._command(MAV_CMD_DO_SET_MODE, params, "OFFBOARD mode")
+        self.progress("edge: vehicle in OFFBOARD")
 
     def _settle_and_disarm(self) -> None:
         """Motors to idle on the ground for settle_s, then disarm (the vehicle refuses a disarm

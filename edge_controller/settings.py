@@ -24,6 +24,11 @@ class ControllerConfig:
     state_timeout_s: float = 0.3  # a state older than this is not flown on (the vehicle holds)
     timesync_rate_hz: float = 2.0  # TIMESYNC requests during flight
     vehicle_lost_s: float = 60.0  # no state for this long: the edge gives the flight up
+    # PX4 offboard: setpoints stream this long before OFFBOARD is requested (PX4 wants them
+    # first), and out of OFFBOARD this long (a pilot took over, or an autopilot failsafe that
+    # does not hand back) the edge stops. Longer than our vehicle's own hold, which hands back.
+    offboard_prestream_s: float = 0.5
+    offboard_wait_s: float = 12.0
     landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
     model: ModelParams = field(default_factory=ModelParams)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -40,4 +45,6 @@ class ControllerConfig:
         check_range("state_timeout_s", self.state_timeout_s, 0.02, 5.0, "s")
         check_range("timesync_rate_hz", self.timesync_rate_hz, 0.1, 50.0, "Hz")
         check_range("vehicle_lost_s", self.vehicle_lost_s, 1.0, 3600.0, "s")
+        check_range("offboard_prestream_s", self.offboard_prestream_s, 0.0, 10.0, "s")
+        check_range("offboard_wait_s", self.offboard_wait_s, 0.5, 3600.0, "s")
         check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")

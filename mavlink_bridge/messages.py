@@ -29,6 +29,14 @@ MAV_STATE_CRITICAL = 5
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
+# PX4's custom_mode: main mode in bits 16-23, sub mode in bits 24-31. OFFBOARD is main mode 6.
+PX4_MAIN_MODE_OFFBOARD = 6
+
+
+def px4_main_mode(custom_mode: int) -> int:
+    return (custom_mode >> 16) & 0xFF
+
+
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_GET_HOME_POSITION = 410  # deprecated in favour of REQUEST_MESSAGE, still sent by some GCSs
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
