@@ -184,20 +184,11 @@ def main(argv: list[str] | None = None) -> int:
                 summary = write_report(Path(args.run))
                 print(json.dumps(summary, indent=2))
                 return 0
-    except ConfigError as exc:
-        print(f"edgempc: config error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except ConnectionError as exc:
-        print(f"edgempc: connection error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except BusError as exc:
-        print(f"edgempc: bus error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except LogError as exc:
-        print(f"edgempc: log error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except SigningError as exc:
-        print(f"edgempc: signing error: {exc}", file=sys.stderr)
+    except (ConfigError, ConnectionError, BusError, LogError, SigningError) as exc:
+        # What the user can fix (a setting, an address, a key file, a log): a message, no trace.
+        kind = {ConfigError: "config", BusError: "bus", LogError: "log", SigningError: "signing"}
+        name = next((v for k, v in kind.items() if isinstance(exc, k)), "connection")
+        print(f"edgempc: {name} error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     return 1
 
