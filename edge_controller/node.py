@@ -478,6 +478,7 @@ class EdgeNode:
         """One control step on the latest state. `t_x0` is the vehicle time the command is
         expected to take effect; `send_time_vehicle(t_send_ns)` maps our send time onto the
         vehicle clock. Returns True when landed, False to give up, None to go on."""
+        t_step_ns = time.monotonic_ns()
         self._bus_tick()
         mission, t0 = self._mission, self._t0
         pos_in, att_in = self.pos, self.att
@@ -565,6 +566,8 @@ class EdgeNode:
                 "t_state_rx_ns": pos_in.t_rx_ns,
                 "t_send_ns": t_send,
                 "seq": self.ep.codec.last_seq,
+                # The whole previous control step, logging and bus publishing included.
+                "prev_step_ms": self._last_step_ns / 1e6,
             },
             publish_time_ns=t_send,
         )
