@@ -114,6 +114,7 @@ class EdgeNode:
         self.heartbeat_rx_ns = 0
         self._armed_ns: int | None = None  # when our arm command was accepted
         self._out_of_offboard_ns = 0  # since when the vehicle's heartbeat shows another mode
+        self._last_step_ns = 0  # how long the previous control step took, all of it
         self.acks: list[CommandAck] = []
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
@@ -590,6 +591,7 @@ class EdgeNode:
                 },
                 publish_time_ns=t_send,
             )
+        self._last_step_ns = time.monotonic_ns() - t_step_ns
         return None
 
     def _request_offboard(self) -> None:
