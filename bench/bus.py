@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     samples: dict[str, list[np.ndarray]] = {"off": [], "on": []}
+    steps: dict[str, list[np.ndarray]] = {"off": [], "on": []}
     for i in range(args.pairs):
         for mode in ("off", "on") if i % 2 == 0 else ("on", "off"):
             print(f"pair {i + 1}/{args.pairs}: bus {mode}", file=sys.stderr, flush=True)
@@ -47,22 +48,29 @@ def main(argv: list[str] | None = None) -> int:
             fly_cell(run, "--duration", str(args.seconds), "--bus", mode, "--bus-config", str(bus))
             v, e = read_log(run / "vehicle.mcap"), read_log(run / "edge.mcap")
             samples[mode].append(latency_series(v, e, clock_info(v, e)).L_total)
+            steps[mode].append(np.array([c["prev_step_ms"] for c in e.topic("/edge/command")][2:]))
     rows = {}
-    for mode, arrays in samples.items():
-        a = np.concatenate(arrays)
+    for mode in ("off", "on"):
+        a, b = np.concatenate(samples[mode]), np.concatenate(steps[mode])
         rows[mode] = {
             "n": int(a.size),
-            "median_ms": float(np.median(a)),
-            "p99_ms": float(np.percentile(a, 99)),
+            "L_total_median_ms": float(np.median(a)),
+            "L_total_p99_ms": float(np.percentile(a, 99)),
+            "step_median_ms": float(np.median(b)),
+            "step_p99_ms": float(np.percentile(b, 99)),
         }
-    d99 = rows["on"]["p99_ms"] - rows["off"]["p99_ms"]
-    d50 = rows["on"]["median_ms"] - rows["off"]["median_ms"]
-    print(f"{'bus':>4} {'n':>7} {'L_total median ms':>18} {'L_total p99 ms':>15}")
+    keys = ("L_total_median_ms", "L_total_p99_ms", "step_median_ms", "step_p99_ms")
+    print(f"{'bus':>4} {'n':>7} " + " ".join(f"{k:>18}" for k in keys))
     for mode, r in rows.items():
-        print(f"{mode:>4} {r['n']:>7} {r['median_ms']:>18.3f} {r['p99_ms']:>15.3f}")
-    print(f"on - off: median {d50:+.3f} ms, p99 {d99:+.3f} ms (target: p99 grows < 0.2 ms)")
+        print(f"{mode:>4} {r['n']:>7} " + " ".join(f"{r[k]:>18.3f}" for k in keys))
+    growth = {k: rows["on"][k] - rows["off"][k] for k in keys}
+    print("on - off: " + ", ".join(f"{k} {v:+.3f}" for k, v in growth.items()))
+    print(
+        "L_total includes the wait for the control tick, whose phase against the telemetry is"
+        " random per flight; the control step itself (receive..publish) is the cost the bus adds."
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "p99_growth_ms": d99}, indent=2))
+        Path(args.json).write_text(json.dumps({"rows": rows, "growth_ms": growth}, indent=2))
     return 0
 
 
