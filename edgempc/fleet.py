@@ -387,7 +387,13 @@ _EDGE_OWN = {
     "controller_config",
     "seed",
 }
-_VEHICLE_OWN = {"connect", "out", "vehicle_config", "seed", "max_sim_s"}
+# The vehicle's link-model flags serve lockstep only, which a fleet does not fly: the link
+# faults are applied on each edge's side of its link, as in `fly`.
+_VEHICLE_LINK = {"link_config", "lockstep_rate", "lockstep_d2_ms", "blackout", "delay_spike"}
+_VEHICLE_LINK |= {
+    f"{side}_{k}" for side in ("uplink", "downlink") for k in ("delay_ms", "jitter_ms", "loss")
+}
+_VEHICLE_OWN = {"connect", "out", "vehicle_config", "seed", "max_sim_s"} | _VEHICLE_LINK
 
 
 def _passthrough(args: argparse.Namespace, command: str, own: set[str]) -> list[str]:
@@ -426,6 +432,10 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
     from edgempc.settings_io import controller_config, failsafe_config, vehicle_config
 
     k = int(args.vehicles)
+    if getattr(args, "lockstep", False):
+        from configs.loader import ConfigError
+
+        raise ConfigError("--vehicles with --lockstep is not supported: fly the fleet in real time")
     if not 1 <= k <= MAX_VEHICLES:
         from configs.loader import ConfigError
 
