@@ -28,6 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="runs/bench_compensation")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument(
+        "--failsafe-config",
+        help="failsafe TOML: with 100 ms each way commands arrive > 0.2 s old, which the default"
+        " max_command_age_s refuses as stale",
+    )
     args = ap.parse_args(argv)
     rows = []
     t_start = time.monotonic()
@@ -44,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                 "--mission", args.mission, "--duration", str(args.seconds),
                 "--uplink-delay-ms", str(delay), "--downlink-delay-ms", str(delay),
                 "--sensor-noise", "on", "--compensation", comp, "--seed", str(args.seed),
+                *(["--failsafe-config", args.failsafe_config] if args.failsafe_config else []),
             )  # fmt: skip
             t = s.get("tracking", {})
             row[comp] = {

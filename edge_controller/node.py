@@ -580,7 +580,7 @@ class EdgeNode:
         )
         self._n_logged += 1
         if self._n_logged % self.prediction_log_every == 0:
-            self._record(
+            self.log.log(
                 "/edge/prediction",
                 {
                     "time_boot_ms": pos.time_boot_ms,
@@ -591,6 +591,18 @@ class EdgeNode:
                 },
                 publish_time_ns=t_send,
             )
+            if self.bus is not None:
+                # On the bus only the planned path: the whole plan is some 15 kB of JSON, and
+                # encoding it holds the interpreter long enough to show in the control step.
+                self.bus.publish(
+                    "prediction",
+                    {
+                        "time_boot_ms": pos.time_boot_ms,
+                        "dt_pred_s": self.mpc.settings.dt_pred_s,
+                        "p_plan_m": np.round(res.x_plan[:, :3], 4),
+                    },
+                    t_send,
+                )
         self._last_step_ns = time.monotonic_ns() - t_step_ns
         return None
 

@@ -71,6 +71,16 @@ class ClockInfo:
     source: str  # "shared_monotonic" | "timesync"
     rtt_ms_median: float
     timesync_offset_ms: float | None  # TIMESYNC's estimate, beside the exact one
+    # (vehicle time from which it holds, offset): the vehicle lets its clock slip when the host
+    # stalls it, so on a shared clock the offset is piecewise constant.
+    steps: tuple[tuple[float, int], ...] = ()
+
+    def offset_at(self, t_vehicle_s: float) -> int:
+        off = self.offset_ns
+        for t_from, step_off in self.steps:
+            if t_vehicle_s >= t_from:
+                off = step_off
+        return off
 
 
 @dataclass
@@ -105,12 +115,9 @@ def clock_info(vehicle: RunLog, edge: RunLog) -> ClockInfo:
     )
     clocks = vehicle.topic("/vehicle/clock")
     if same_host and clocks:
-        boot = clocks[-1][
-            "boot_mono_ns"
-        ]  # slips are rare; the last mapping covers the flight's end
-        exact = -int(boot)
+        steps = tuple(sorted((c["t_vehicle_s"], -int(c["boot_mono_ns"])) for c in clocks))
         ts_ms = None if ts_offset is None else ts_offset / 1e6
-        return ClockInfo(exact, "shared_monotonic", rtt_med, ts_ms)
+        return ClockInfo(steps[0][1], "shared_monotonic", rtt_med, ts_ms, steps)
     if ts_offset is None:
         raise ValueError(
             "no TIMESYNC samples in the edge log and no shared clock: cannot map clocks"
@@ -119,9 +126,14 @@ def clock_info(vehicle: RunLog, edge: RunLog) -> ClockInfo:
 
 
 def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySeries:
-    off = clock.offset_ns
+    off = clock.offset_at
     states = edge.topic("/edge/state")
-    d1 = np.array([(s["t_rx_ns"] - (s["time_boot_ms"] * 1_000_000 - off)) / 1e6 for s in states])
+    d1 = np.array(
+        [
+            (s["t_rx_ns"] - (s["time_boot_ms"] * 1_000_000 - off(s["time_boot_ms"] / 1e3))) / 1e6
+            for s in states
+        ]
+    )
     commands = edge.topic("/edge/command")
     # Commands are joined on (state stamp, MAVLink seq): unique, since 256 commands never share a
     # state stamp, and robust to loss and reordering (a duplicate's second copy is ignored).
@@ -135,11 +147,15 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
         v = arrivals.get((c["time_boot_ms"], c.get("seq", -1)))
         if v is None:
             continue  # lost on the way (or refused before logging)
-        dd = (v["t_vehicle_s"] * 1e9 - (c["t_send_ns"] + off)) / 1e6
-        d1c = (c["t_state_rx_ns"] - (c["time_boot_ms"] * 1_000_000 - off)) / 1e6
+        t_state_s = c["time_boot_ms"] / 1e3
+        dd = (v["t_vehicle_s"] * 1e9 - (c["t_send_ns"] + off(v["t_vehicle_s"]))) / 1e6
+        d1c = (c["t_state_rx_ns"] - (c["time_boot_ms"] * 1_000_000 - off(t_state_s))) / 1e6
         d_down.append(dd)
-        l_total.append(v["L_total_ms"])
-        ident.append(abs(d1c + c["d2_ms"] + dd - v["L_total_ms"]))
+        # A command in flight while the vehicle's clock slipped: its own L_total misses the
+        # stall, which the shared clock shows.
+        lt = v["L_total_ms"] + (off(t_state_s) - off(v["t_vehicle_s"])) / 1e6
+        l_total.append(lt)
+        ident.append(abs(d1c + c["d2_ms"] + dd - lt))
         t_cmd.append(v["t_vehicle_s"])
         d1_cmd.append(d1c)
     rx = np.sort(np.array([v["t_vehicle_s"] for v in vehicle.topic("/vehicle/command")]))
