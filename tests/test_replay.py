@@ -9,7 +9,7 @@ import pytest
 
 from edgempc.replay import edge_log, resolve
 from edgempc.settings_io import controller_config
-from runlog.reader import LogError
+from runlog.reader import LogError, read_log
 from tests.closed_loop_util import write_mission
 
 pytestmark = pytest.mark.closed_loop
@@ -59,12 +59,16 @@ def test_foreign_and_truncated_logs_are_named(run, tmp_path):
     cut.write_bytes((run / "edge.mcap").read_bytes()[:200])
     with pytest.raises(LogError, match="truncated MCAP: the file ends after 200 bytes"):
         edge_log(cut)
-    half = tmp_path / "half" / "edge.mcap"
-    half.parent.mkdir()
-    data = (run / "edge.mcap").read_bytes()
-    half.write_bytes(data[: len(data) // 50])
-    with pytest.raises(LogError, match="missing"):
-        edge_log(half)
+    # A log with the run's settings but killed before any command or mission event.
+    from runlog.writer import McapLog
+
+    log = read_log(run / "edge.mcap")
+    half = McapLog(tmp_path / "half.mcap", metadata=log.metadata)
+    for m in log.topic("/edge/state")[:20]:
+        half.log("/edge/state", {k: v for k, v in m.items() if not k.startswith("_")}, 0)
+    half.close()
+    with pytest.raises(LogError, match="missing /edge/command, /edge/mission"):
+        edge_log(tmp_path / "half.mcap")
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file at all")
     with pytest.raises(LogError, match="not a readable MCAP file"):

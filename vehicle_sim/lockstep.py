@@ -75,25 +75,6 @@ class LockstepVehicle(VehicleServer):
         if self._rate_due(k, 1.0):
             self._log_counters()
 
-    def _log_truth(self) -> None:
-        s = self.state
-        self.log.log(
-            "/vehicle/truth",
-            {
-                "t_vehicle_s": self.t_sim_s,
-                "pos_ned_m": s[dynamics.POS],
-                "vel_ned_mps": s[dynamics.VEL],
-                "q_ned": s[dynamics.QUAT],
-                "rpy_ned_rad": list(frames.quat_to_euler(s[dynamics.QUAT])),
-                "omega_frd_radps": s[dynamics.OMEGA],
-                "thrust_norm": float(s[dynamics.THRUST]),
-                "thrust_cmd_norm": self.applied_thrust,
-                "landed": self.landed,
-                "mode": self.fs.mode.value,
-            },
-            publish_time_ns=int(round(self.t_sim_s * 1e9)),
-        )
-
     def _send_state(self, t_state_s: float, state: np.ndarray, noisy: bool = True) -> int:
         stamp_ms = int(round(t_state_s * 1000))
         p, v, q = state[dynamics.POS], state[dynamics.VEL], state[dynamics.QUAT]

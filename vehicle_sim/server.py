@@ -344,6 +344,34 @@ class VehicleServer:
             return ExtendedSysState(px4.landed_state(self.flight_mode(), self.armed, self.landed))
         return None
 
+    def _log_truth(self) -> None:
+        """The true state (and its pose for Foxglove) into the vehicle log, on sim time."""
+        s = self.state
+        roll, pitch, yaw = frames.quat_to_euler(s[dynamics.QUAT])
+        t_ns = int(round(self.t_sim_s * 1e9))
+        self.log.log(
+            "/vehicle/truth",
+            {
+                "t_vehicle_s": self.t_sim_s,
+                "pos_ned_m": s[dynamics.POS],
+                "vel_ned_mps": s[dynamics.VEL],
+                "q_ned": s[dynamics.QUAT],
+                "rpy_ned_rad": [roll, pitch, yaw],
+                "omega_frd_radps": s[dynamics.OMEGA],
+                "thrust_norm": float(s[dynamics.THRUST]),
+                "thrust_cmd_norm": self.applied_thrust,
+                "landed": self.landed,
+                "mode": self.fs.mode.value,
+            },
+            publish_time_ns=t_ns,
+        )
+        self.log.log(
+            "/vehicle/pose",
+            pose_in_frame(self.t_sim_s, "ned", s[dynamics.POS], s[dynamics.QUAT]),
+            publish_time_ns=t_ns,
+            schema=POSE_IN_FRAME,
+        )
+
     def _emit(self, k: int) -> None:
         if self._rate_due(k, self.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)):
             # Position and attitude of one tick share one noise draw when both are due.
@@ -363,30 +391,7 @@ class VehicleServer:
             if self._rate_due(k, self.stream_rate_hz(msg_id)):
                 self.ep.send(self.stream_message(msg_id))
         if self._rate_due(k, self.cfg.truth_log_rate_hz):
-            s = self.state
-            roll, pitch, yaw = frames.quat_to_euler(s[dynamics.QUAT])
-            self.log.log(
-                "/vehicle/truth",
-                {
-                    "t_vehicle_s": self.t_sim_s,
-                    "pos_ned_m": s[dynamics.POS],
-                    "vel_ned_mps": s[dynamics.VEL],
-                    "q_ned": s[dynamics.QUAT],
-                    "rpy_ned_rad": [roll, pitch, yaw],
-                    "omega_frd_radps": s[dynamics.OMEGA],
-                    "thrust_norm": float(s[dynamics.THRUST]),
-                    "thrust_cmd_norm": self.applied_thrust,
-                    "landed": self.landed,
-                    "mode": self.fs.mode.value,
-                },
-                publish_time_ns=int(self.t_sim_s * 1e9),
-            )
-            self.log.log(
-                "/vehicle/pose",
-                pose_in_frame(self.t_sim_s, "ned", s[dynamics.POS], s[dynamics.QUAT]),
-                publish_time_ns=int(self.t_sim_s * 1e9),
-                schema=POSE_IN_FRAME,
-            )
+            self._log_truth()
         if self._rate_due(k, 1.0):
             self._log_counters()
 
