@@ -8,7 +8,6 @@ instead of being glued onto the next datagram.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -40,12 +39,6 @@ from mavlink_bridge.messages import (
 from mavlink_bridge.signing import SigningKey, initial_timestamp, signature_valid
 
 _UINT32_MAX = 2**32 - 1
-
-
-def _finite_or_nan(x: float) -> float:
-    """pymavlink packs floats with struct, which accepts NaN/inf; keep them as they are so that
-    the receiver's validation, not the encoder, decides. Only coerce to float."""
-    return float(x)
 
 
 def _clamp_u32(x: int) -> int:
@@ -111,14 +104,16 @@ class MavCodec:
                     *map(float, msg.rates_frd_radps),
                 )
             case SetAttitudeTarget():
+                # NaN and inf are packed as they are: the receiver's validation, not the
+                # encoder, decides what a bad command is (and counts it).
                 return m.set_attitude_target_encode(
                     _clamp_u32(msg.time_boot_ms),
                     msg.target_system,
                     msg.target_component,
                     int(msg.type_mask),
-                    [_finite_or_nan(c) for c in msg.q_ned],
+                    [float(c) for c in msg.q_ned],
                     *map(float, msg.body_rates_frd_radps),
-                    _finite_or_nan(msg.thrust_norm),
+                    float(msg.thrust_norm),
                 )
             case AttitudeTarget():
                 return m.attitude_target_encode(
@@ -374,7 +369,3 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
                 _text(m.param_id), m.param_value, m.param_type, m.param_count, m.param_index
             )
     return Unhandled(m.get_type())
-
-
-def is_finite_seq(values: Iterable[float]) -> bool:
-    return all(math.isfinite(v) for v in values)
