@@ -38,10 +38,12 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from configs.loader import check_range
 from edge_controller.model import NU, NX, ModelParams
+from edge_controller.propagation import Propagator
 
 # Two stamps closer than this are the same measurement (MAVLink stamps are 1 ms or 1 us).
 _STAMP_TOL_S = 1e-6
 _EYE = np.eye(NX)
+_BLOCKS = (16, 8, 4, 2, 1)  # RK4 steps per compiled call (edge_controller/propagation.py)
 
 
 @dataclass(frozen=True)
@@ -138,14 +140,10 @@ class DelayedStateEstimator:
         self._r = np.diag(
             [cfg.pos_std_m**2] * 3 + [cfg.vel_std_mps**2] * 3 + [cfg.att_std_rad**2] * 2
         )
-        # The constant part of the Jacobian df/dx; the tilt-dependent entries are filled per step.
-        a0 = np.zeros((NX, NX))
-        a0[0, 3] = a0[1, 4] = a0[2, 5] = 1.0
-        a0[3, 3], a0[4, 4], a0[5, 5] = -model.drag_x, -model.drag_y, -model.drag_z
-        a0[6, 6] = -1.0 / model.tau_roll_s
-        a0[7, 7] = -1.0 / model.tau_pitch_s
-        self._a0 = a0
-        self._q_cache: dict[float, np.ndarray] = {}
+        self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
+        for size in _BLOCKS:  # build every block now: building one in flight would stall
+            self._prop.run(size, with_cov=True)
+            self._prop.run(size, with_cov=False)
         self._ekf = _ModelEKF(dim_x=NX, dim_z=NX)
         self._ekf.R = self._r.copy()
         self.reset()
@@ -291,80 +289,48 @@ class DelayedStateEstimator:
 
     def _propagate(
         self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
-    ) -> tuple[list[float], np.ndarray | None, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Integrate from (t0, x0) to t1 through the buffered piecewise-constant inputs.
 
         Each stretch between input changes is split into equal RK4 steps no longer than step_s
         (so the same interval is always integrated the same way). With ``with_cov``, also the
         interval's transition Jacobian Phi and accumulated discrete process noise Qd, such that
-        P(t1) = Phi P(t0) Phi^T + Qd.
+        P(t1) = Phi P(t0) Phi^T + Qd (edge_controller/propagation.py has the step).
         """
-        x = [float(v) for v in x0]
-        phi = _EYE.copy() if with_cov else None
-        qd = np.zeros((NX, NX)) if with_cov else None
-        if t1 <= t0:
-            return x, phi, qd
-        ct, cu = self._ct, self._cu
-        k = bisect.bisect_right(ct, t0) - 1
-        u = cu[k] if k >= 0 else self._hover
-        a = t0
-        while a < t1:
-            nxt = ct[k + 1] if k + 1 < len(ct) else math.inf
-            b = min(nxt, t1)
-            if b > a:
-                n = max(1, math.ceil((b - a) / self.cfg.step_s - 1e-9))
-                h = (b - a) / n
-                uf = (float(u[0]), float(u[1]), float(u[2]))
-                q = self._q_step(h) if with_cov else None
-                for _ in range(n):
-                    if with_cov:
-                        f = self._transition(x, uf, h)
-                        phi = f @ phi
-                        qd = f @ qd @ f.T + q
-                    x = _rk4(x, uf, self.model, h)
-            a = b
-            if b == nxt:
-                k += 1
-                u = cu[k]
-        return x, phi, qd
-
-    def _jacobian(self, x: list[float], u: tuple[float, float, float]) -> np.ndarray:
-        """A = df/dx of the model at (x, u), analytic (a test checks it against CasADi's AD)."""
-        thrust = u[0]
-        sr, cr = math.sin(x[6]), math.cos(x[6])
-        sp, cp = math.sin(x[7]), math.cos(x[7])
-        a = self._a0.copy()
-        a[3, 6] = -thrust * sr * sp
-        a[3, 7] = thrust * cr * cp
-        a[4, 6] = -thrust * cr
-        a[5, 6] = -thrust * sr * cp
-        a[5, 7] = -thrust * cr * sp
-        return a
-
-    def _transition(self, x: list[float], u: tuple[float, float, float], h: float) -> np.ndarray:
-        """Second-order discrete transition I + A h + (A h)^2 / 2 of one step h, A at its start.
-
-        Second order because the position rows of A h alone do not see the tilt: the h^2 / 2
-        term is what couples a tilt error into position within the step.
-        """
-        ah = self._jacobian(x, u) * h
-        return _EYE + ah + 0.5 * (ah @ ah)
-
-    def _q_step(self, h: float) -> np.ndarray:
-        """Discrete process noise of one step h: white acceleration (per axis) and attitude."""
-        q = self._q_cache.get(h)
-        if q is None:
-            qa, qt = self.cfg.accel_psd, self.cfg.att_psd
-            q = np.zeros((NX, NX))
-            for i in range(3):
-                q[i, i] = qa * h**3 / 3.0
-                q[i, i + 3] = q[i + 3, i] = qa * h**2 / 2.0
-                q[i + 3, i + 3] = qa * h
-            q[6, 6] = q[7, 7] = qt * h
-            if len(self._q_cache) > 64:
-                self._q_cache.clear()
-            self._q_cache[h] = q
-        return q
+        pr = self._prop
+        pr.x[:] = x0
+        if with_cov:
+            pr.phi[:] = _EYE
+            pr.qd[:] = 0.0
+        if t1 > t0:
+            ct, cu = self._ct, self._cu
+            k = bisect.bisect_right(ct, t0) - 1
+            u = cu[k] if k >= 0 else self._hover
+            a = t0
+            while a < t1:
+                nxt = ct[k + 1] if k + 1 < len(ct) else math.inf
+                b = min(nxt, t1)
+                if b > a:
+                    n = max(1, math.ceil((b - a) / self.cfg.step_s - 1e-9))
+                    pr.u[:] = u
+                    pr.h[0] = (b - a) / n
+                    # n steps as unrolled blocks of 2^i steps (all built up front).
+                    for size in _BLOCKS:
+                        while n >= size:
+                            pr.run(size, with_cov)
+                            pr.x[:] = pr.x_out
+                            if with_cov:
+                                pr.phi[:] = pr.phi_out
+                                pr.qd[:] = pr.qd_out
+                            n -= size
+                a = b
+                if b == nxt:
+                    k += 1
+                    u = cu[k]
+        x = pr.x.copy()
+        if not with_cov:
+            return x, None, None
+        return x, np.array(pr.phi, order="C"), np.array(pr.qd, order="C")
 
     def _prune(self) -> None:
         """Drop what no acceptable measurement can need: keep the newest posterior at or before
@@ -392,33 +358,3 @@ def _identity_jacobian(x: np.ndarray) -> np.ndarray:
 
 def _identity(x: np.ndarray) -> np.ndarray:
     return x
-
-
-def _f(x: list[float], u: tuple[float, float, float], p: ModelParams) -> list[float]:
-    """The model's f(x, u) on plain floats (``model.f_numpy`` is the reference; a test checks
-    they agree): numpy's per-call overhead on 8-element arrays is ~5x the arithmetic here."""
-    thrust = u[0]
-    cr = math.cos(x[6])
-    return [
-        x[3],
-        x[4],
-        x[5],
-        thrust * cr * math.sin(x[7]) - p.drag_x * x[3],
-        -thrust * math.sin(x[6]) - p.drag_y * x[4],
-        thrust * cr * math.cos(x[7]) - p.g - p.drag_z * x[5],
-        (p.k_roll * u[1] - x[6]) / p.tau_roll_s,
-        (p.k_pitch * u[2] - x[7]) / p.tau_pitch_s,
-    ]
-
-
-def _rk4(x: list[float], u: tuple[float, float, float], p: ModelParams, h: float) -> list[float]:
-    """One classical RK4 step of length h with u held (as ``model.rk4_step_numpy``)."""
-    k1 = _f(x, u, p)
-    k2 = _f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, p)
-    k3 = _f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, p)
-    k4 = _f([a + h * b for a, b in zip(x, k3, strict=True)], u, p)
-    s = h / 6.0
-    return [
-        a + s * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
-    ]

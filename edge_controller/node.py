@@ -85,6 +85,7 @@ class EdgeNode:
         self.mission_cfg = mission_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
+        self.ep.on_wait = self.log.set_idle  # the log is written while we wait
         self.cut_s = cut_s
         # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
         self.lockstep_delays_s = lockstep_delays_s

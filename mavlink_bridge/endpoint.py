@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.link import Link, open_link
 from mavlink_bridge.messages import DecodeStats, Inbound, Message
@@ -14,6 +16,9 @@ class MavEndpoint:
     ) -> None:
         self.link = link
         self.codec = MavCodec(system_id, component_id, signing)
+        # Told True before poll blocks and False when it returns: the owner's log writer
+        # works while the owner waits (runlog.writer.McapLog.set_idle).
+        self.on_wait: Callable[[bool], None] | None = None
 
     @classmethod
     def connect(
@@ -33,7 +38,15 @@ class MavEndpoint:
         """Everything that arrived, waiting up to `timeout_s` for the first datagram."""
         decode = self.codec.decode_stream if self.link.is_stream else self.codec.decode_datagram
         out: list[Inbound] = []
-        for dg in self.link.recv(timeout_s):
+        on_wait = self.on_wait if timeout_s > 0 else None
+        if on_wait is not None:
+            on_wait(True)
+        try:
+            datagrams = self.link.recv(timeout_s)
+        finally:
+            if on_wait is not None:
+                on_wait(False)
+        for dg in datagrams:
             out.extend(decode(dg.data, dg.t_rx_ns))
         return out
 

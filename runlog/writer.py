@@ -1,5 +1,13 @@
 """MCAP run logs written behind a queue, so the control loop never waits on the disk.
 
+Encoding and writing happen on a writer thread, which shares the interpreter with the control
+loop: while it works, the loop runs at about half speed (Python hands the interpreter back and
+forth every switch interval). So the writer works while its owner is idle, told by
+`set_idle(True)` just before the owner blocks waiting for input and `set_idle(False)` when it
+wakes (mavlink_bridge.endpoint.MavEndpoint.poll does both); an owner that stays busy for flush_s
+has its queue written anyway, so the lag stays bounded. Without the gate, a lockstep flight ran
+at 60 % of its speed with logging off; with it the loop's own steps are as fast as unlogged.
+
 Every message is a JSON object on a JSON-schema channel. `publish_time` is the source's stamp
 (the vehicle's sim clock for vehicle data, the edge's monotonic clock for edge data), and
 `log_time` is the wall clock (CLOCK_REALTIME) when the message was handed to the logger, so the
@@ -9,8 +17,8 @@ process killed mid-flight leaves a file whose complete chunks hold all but the l
 
 from __future__ import annotations
 
+import collections
 import json
-import queue
 import threading
 import time
 from pathlib import Path
@@ -42,7 +50,9 @@ class McapLog:
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self._queue: collections.deque = collections.deque()  # appends are thread-safe
+        self._max_queue = max_queue
+        self._idle = threading.Event()  # the owner is waiting for input: write now
         self.dropped = 0
         self._flush_s = flush_s
         self._fh = self.path.open("wb")
@@ -64,43 +74,52 @@ class McapLog:
         """Queue one message; never blocks (a full queue drops and counts)."""
         if self._closed:
             return
-        try:
-            self._queue.put_nowait((topic, payload, int(publish_time_ns), time.time_ns(), schema))
-        except queue.Full:
+        if len(self._queue) >= self._max_queue:
             self.dropped += 1
+            return
+        self._queue.append((topic, payload, int(publish_time_ns), time.time_ns(), schema))
+
+    def set_idle(self, idle: bool) -> None:
+        """The owner is about to wait for input (True) or has work again (False)."""
+        if idle:
+            self._idle.set()
+        else:
+            self._idle.clear()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
-        self._queue.put(("__metadata__", {k: str(v) for k, v in data.items()}, 0, 0, name))
+        self._queue.append(("__metadata__", {k: str(v) for k, v in data.items()}, 0, 0, name))
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write what is queued, the summary and the footer. Safe to call twice."""
         if self._closed:
             return
         self._closed = True
-        self._queue.put(_STOP)
+        self._queue.append(_STOP)
+        self._idle.set()
         self._thread.join(timeout_s)
 
     # ---- writer thread ------------------------------------------------------------------
     def _run(self) -> None:
         next_flush = time.monotonic() + self._flush_s
+        queue = self._queue
         while True:
-            timeout = max(0.0, next_flush - time.monotonic())
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            if item is not None:
+            # Idle owner: write now. Busy for flush_s: write anyway, so the lag stays bounded.
+            idle = self._idle.wait(timeout=max(0.0, next_flush - time.monotonic()))
+            while queue and (not idle or self._idle.is_set()):
+                item = queue.popleft()
+                if item is _STOP:
+                    self._drain()
+                    return
                 self._write(item)
             if time.monotonic() >= next_flush:
                 self._flush()
                 next_flush = time.monotonic() + self._flush_s
-        while True:  # drain
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                break
+            if idle and not queue:
+                time.sleep(0.005)  # idle and nothing to write: do not spin on the event
+
+    def _drain(self) -> None:
+        while self._queue:
+            item = self._queue.popleft()
             if item is not _STOP:
                 self._write(item)
         self._writer.finish()
@@ -139,6 +158,9 @@ class NullLog:
     """Stands in for McapLog when logging is off."""
 
     dropped = 0
+
+    def set_idle(self, idle: bool) -> None:
+        pass
 
     def log(self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema=None) -> None:
         pass

@@ -11,20 +11,15 @@ from __future__ import annotations
 import math
 import time
 
-import casadi
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from configs.loader import ConfigError, from_dict
-from edge_controller.estimator import (
-    DelayedStateEstimator,
-    EstimatorConfig,
-    _f,
-    _rk4,
-)
-from edge_controller.model import ModelParams, f_casadi, f_numpy, rk4_step_numpy
+from edge_controller.estimator import DelayedStateEstimator, EstimatorConfig
+from edge_controller.model import ModelParams, f_numpy, rk4_step_numpy
+from edge_controller.propagation import Propagator
 from mavlink_bridge import frames
 from vehicle_sim import dynamics
 from vehicle_sim.params import VehicleParams
@@ -149,32 +144,67 @@ def scenario() -> Scenario:
 # ------------------------------------------------------------------- the model inside
 
 
-def test_fast_model_matches_the_reference_numpy_model():
+def _random_point(rng):
+    x = rng.uniform(-1, 1, 8) * [5, 5, 5, 3, 3, 3, 0.5, 0.5]
+    u = rng.uniform([5, -0.4, -0.4], [15, 0.4, 0.4])
+    return x, u
+
+
+def test_compiled_prediction_is_the_reference_rk4():
+    prop = Propagator(P, 0.5, 0.01)
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        x = rng.uniform(-1, 1, 8) * [5, 5, 5, 3, 3, 3, 0.5, 0.5]
-        u = rng.uniform([5, -0.4, -0.4], [15, 0.4, 0.4])
-        ut = tuple(float(v) for v in u)
-        np.testing.assert_allclose(_f(list(x), ut, P), f_numpy(x, u, P), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(
-            _rk4(list(x), ut, P, 0.005), rk4_step_numpy(x, u, P, 0.005), rtol=0, atol=1e-12
-        )
+    for n in (1, 3, 8):
+        for _ in range(10):
+            x, u = _random_point(rng)
+            prop.x[:], prop.u[:], prop.h[0] = x, u, 0.005
+            prop.run(n, with_cov=False)
+            want = x
+            for _ in range(n):
+                want = rk4_step_numpy(want, u, P, 0.005)
+            np.testing.assert_allclose(prop.x_out, want, rtol=0, atol=1e-12)
 
 
-def test_jacobian_matches_casadi_autodiff():
-    f = f_casadi(P)
-    xs, us = casadi.SX.sym("x", 8), casadi.SX.sym("u", 3)
-    jac = casadi.Function("j", [xs, us], [casadi.jacobian(f(xs, us), xs)])
-    est = DelayedStateEstimator(P, EstimatorConfig())
+def test_covariance_transition_is_the_linearised_prediction():
+    """Phi over a stretch is the product of the documented per-step transitions and close to
+    the Jacobian of the RK4 map; Qd is symmetric PSD, and one step's Qd from zero is Q(h)."""
+    prop = Propagator(P, accel_psd=0.5, att_psd=0.01)
     rng = np.random.default_rng(1)
-    for _ in range(20):
-        x = rng.uniform(-1, 1, 8) * [5, 5, 5, 3, 3, 3, 0.5, 0.5]
-        u = rng.uniform([5, -0.4, -0.4], [15, 0.4, 0.4])
-        a = est._jacobian(list(x), tuple(u))
-        np.testing.assert_allclose(a, np.array(jac(x, u)), rtol=0, atol=1e-12)
+    h, n = 0.005, 10
 
+    def flow(x, u):
+        for _ in range(n):
+            x = rk4_step_numpy(x, u, P, h)
+        return x
 
-# ------------------------------------------------------------------- delay compensation
+    for _ in range(10):
+        x, u = _random_point(rng)
+        prop.x[:], prop.u[:], prop.h[0] = x, u, h
+        prop.phi[:], prop.qd[:] = np.eye(8), 0.0
+        prop.run(n, with_cov=True)
+        eps = 1e-6
+        fd = np.column_stack(
+            [(flow(x + eps * e, u) - flow(x - eps * e, u)) / (2 * eps) for e in np.eye(8)]
+        )
+        # The documented step (F = I + A h + (A h)^2 / 2, A = df/dx at the step's start) in
+        # numpy, A by central differences of the reference model: the code does what it says.
+        phi_ref, xs = np.eye(8), x
+        for _ in range(n):
+            a = np.column_stack(
+                [(f_numpy(xs + eps * e, u, P) - f_numpy(xs - eps * e, u, P)) / (2 * eps)
+                 for e in np.eye(8)]
+            )  # fmt: skip
+            phi_ref = (np.eye(8) + a * h + 0.5 * (a * h) @ (a * h)) @ phi_ref
+            xs = rk4_step_numpy(xs, u, P, h)
+        np.testing.assert_allclose(prop.phi_out, phi_ref, rtol=0, atol=1e-7)
+        # ...and what it says is close to the true linearisation of the prediction.
+        np.testing.assert_allclose(prop.phi_out, fd, rtol=0, atol=1e-2)
+        np.testing.assert_allclose(prop.qd_out, prop.qd_out.T, rtol=0, atol=1e-15)
+        assert np.linalg.eigvalsh(prop.qd_out).min() > -1e-15
+    prop.phi[:], prop.qd[:] = np.eye(8), 0.0
+    prop.run(1, with_cov=True)
+    q = prop.qd_out
+    assert q[0, 0] == pytest.approx(0.5 * h**3 / 3) and q[0, 3] == pytest.approx(0.5 * h**2 / 2)
+    assert q[3, 3] == pytest.approx(0.5 * h) and q[6, 6] == pytest.approx(0.01 * h)
 
 
 def test_predicts_through_the_delay_with_noise(scenario):

@@ -29,7 +29,7 @@ state below it; see ``step_detailed`` for the contact rules.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -103,7 +103,7 @@ def hover_state(
     )
 
 
-def _consts(params: VehicleParams) -> tuple[float, ...]:
+def consts(params: VehicleParams) -> tuple[float, ...]:
     """Per-step constants, so the four derivative evaluations skip attribute look-ups."""
     ax, ay, az = params.drag_per_s
     return (
@@ -121,28 +121,44 @@ def _consts(params: VehicleParams) -> tuple[float, ...]:
     )
 
 
+class Ops(NamedTuple):
+    """The few operations the model needs beyond arithmetic, so that one definition of it serves
+    plain floats (the real-time loop) and CasADi symbols (the compiled lockstep integrator,
+    vehicle_sim/period.py) and the two cannot drift apart."""
+
+    fmin: Callable
+    fmax: Callable
+    flip: Callable  # -1 where the argument is negative, else 1
+    sqrt: Callable
+
+
+FLOAT_OPS = Ops(min, max, lambda v: -1.0 if v < 0.0 else 1.0, math.sqrt)
+
+
 def _deriv(
     s: Sequence[float],
-    qc: tuple[float, float, float, float],
+    qc: Sequence[float],
     thr_cmd: float,
-    c: tuple[float, ...],
+    c: Sequence[float],
     wind: Sequence[float],
+    ops: Ops = FLOAT_OPS,
 ) -> list[float]:
-    """State derivative in plain floats (qc unit, thr_cmd already clipped to 0..1)."""
+    """State derivative (qc unit, thr_cmd already clipped to 0..1)."""
     _px, _py, _pz, vx, vy, vz, w, x, y, z, p, q, r, thr = s
     k_rp, k_yaw, inv_tau_rate, max_rp, max_yaw, inv_tau_thr, t_per_thr, g, ax, ay, az = c
     cw, cx, cy, cz = qc
+    fmin, fmax = ops.fmin, ops.fmax
 
-    # Attitude error in the body frame, q_err = conj(q) (x) q_cmd, taken the short way round.
+    # Attitude error in the body frame, q_err = conj(q) (x) q_cmd, taken the short way round
+    # (multiplying by +-1 is exact, so floats get the same bits as a branch would give).
     ew = w * cw + x * cx + y * cy + z * cz
-    ex = w * cx - x * cw - y * cz + z * cy
-    ey = w * cy + x * cz - y * cw - z * cx
-    ez = w * cz - x * cy + y * cx - z * cw
-    if ew < 0.0:
-        ex, ey, ez = -ex, -ey, -ez
-    p_cmd = min(max_rp, max(-max_rp, k_rp * ex))
-    q_cmd = min(max_rp, max(-max_rp, k_rp * ey))
-    r_cmd = min(max_yaw, max(-max_yaw, k_yaw * ez))
+    sign = ops.flip(ew)
+    ex = sign * (w * cx - x * cw - y * cz + z * cy)
+    ey = sign * (w * cy + x * cz - y * cw - z * cx)
+    ez = sign * (w * cz - x * cy + y * cx - z * cw)
+    p_cmd = fmin(max_rp, fmax(-max_rp, k_rp * ex))
+    q_cmd = fmin(max_rp, fmax(-max_rp, k_rp * ey))
+    r_cmd = fmin(max_yaw, fmax(-max_yaw, k_yaw * ez))
 
     # Body z axis in NED (third column of R(q)), robust to the slightly non-unit q of RK4 stages.
     inv_n2 = 1.0 / (w * w + x * x + y * y + z * z)
@@ -170,7 +186,7 @@ def _deriv(
     ]
 
 
-def _unpack_cmd(cmd: AttitudeCmd | tuple) -> tuple[tuple[float, float, float, float], float]:
+def unpack_cmd(cmd: AttitudeCmd | tuple) -> tuple[tuple[float, float, float, float], float]:
     """Normalise the commanded quaternion and clip thrust to what the rotors can do."""
     q_cmd, thrust = cmd
     cw, cx, cy, cz = (float(v) for v in q_cmd)
@@ -193,9 +209,9 @@ def derivatives(
     s = np.asarray(state, dtype=float)
     if s.shape != (STATE_DIM,):
         raise ValueError(f"state must have shape ({STATE_DIM},), got {s.shape}")
-    qc, thr = _unpack_cmd(cmd)
+    qc, thr = unpack_cmd(cmd)
     wind = [float(v) for v in wind_ned]
-    return np.array(_deriv(s.tolist(), qc, thr, _consts(params), wind))
+    return np.array(_deriv(s.tolist(), qc, thr, consts(params), wind))
 
 
 def _yaw_only(w: float, x: float, y: float, z: float) -> list[float]:
@@ -208,6 +224,31 @@ def _rests_on_ground(thrust: float, c: tuple[float, ...], wind_z: float) -> bool
     """Level and at rest on the ground: does the net vertical force push down (or balance)?"""
     t_per_thr, g, az = c[6], c[7], c[10]
     return g - thrust * t_per_thr + az * wind_z >= 0.0
+
+
+def flight_step(
+    s: Sequence[float],
+    qc: Sequence[float],
+    thr_cmd: float,
+    c: Sequence[float],
+    wind: Sequence[float],
+    dt: float,
+    ops: Ops = FLOAT_OPS,
+) -> list:
+    """One RK4 step of ``dt`` in the air (no ground contact), quaternion renormalised."""
+    h = 0.5 * dt
+    k1 = _deriv(s, qc, thr_cmd, c, wind, ops)
+    k2 = _deriv([a + h * b for a, b in zip(s, k1, strict=True)], qc, thr_cmd, c, wind, ops)
+    k3 = _deriv([a + h * b for a, b in zip(s, k2, strict=True)], qc, thr_cmd, c, wind, ops)
+    k4 = _deriv([a + dt * b for a, b in zip(s, k3, strict=True)], qc, thr_cmd, c, wind, ops)
+    d6 = dt / 6.0
+    n = [
+        a + d6 * (b1 + 2.0 * (b2 + b3) + b4)
+        for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4, strict=True)
+    ]
+    qn = ops.sqrt(n[QW] * n[QW] + n[QX] * n[QX] + n[QY] * n[QY] + n[QZ] * n[QZ])
+    n[QW], n[QX], n[QY], n[QZ] = n[QW] / qn, n[QX] / qn, n[QY] / qn, n[QZ] / qn
+    return n
 
 
 def step_detailed(
@@ -233,8 +274,8 @@ def step_detailed(
         raise ValueError(f"state must have {STATE_DIM} elements, got {len(s)}")
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt}")
-    qc, thr_cmd = _unpack_cmd(cmd)
-    c = _consts(params)
+    qc, thr_cmd = unpack_cmd(cmd)
+    c = consts(params)
     wind = wind_ned if wind_ned is _NO_WIND else [float(v) for v in wind_ned]
 
     if s[PZ] >= 0.0 and s[VZ] >= 0.0 and _rests_on_ground(s[THRUST], c, wind[2]):
@@ -243,19 +284,7 @@ def step_detailed(
         landed_state += _yaw_only(s[QW], s[QX], s[QY], s[QZ]) + [0.0, 0.0, 0.0, thr]
         return StepResult(np.array(landed_state), True, 0.0)
 
-    h = 0.5 * dt
-    k1 = _deriv(s, qc, thr_cmd, c, wind)
-    k2 = _deriv([a + h * b for a, b in zip(s, k1, strict=True)], qc, thr_cmd, c, wind)
-    k3 = _deriv([a + h * b for a, b in zip(s, k2, strict=True)], qc, thr_cmd, c, wind)
-    k4 = _deriv([a + dt * b for a, b in zip(s, k3, strict=True)], qc, thr_cmd, c, wind)
-    d6 = dt / 6.0
-    n = [
-        a + d6 * (b1 + 2.0 * (b2 + b3) + b4)
-        for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4, strict=True)
-    ]
-    qn = math.sqrt(n[QW] * n[QW] + n[QX] * n[QX] + n[QY] * n[QY] + n[QZ] * n[QZ])
-    n[QW], n[QX], n[QY], n[QZ] = n[QW] / qn, n[QX] / qn, n[QY] / qn, n[QZ] / qn
-
+    n = flight_step(s, qc, thr_cmd, c, wind, dt)
     if n[PZ] > 0.0:
         touchdown_speed = max(0.0, n[VZ])
         n[PZ] = n[VX] = n[VY] = n[VZ] = 0.0

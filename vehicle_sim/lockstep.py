@@ -24,11 +24,13 @@ import time
 
 import numpy as np
 
+from failsafe.monitor import Mode
 from mavlink_bridge import frames
 from mavlink_bridge.faults import LinkFaults, SimulatedLink
 from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAttitudeTarget
 from vehicle_sim import dynamics
-from vehicle_sim.server import VehicleServer
+from vehicle_sim.period import PeriodIntegrator
+from vehicle_sim.server import VehicleServer, unit_quaternion
 
 
 class LockstepError(ValueError):
@@ -43,6 +45,7 @@ class LockstepVehicle(VehicleServer):
         link: LinkFaults | None = None,
         d2_s: float = 0.002,
         answer_timeout_s: float = 10.0,
+        compiled_physics: bool = True,
         **kwargs,
     ) -> None:
         super().__init__(*args, **kwargs)
@@ -61,6 +64,10 @@ class LockstepVehicle(VehicleServer):
         self._order = itertools.count()
         self._rx_s = 0.0  # the simulated arrival time of what _handle is processing now
         self.unanswered = 0  # states the edge did not answer within answer_timeout_s
+        self.integrator = (
+            PeriodIntegrator(self.p, self.steps_per_period) if compiled_physics else None
+        )
+        self._winds_ahead: collections.deque = collections.deque()
 
     # The base class stamps arrivals from the wall clock; here they arrive when the model says.
     def _mono_to_sim_s(self, t_mono_ns: int) -> float:
@@ -139,17 +146,82 @@ class LockstepVehicle(VehicleServer):
                     heapq.heappush(self._pending, (t_effect, next(self._order), answer))
 
     def _advance(self) -> None:
-        for _ in range(self.steps_per_period):
-            t = self.t_sim_s
-            while self._pending and self._pending[0][0] <= t + 1e-9:
-                t_effect, _, inbound = heapq.heappop(self._pending)
-                self._rx_s = t_effect
-                self._handle(inbound)
-            self._rx_s = t
+        done = self._advance_compiled() if self.integrator is not None else 0
+        for _ in range(done, self.steps_per_period):
+            self._apply_due(self.t_sim_s)
             self._tick()
             self._history.append((self.t_sim_s, self.state.copy()))
             if not self.armed:
                 return
+
+    def _apply_due(self, t: float) -> None:
+        """Commands whose simulated arrival falls on this step, handled as they arrive."""
+        while self._pending and self._pending[0][0] <= t + 1e-9:
+            t_effect, _, inbound = heapq.heappop(self._pending)
+            self._rx_s = t_effect
+            self._handle(inbound)
+        self._rx_s = t
+
+    def _next_wind(self) -> np.ndarray:
+        return self._winds_ahead.popleft() if self._winds_ahead else self.wind.step(self.dt_s)
+
+    def _advance_compiled(self) -> int:
+        """The period's physics in one compiled call (vehicle_sim/period.py), the onboard
+        decisions still taken step by step by the same code as always.
+
+        The period is integrated ahead with the commands the edge is expected to fly: the one
+        in force and those in flight, each from the step it arrives on if the vehicle will
+        accept it. Then each step decides as `_tick` does, on the precomputed state; while the
+        command it decides equals the planned one the precomputed step stands. At the first
+        step where it does not (a failsafe switch, a refused command, a ground station) that
+        step and the rest of the period go through `dynamics.step` instead. Also when a step
+        would touch the ground: the compiled model has no contact rules. Returns the steps done.
+        """
+        if not self.armed or self.landed or self.fs.mode is not Mode.EDGE:
+            return 0  # onboard control depends on the state: the plan would not hold
+        ig = self.integrator
+        plan = self._planned_commands()
+        k0 = self.step_index
+        for j, cmd in enumerate(plan):
+            qc, thrust = dynamics.unpack_cmd(cmd)
+            ig.cmds[j, :4] = qc
+            ig.cmds[j, 4] = thrust
+            wind = self.wind.step(self.dt_s)
+            self._winds_ahead.append(wind)
+            ig.winds[j] = wind
+        ig.x0[:] = self.state
+        states = ig.run().copy()
+        if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
+            return 0
+        for j in range(self.steps_per_period):
+            t = (k0 + j) * self.dt_s
+            self._apply_due(t)
+            if self._decide(t) != plan[j]:
+                self._integrate()
+                self._end_step()
+                self._history.append((self.t_sim_s, self.state.copy()))
+                return j + 1
+            self._winds_ahead.popleft()
+            self.state = states[j]
+            self._end_step()
+            self._history.append((self.t_sim_s, self.state))
+        return self.steps_per_period
+
+    def _planned_commands(self) -> list[tuple[tuple[float, ...], float]]:
+        """The command the edge is expected to fly on each step of the coming period."""
+        cmd = (self.cmd_q, self.cmd_thrust)
+        due = sorted(self._pending)
+        plan = []
+        for j in range(self.steps_per_period):
+            t = (self.step_index + j) * self.dt_s
+            while due and due[0][0] <= t + 1e-9:
+                t_effect, _, inbound = due.pop(0)
+                msg = inbound.msg
+                reason, _, vehicle_clock = self.judge_attitude_target(msg, inbound, t_effect)
+                if reason is None and self.flies_setpoints(vehicle_clock):
+                    cmd = (unit_quaternion(msg.q_ned), float(msg.thrust_norm))
+            plan.append(cmd)
+        return plan
 
     def _wait_answer(self, stamp_ms: int, t_k: float) -> Inbound | None:
         """The edge's command for this state; other messages are handled as they come."""

@@ -135,6 +135,11 @@ def check_attitude_command(msg: SetAttitudeTarget, cfg: VehicleConfig) -> str | 
     return None
 
 
+def unit_quaternion(q: tuple[float, ...]) -> tuple[float, ...]:
+    norm = math.sqrt(sum(c * c for c in q))
+    return tuple(c / norm for c in q)
+
+
 class VehicleServer:
     """One simulated vehicle. `run()` blocks until `stop()` (or SIGINT/SIGTERM via `serve`)."""
 
@@ -149,6 +154,7 @@ class VehicleServer:
         self.fs_cfg = fs_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
+        self.ep.on_wait = self.log.set_idle  # the log is written while we wait
         self.p = cfg.params
         self.dt_s = 1.0 / self.p.physics_rate_hz
         # One generator per random source, so switching one off cannot shift another's stream.
@@ -286,20 +292,34 @@ class VehicleServer:
         )
 
     def _tick(self) -> None:
-        t = self.t_sim_s
+        self._decide(self.t_sim_s)
+        self._integrate()
+        self._end_step()
+
+    def _decide(self, t: float) -> tuple[tuple[float, ...], float]:
+        """The onboard decisions of one physics step: failsafe, onboard modes, the command to
+        fly (also kept as applied_q / applied_thrust)."""
         self._update_failsafe(t)
         self._update_requested(t)
         if self._heartbeat_key() != self._hb_key:
             self._send_heartbeat()  # a mode change shows at once, not up to 1 s later
         q_cmd, thrust = self._command_for_mode()
         self.applied_q, self.applied_thrust = tuple(q_cmd), float(thrust)
-        wind = self.wind.step(self.dt_s)
+        return self.applied_q, self.applied_thrust
+
+    def _next_wind(self) -> np.ndarray:
+        return self.wind.step(self.dt_s)
+
+    def _integrate(self) -> None:
+        """One physics step of the applied command, with the ground contact rules."""
         cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
-        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
+        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, self._next_wind())
         if np.all(np.isfinite(new_state)):
             self.state, self.landed = new_state, landed
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
-            log.error("non-finite truth state at t=%.3f s; step discarded", t)
+            log.error("non-finite truth state at t=%.3f s; step discarded", self.t_sim_s)
+
+    def _end_step(self) -> None:
         self.step_index += 1
         self.counters.steps += 1
         self._emit(self.step_index)
@@ -670,8 +690,11 @@ class VehicleServer:
     def _from_edge(self, inbound: Inbound) -> bool:
         return self._listed(inbound, self.cfg.command_senders)
 
-    def _on_attitude_target(self, msg: SetAttitudeTarget, inbound: Inbound) -> None:
-        t_rx_s = self._mono_to_sim_s(inbound.t_rx_ns)
+    def judge_attitude_target(
+        self, msg: SetAttitudeTarget, inbound: Inbound, t_rx_s: float
+    ) -> tuple[str | None, bool, bool]:
+        """(why the command must be refused or None, sent by the edge, stamped on our clock).
+        No side effects: lockstep also asks it ahead of time (vehicle_sim/lockstep.py)."""
         from_edge = self._from_edge(inbound)
         reason = None if from_edge else "unknown_sender"
         if reason is None:
@@ -687,6 +710,17 @@ class VehicleServer:
                 reason = "future_stamp"
         if reason is None and not self.armed:
             reason = "disarmed"
+        return reason, from_edge, vehicle_clock
+
+    def flies_setpoints(self, vehicle_clock: bool) -> bool:
+        """Whether a valid setpoint is flown: the edge's unless a ground station asked for an
+        onboard mode; anyone else's only once it has selected OFFBOARD (as on PX4)."""
+        req = self.requested
+        return req is Requested.OFFBOARD or (req is Requested.NONE and vehicle_clock)
+
+    def _on_attitude_target(self, msg: SetAttitudeTarget, inbound: Inbound) -> None:
+        t_rx_s = self._mono_to_sim_s(inbound.t_rx_ns)
+        reason, from_edge, vehicle_clock = self.judge_attitude_target(msg, inbound, t_rx_s)
         if reason is not None:
             if from_edge and reason != "disarmed":
                 self.invalid_streak += 1
@@ -698,13 +732,9 @@ class VehicleServer:
             )
             return
         self.invalid_streak = 0
-        norm = math.sqrt(sum(c * c for c in msg.q_ned))
-        q = tuple(c / norm for c in msg.q_ned)
+        q = unit_quaternion(msg.q_ned)
         self.pending_cmd = (q, float(msg.thrust_norm), t_rx_s)
-        # The edge flies unless a ground station asked for an onboard mode; anyone else only
-        # once it has selected OFFBOARD (as on PX4). Others' setpoints are kept, not flown.
-        req = self.requested
-        if not (req is Requested.OFFBOARD or (req is Requested.NONE and vehicle_clock)):
+        if not self.flies_setpoints(vehicle_clock):  # kept (for OFFBOARD), not flown
             self.counters.refuse("not_offboard")
             return
         self.cmd_q = q

@@ -1,0 +1,93 @@
+"""The estimator's prediction, compiled: n RK4 steps of the model with one input held, and
+optionally the EKF's transition Jacobian and process noise over those steps.
+
+Per step of length h (A = df/dx at the step's start, CasADi's exact derivative of
+`model.f_casadi`, the MPC's own model):
+    F   = I + A h + (A h)^2 / 2        second order, so a tilt error reaches the position
+    Phi = F Phi,  Qd = F Qd F' + Q(h)  white acceleration per axis, white roll/pitch rate
+    x   = RK4(x, u, h)
+The n steps are unrolled into one SX function per n (built on first use, kept), evaluated
+through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts each
+argument and costs ~75 us, the whole ten-step stretch evaluated this way ~5 us. In Python the
+same stretch cost ~0.4 ms, most of the lockstep edge's time after the solver.
+"""
+
+from __future__ import annotations
+
+import casadi
+import numpy as np
+
+from edge_controller.model import NU, NX, ModelParams, f_casadi
+
+
+def _q_step(h: casadi.SX, accel_psd: float, att_psd: float) -> casadi.SX:
+    q = casadi.SX.zeros(NX, NX)
+    for i in range(3):
+        q[i, i] = accel_psd * h**3 / 3.0
+        q[i, i + 3] = q[i + 3, i] = accel_psd * h**2 / 2.0
+        q[i + 3, i + 3] = accel_psd * h
+    q[6, 6] = q[7, 7] = att_psd * h
+    return q
+
+
+class Propagator:
+    """Fill `x`, `u`, `h` (and `phi`, `qd` for `with_cov`), call `run(n, with_cov)`, read
+    `x_out` (and `phi_out`, `qd_out`). Matrices are (8, 8) arrays in Fortran order."""
+
+    def __init__(self, model: ModelParams, accel_psd: float, att_psd: float) -> None:
+        f = f_casadi(model)
+        xs, us, hs = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
+        k1 = f(xs, us)
+        k2 = f(xs + 0.5 * hs * k1, us)
+        k3 = f(xs + 0.5 * hs * k2, us)
+        k4 = f(xs + hs * k3, us)
+        self._rk4 = casadi.Function(
+            "rk4", [xs, us, hs], [xs + hs / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)]
+        )
+        ah = casadi.jacobian(f(xs, us), xs) * hs
+        self._trans = casadi.Function(
+            "transition", [xs, us, hs], [casadi.DM.eye(NX) + ah + 0.5 * ah @ ah]
+        )
+        self._psd = (accel_psd, att_psd)
+        self.x, self.u, self.h = np.zeros(NX), np.zeros(NU), np.zeros(1)
+        self.phi = np.zeros((NX, NX), order="F")
+        self.qd = np.zeros((NX, NX), order="F")
+        self.x_out = np.zeros(NX)
+        self.phi_out = np.zeros((NX, NX), order="F")
+        self.qd_out = np.zeros((NX, NX), order="F")
+        self._built: dict[tuple[int, bool], tuple] = {}
+
+    def _bind(self, n: int, with_cov: bool) -> tuple:
+        x0, u, h = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
+        phi0, qd0 = casadi.SX.sym("phi", NX, NX), casadi.SX.sym("qd", NX, NX)
+        q = _q_step(h, *self._psd)
+        x, phi, qd = x0, phi0, qd0
+        for _ in range(n):
+            if with_cov:
+                tr = self._trans(x, u, h)
+                phi = tr @ phi
+                qd = tr @ qd @ tr.T + q
+            x = self._rk4(x, u, h)
+        if with_cov:
+            fn = casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [x, phi, qd])
+            args = (self.x, self.u, self.h, self.phi, self.qd)
+            results = (self.x_out, self.phi_out, self.qd_out)
+        else:
+            fn = casadi.Function(f"stretch_{n}", [x0, u, h], [x])
+            args, results = (self.x, self.u, self.h), (self.x_out,)
+        buf, evaluate = fn.buffer()
+        for i, arr in enumerate(args):
+            buf.set_arg(i, memoryview(arr.reshape(-1, order="A")))
+        for i, arr in enumerate(results):
+            buf.set_res(i, memoryview(arr.reshape(-1, order="A")))
+        return buf, evaluate
+
+    def run(self, n: int, with_cov: bool) -> None:
+        key = (n, with_cov)
+        entry = self._built.get(key)
+        if entry is None:
+            entry = self._built[key] = self._bind(n, with_cov)
+        buf, evaluate = entry
+        evaluate()
+        if buf.ret() != 0:
+            raise RuntimeError(f"estimator propagation failed (return code {buf.ret()})")
