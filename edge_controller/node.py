@@ -29,7 +29,7 @@ from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.settings import ControllerConfig
 from mavlink_bridge import frames
-from mavlink_bridge.endpoint import MavEndpoint
+from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
 from mavlink_bridge.messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
@@ -85,7 +85,8 @@ class EdgeNode:
         self.mission_cfg = mission_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
-        self.ep.on_wait = self.log.set_idle  # the log is written while we wait
+        # The log is written while we wait (on our own thread while we spin).
+        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self.log.write_some
         self.cut_s = cut_s
         # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
         self.lockstep_delays_s = lockstep_delays_s
@@ -129,8 +130,8 @@ class EdgeNode:
         self._stop.set()
 
     # ---- inbound -------------------------------------------------------------------------
-    def _pump(self, timeout_s: float) -> None:
-        for inbound in self.ep.poll(max(0.0, timeout_s)):
+    def _pump(self, timeout_s: float, spin_s: float = 0.0) -> None:
+        for inbound in self.ep.poll(max(0.0, timeout_s), spin_s):
             if inbound.sysid != self.cfg.target_system:
                 continue
             msg = inbound.msg
@@ -455,7 +456,7 @@ class EdgeNode:
         last_stamp = None
         deadline = time.monotonic() + self.cfg.vehicle_lost_s
         while not self._stop.is_set():
-            self._pump(0.05)
+            self._pump(0.05, spin_s=LOCKSTEP_SPIN_S)
             pos, att = self.pos, self.att
             stamp = pos.msg.time_boot_ms
             # Stamp 0 is the vehicle's pre-flight telemetry: lockstep states start after it.

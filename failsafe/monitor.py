@@ -140,3 +140,15 @@ def _edge_fault(inp: Inputs, quiet_s: float, cfg: FailsafeConfig) -> str | None:
     if quiet_s > cfg.link_timeout_s:
         return f"no valid edge command for {cfg.link_timeout_s} s"
     return None
+
+
+def edge_steady(state: FailsafeState, t_s: float, invalid_streak: int, cfg: FailsafeConfig) -> bool:
+    """True if, at vehicle time t_s, `evaluate` would keep this EDGE state exactly as it is when
+    no command arrives, the streak of invalid ones is `invalid_streak`, the vehicle is armed,
+    airborne and inside the fence: the step can be skipped (lockstep skips such steps; a
+    property test holds this against `evaluate`). The same expressions as `_edge_fault`."""
+    if state.mode is not Mode.EDGE or state.last_cmd_s is None:
+        return False
+    return invalid_streak < cfg.max_invalid_streak and not (
+        t_s - state.last_cmd_s > cfg.link_timeout_s
+    )

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.link import Link, open_link
 from mavlink_bridge.messages import DecodeStats, Inbound, Message
 from mavlink_bridge.signing import SigningKey
+
+# How long a lockstep wait spins before it blocks: longer than one process's share of a
+# lockstep period (~1 ms), short enough that a stalled partner costs little CPU.
+LOCKSTEP_SPIN_S = 0.002
 
 
 class MavEndpoint:
@@ -19,6 +24,8 @@ class MavEndpoint:
         # Told True before poll blocks and False when it returns: the owner's log writer
         # works while the owner waits (runlog.writer.McapLog.set_idle).
         self.on_wait: Callable[[bool], None] | None = None
+        # Called between tries while poll spins; True if it did some work (a log message).
+        self.on_spin: Callable[[], bool] | None = None
 
     @classmethod
     def connect(
@@ -34,10 +41,28 @@ class MavEndpoint:
         """Encode and send; False if the transport could not send (counted, never raised)."""
         return self.link.send(self.codec.encode(msg))
 
-    def poll(self, timeout_s: float) -> list[Inbound]:
-        """Everything that arrived, waiting up to `timeout_s` for the first datagram."""
-        decode = self.codec.decode_stream if self.link.is_stream else self.codec.decode_datagram
-        out: list[Inbound] = []
+    def poll(self, timeout_s: float, spin_s: float = 0.0) -> list[Inbound]:
+        """Everything that arrived, waiting up to `timeout_s` for the first datagram.
+
+        With `spin_s`, first try without blocking for up to that long, doing `on_spin` work in
+        between, then block for the rest. For lockstep, where each process waits for the other
+        for about a millisecond: a process woken from a blocking wait on this VM takes
+        ~100-200 us to run again (measured: 124 us median per round trip with 0.5 ms of work
+        on each side, 22 us spinning), i.e. 10-20 % of a lockstep period per hand-over.
+        """
+        if spin_s > 0.0:
+            end = time.monotonic() + min(spin_s, timeout_s)
+            on_spin = self.on_spin
+            while True:
+                datagrams = self.link.recv(0.0)
+                if datagrams:
+                    return self._decode(datagrams)
+                if on_spin is not None and on_spin():
+                    continue
+                now = time.monotonic()
+                if now >= end:
+                    break
+            timeout_s = max(0.0, timeout_s - spin_s)
         on_wait = self.on_wait if timeout_s > 0 else None
         if on_wait is not None:
             on_wait(True)
@@ -46,6 +71,11 @@ class MavEndpoint:
         finally:
             if on_wait is not None:
                 on_wait(False)
+        return self._decode(datagrams)
+
+    def _decode(self, datagrams: list) -> list[Inbound]:
+        decode = self.codec.decode_stream if self.link.is_stream else self.codec.decode_datagram
+        out: list[Inbound] = []
         for dg in datagrams:
             out.extend(decode(dg.data, dg.t_rx_ns))
         return out

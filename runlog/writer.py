@@ -53,6 +53,7 @@ class McapLog:
         self._queue: collections.deque = collections.deque()  # appends are thread-safe
         self._max_queue = max_queue
         self._idle = threading.Event()  # the owner is waiting for input: write now
+        self._lock = threading.Lock()  # the writer thread or the owner (write_some) writes
         self.dropped = 0
         self._flush_s = flush_s
         self._fh = self.path.open("wb")
@@ -86,6 +87,16 @@ class McapLog:
         else:
             self._idle.clear()
 
+    def write_some(self) -> bool:
+        """Write one queued message now, on the caller's thread: for an owner with time to
+        spare that should not hand the interpreter to the writer thread (a spinning wait).
+        True if it wrote one."""
+        with self._lock:
+            if not self._queue or self._queue[0] is _STOP:
+                return False
+            self._write(self._queue.popleft())
+        return True
+
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._queue.append(("__metadata__", {k: str(v) for k, v in data.items()}, 0, 0, name))
 
@@ -106,13 +117,16 @@ class McapLog:
             # Idle owner: write now. Busy for flush_s: write anyway, so the lag stays bounded.
             idle = self._idle.wait(timeout=max(0.0, next_flush - time.monotonic()))
             while queue and (not idle or self._idle.is_set()):
-                item = queue.popleft()
-                if item is _STOP:
-                    self._drain()
-                    return
-                self._write(item)
+                with self._lock:
+                    item = queue.popleft() if queue else None
+                    if item is _STOP:
+                        self._drain()
+                        return
+                    if item is not None:
+                        self._write(item)
             if time.monotonic() >= next_flush:
-                self._flush()
+                with self._lock:
+                    self._flush()
                 next_flush = time.monotonic() + self._flush_s
             if idle and not queue:
                 time.sleep(0.005)  # idle and nothing to write: do not spin on the event
@@ -161,6 +175,9 @@ class NullLog:
 
     def set_idle(self, idle: bool) -> None:
         pass
+
+    def write_some(self) -> bool:
+        return False
 
     def log(self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema=None) -> None:
         pass

@@ -1,8 +1,17 @@
 """One test per failsafe rule, driven by an injected clock (no I/O, no sleeping)."""
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, evaluate
+from failsafe.monitor import (
+    FailsafeConfig,
+    FailsafeState,
+    Inputs,
+    Mode,
+    edge_steady,
+    evaluate,
+)
 
 CFG = FailsafeConfig()
 DT = 0.0025  # one physics step at 400 Hz
@@ -129,3 +138,23 @@ def test_causes_follow_the_configured_limits():
 def test_config_rejects_nonsense(field, value):
     with pytest.raises(ValueError, match=field):
         FailsafeConfig(**{field: value})
+
+
+@given(
+    last_cmd_s=st.floats(0.0, 1e4),
+    dt_s=st.floats(-1.0, 1.0),
+    streak=st.integers(0, 20),
+    timeout_s=st.floats(0.02, 10.0),
+)
+def test_edge_steady_means_evaluate_changes_nothing(last_cmd_s, dt_s, streak, timeout_s):
+    """Where `edge_steady` says a step may be skipped, evaluating it would change nothing; where
+    it says it may not, evaluating it switches to HOLD (the only other outcome in EDGE)."""
+    cfg = FailsafeConfig(link_timeout_s=timeout_s)
+    state = FailsafeState(Mode.EDGE, since_s=0.0, last_cmd_s=last_cmd_s, stream_start_s=0.0)
+    t = last_cmd_s + dt_s * timeout_s * 2.0
+    inputs = Inputs(t_s=t, armed=True, landed=False, invalid_streak=streak)
+    new, transition = evaluate(state, inputs, cfg)
+    if edge_steady(state, t, streak, cfg):
+        assert new == state and transition is None
+    else:
+        assert new.mode is Mode.HOLD and transition is not None

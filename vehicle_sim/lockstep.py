@@ -24,12 +24,14 @@ import time
 
 import numpy as np
 
-from failsafe.monitor import Mode
+from failsafe.monitor import Mode, edge_steady
 from mavlink_bridge import frames
+from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S
 from mavlink_bridge.faults import LinkFaults, SimulatedLink
 from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAttitudeTarget
 from vehicle_sim import dynamics
 from vehicle_sim.period import PeriodIntegrator
+from vehicle_sim.px4 import Requested
 from vehicle_sim.server import VehicleServer, unit_quaternion
 
 
@@ -68,15 +70,17 @@ class LockstepVehicle(VehicleServer):
             PeriodIntegrator(self.p, self.steps_per_period) if compiled_physics else None
         )
         self._winds_ahead: collections.deque = collections.deque()
+        self._truth_due: list[tuple] = []  # truth snapshots of this period, logged after its state
 
     # The base class stamps arrivals from the wall clock; here they arrive when the model says.
     def _mono_to_sim_s(self, t_mono_ns: int) -> float:
         return self._rx_s
 
     def _emit(self, k: int) -> None:
-        """Logs and heartbeats on sim time; states go out only once per control period."""
+        """Logs and heartbeats on sim time; states go out only once per control period. Truth
+        is logged after the period's state has gone out, while the edge works on it."""
         if self._rate_due(k, self.cfg.truth_log_rate_hz):
-            self._log_truth()
+            self._truth_due.append(self._truth_snapshot())
         if self._rate_due(k, self.cfg.heartbeat_rate_hz):
             self._send_heartbeat()
         if self._rate_due(k, 1.0):
@@ -91,6 +95,11 @@ class LockstepVehicle(VehicleServer):
         self.ep.send(LocalPositionNed(stamp_ms, tuple(p), tuple(v)))
         self.ep.send(Attitude(stamp_ms, roll, pitch, yaw, tuple(state[dynamics.OMEGA])))
         return stamp_ms
+
+    def _log_truth_due(self) -> None:
+        for snapshot in self._truth_due:
+            self._log_truth_of(snapshot)
+        self._truth_due.clear()
 
     def _state_at(self, t_s: float) -> tuple[float, np.ndarray]:
         """The newest recorded state no later than t_s (the physics grid's resolution)."""
@@ -111,6 +120,7 @@ class LockstepVehicle(VehicleServer):
             self._period()
             if max_sim_s is not None and self.t_sim_s >= max_sim_s:
                 break
+        self._log_truth_due()
         self._log_counters()
         self.log.close()
 
@@ -132,12 +142,14 @@ class LockstepVehicle(VehicleServer):
         at least one physics step in, so the edge can tell the two apart."""
         self._advance()
         if not self.armed:
+            self._log_truth_due()
             return
         t_k = self.t_sim_s
         d1 = self.link.uplink_delay_s(t_k)
         if d1 is not None:
             t_state, state = self._state_at(max(self.dt_s, t_k - d1))
             stamp_ms = self._send_state(t_state, state)
+            self._log_truth_due()
             answer = self._wait_answer(stamp_ms, t_k)
             if answer is not None:
                 d_down = self.link.downlink_delay_s(t_k + self.d2_s)
@@ -175,7 +187,11 @@ class LockstepVehicle(VehicleServer):
         command it decides equals the planned one the precomputed step stands. At the first
         step where it does not (a failsafe switch, a refused command, a ground station) that
         step and the rest of the period go through `dynamics.step` instead. Also when a step
-        would touch the ground: the compiled model has no contact rules. Returns the steps done.
+        would touch the ground: the compiled model has no contact rules.
+
+        A step on which nothing can change its mind is not decided at all: no command arrives,
+        the failsafe stays as it is (`failsafe.monitor.edge_steady`), the vehicle is inside the
+        fence, no hand-back blend or onboard mode runs. Returns the steps done.
         """
         if not self.armed or self.landed or self.fs.mode is not Mode.EDGE:
             return 0  # onboard control depends on the state: the plan would not hold
@@ -193,14 +209,30 @@ class LockstepVehicle(VehicleServer):
         states = ig.run().copy()
         if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
             return 0
+        # Inside the fence before each step (the state it starts from), as _outside_geofence.
+        before = np.vstack([self.state[None, :], states[:-1]])
+        rel = before[:, dynamics.POS] - self.home_ned
+        inside = ~(
+            (np.hypot(rel[:, 0], rel[:, 1]) > self.fs_cfg.geofence_radius_m)
+            | (-rel[:, 2] > self.fs_cfg.geofence_max_alt_m)
+        )
         for j in range(self.steps_per_period):
             t = (k0 + j) * self.dt_s
-            self._apply_due(t)
-            if self._decide(t) != plan[j]:
-                self._integrate()
-                self._end_step()
-                self._history.append((self.t_sim_s, self.state.copy()))
-                return j + 1
+            skip = (
+                inside[j]
+                and not self._cmd_arrived
+                and not (self._pending and self._pending[0][0] <= t + 1e-9)
+                and self.handback_start_s is None
+                and self.requested in (Requested.NONE, Requested.OFFBOARD)
+                and edge_steady(self.fs, t, self.invalid_streak, self.fs_cfg)
+            )
+            if not skip:
+                self._apply_due(t)
+                if self._decide(t) != plan[j]:
+                    self._integrate()
+                    self._end_step()
+                    self._history.append((self.t_sim_s, self.state.copy()))
+                    return j + 1
             self._winds_ahead.popleft()
             self.state = states[j]
             self._end_step()
@@ -227,7 +259,7 @@ class LockstepVehicle(VehicleServer):
         """The edge's command for this state; other messages are handled as they come."""
         deadline = time.monotonic() + self.answer_timeout_s
         while not self._stop.is_set() and (left := deadline - time.monotonic()) > 0:
-            for inbound in self.ep.poll(min(left, 0.05)):
+            for inbound in self.ep.poll(min(left, 0.05), spin_s=LOCKSTEP_SPIN_S):
                 msg = inbound.msg
                 if isinstance(msg, SetAttitudeTarget) and msg.time_boot_ms == stamp_ms:
                     return inbound

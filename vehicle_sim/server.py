@@ -154,7 +154,8 @@ class VehicleServer:
         self.fs_cfg = fs_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
-        self.ep.on_wait = self.log.set_idle  # the log is written while we wait
+        # The log is written while we wait (on our own thread while we spin).
+        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self.log.write_some
         self.p = cfg.params
         self.dt_s = 1.0 / self.p.physics_rate_hz
         # One generator per random source, so switching one off cannot shift another's stream.
@@ -365,29 +366,36 @@ class VehicleServer:
         return None
 
     def _log_truth(self) -> None:
+        self._log_truth_of(self._truth_snapshot())
+
+    def _truth_snapshot(self) -> tuple:
+        """What a truth log message holds, taken now (it may be logged later)."""
+        return self.t_sim_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value
+
+    def _log_truth_of(self, snapshot: tuple) -> None:
         """The true state (and its pose for Foxglove) into the vehicle log, on sim time."""
-        s = self.state
+        t_s, s, thrust_cmd, landed, mode = snapshot
         roll, pitch, yaw = frames.quat_to_euler(s[dynamics.QUAT])
-        t_ns = int(round(self.t_sim_s * 1e9))
+        t_ns = int(round(t_s * 1e9))
         self.log.log(
             "/vehicle/truth",
             {
-                "t_vehicle_s": self.t_sim_s,
+                "t_vehicle_s": t_s,
                 "pos_ned_m": s[dynamics.POS],
                 "vel_ned_mps": s[dynamics.VEL],
                 "q_ned": s[dynamics.QUAT],
                 "rpy_ned_rad": [roll, pitch, yaw],
                 "omega_frd_radps": s[dynamics.OMEGA],
                 "thrust_norm": float(s[dynamics.THRUST]),
-                "thrust_cmd_norm": self.applied_thrust,
-                "landed": self.landed,
-                "mode": self.fs.mode.value,
+                "thrust_cmd_norm": thrust_cmd,
+                "landed": landed,
+                "mode": mode,
             },
             publish_time_ns=t_ns,
         )
         self.log.log(
             "/vehicle/pose",
-            pose_in_frame(self.t_sim_s, "ned", s[dynamics.POS], s[dynamics.QUAT]),
+            pose_in_frame(t_s, "ned", s[dynamics.POS], s[dynamics.QUAT]),
             publish_time_ns=t_ns,
             schema=POSE_IN_FRAME,
         )
