@@ -159,6 +159,8 @@ class DelayedStateEstimator:
         self._pp: list[np.ndarray] = []  # posterior covariance at each stamp
         self._ct: list[float] = []  # command apply times, sorted
         self._cu: list[np.ndarray] = []  # the commands
+        self._cmd_version = 0  # changes whenever the command buffer does
+        self._memo: tuple | None = None  # the last propagation: (key, result)
         self.counters = EstimatorCounters()
 
     @property
@@ -182,6 +184,7 @@ class DelayedStateEstimator:
         if not (math.isfinite(t) and np.isfinite(u).all()):
             self.counters.non_finite += 1
             return
+        self._cmd_version += 1
         i = bisect.bisect_left(self._ct, t - _STAMP_TOL_S)
         if i < len(self._ct) and abs(self._ct[i] - t) <= _STAMP_TOL_S:
             self._cu[i] = u.copy()
@@ -287,7 +290,27 @@ class DelayedStateEstimator:
         ekf.update(z, _identity_jacobian, _identity)
         return ekf.x.copy(), ekf.P.copy()
 
+    def prepare(self, t_next_s: float) -> None:
+        """Integrate the newest posterior to the expected stamp of the next measurement now,
+        while there is time: if the measurement comes with that stamp and no command has
+        changed meanwhile, fusing it reuses this (same numbers, computed earlier)."""
+        if self.cfg.enabled and self._mt and t_next_s > self._mt[-1]:
+            self._propagate(self._px[-1], self._mt[-1], float(t_next_s), with_cov=True)
+
     def _propagate(
+        self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        # One remembered result (see prepare); the key holds everything the result depends on.
+        key = (t0, t1, with_cov, self._cmd_version, x0.tobytes())
+        if self._memo is not None and self._memo[0] == key:
+            x, phi, qd = self._memo[1]
+            return x.copy(), None if phi is None else phi.copy(), None if qd is None else qd.copy()
+        out = self._integrate(x0, t0, t1, with_cov)
+        self._memo = (key, out)
+        x, phi, qd = out
+        return x.copy(), None if phi is None else phi.copy(), None if qd is None else qd.copy()
+
+    def _integrate(
         self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Integrate from (t0, x0) to t1 through the buffered piecewise-constant inputs.
@@ -349,6 +372,7 @@ class DelayedStateEstimator:
         k = bisect.bisect_right(self._ct, t_keep) - 1
         if k > 0:
             del self._ct[:k], self._cu[:k]
+            self._cmd_version += 1
 
 
 def _identity_jacobian(x: np.ndarray) -> np.ndarray:

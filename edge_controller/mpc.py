@@ -14,7 +14,10 @@ Solvers:
   problem keeps the banded OCP structure HPIPM needs. One CasADi Function builds the QP (in the
   step dw around the warm start) from (w, x0, u_prev, x_ref); HPIPM solves it through
   ``casadi.conic``. The cost is exactly quadratic in w, so its Hessian is the constant GN Hessian;
-  only the dynamics are linearised each step.
+  only the dynamics are linearised each step, around the shifted plan (its first state too: the
+  measured x0 enters through the initial-value bounds only, as in Diehl's RTI). So the
+  linearisation can be built before x0 arrives (``Mpc.prepare``: the preparation phase); the
+  step then only solves the QP (the feedback phase), and gives the same result either way.
 * ``"opti_ipopt"``: the reference, casadi.Opti + ipopt solved to convergence, warm-started.
 
 Fallback (issue text): warm start from the shifted previous solution; if a solve fails or runs past
@@ -184,6 +187,8 @@ class _RtiHpipm:
         self.n = n
         self.nw = (n + 1) * _NZ + n * NU
         self.iterations = settings.sqp_iterations
+        self.prepared_used = 0  # steps that solved a QP prepared before their state came
+        self._prepared: tuple | None = None
         qx, qu, qdu, qf = weight_matrices(settings)
         f_step = euler_step_casadi(model, settings.dt_pred_s)
         z = casadi.SX.sym("z", _NZ)
@@ -261,14 +266,40 @@ class _RtiHpipm:
         stage = np.append(w, np.zeros(NU)).reshape(self.n + 1, _NZ + NU)
         return stage[:, :NX].copy(), stage[:-1, _NZ:].copy()
 
-    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> _SolveOut:
+    def linearise(self, w: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray) -> tuple:
+        """The QP data at w; its first-state bounds are filled in by `solve` from x0 (they are
+        x0 - w[:8], the only place x0 enters)."""
+        h, g, a, b, lbx, ubx = self.qp_data(w, w[:NX], u_prev, x_ref.T)
+        return h, g, a, b, np.asarray(lbx).ravel(), np.asarray(ubx).ravel()
+
+    def prepare(self, u_prev, x_ref, x_guess, u_guess) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
-        w[:NX] = x0
-        x_ref_t = x_ref.T
+        data = self.linearise(w, u_prev, x_ref)
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), w, data)
+
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> tuple | None:
+        """(w, QP data) prepared for exactly these arguments (the guess: the same arrays)."""
+        prep, self._prepared = self._prepared, None
+        if prep is None:
+            return None
+        px, pu, pp, pr, w, data = prep
+        same = px is x_guess and pu is u_guess
+        same = same and np.array_equal(pp, u_prev) and np.array_equal(pr, x_ref)
+        self.prepared_used += same
+        return (w, data) if same else None
+
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> _SolveOut:
+        prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref)
+        w, data = prepared if prepared else (self.pack(x_guess, u_guess, u_prev), None)
         iters = 0
         status, success = "", True
         for _ in range(self.iterations):
-            h, g, a, b, lbx, ubx = self.qp_data(w, x0, u_prev, x_ref_t)
+            if data is None:
+                data = self.linearise(w, u_prev, x_ref)
+            h, g, a, b, lbx, ubx = data
+            data = None
+            lbx, ubx = lbx.copy(), ubx.copy()
+            lbx[:NX] = ubx[:NX] = x0 - w[:NX]
             sol = self.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
             stats = self.qp.stats()
             iters += int(stats.get("iter_count", 0))
@@ -367,6 +398,12 @@ class Mpc:
         self._solver = _make_solver(self.model, self.settings)
         self._u_hover = self.model.hover_input()
         self._plan: _Plan | None = None
+        self._next_guess: tuple | None = None  # (plan, its age, x_guess, u_guess) from prepare
+
+    @property
+    def prepared_used(self) -> int:
+        """Steps whose linearisation was prepared ahead (`prepare`)."""
+        return getattr(self._solver, "prepared_used", 0)
 
     @property
     def horizon(self) -> int:
@@ -390,7 +427,24 @@ class Mpc:
             np.tile(self._u_hover, (n, 1)),
         )
 
-    def _guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def prepare(self, x_ref: np.ndarray, u_prev: np.ndarray) -> bool:
+        """The preparation phase of the next step: its linearisation, built now from the plan
+        (the next step's warm start), `x_ref` and `u_prev` it will be called with. The next
+        `step` uses it if those match, so its result is the same as without; False if there
+        is nothing to prepare from (no plan, or not the RTI solver)."""
+        if self._plan is None or not isinstance(self._solver, _RtiHpipm):
+            return False
+        x_guess, u_guess = self._guess(None)
+        self._next_guess = (self._plan, self._plan.age, x_guess, u_guess)
+        self._solver.prepare(
+            _checked("u_prev", u_prev, (NU,)),
+            _checked("x_ref", x_ref, (self.settings.horizon, NX)),
+            x_guess,
+            u_guess,
+        )
+        return True
+
+    def _guess(self, x0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         n = self.settings.horizon
         if self._plan is None:
             return np.tile(x0, (n + 1, 1)), np.tile(self._u_hover, (n, 1))
@@ -409,7 +463,11 @@ class Mpc:
         x_ref = _checked("x_ref", x_ref, (n, NX))
         u_prev = _checked("u_prev", u_prev, (NU,))
 
-        x_guess, u_guess = self._guess(x0)
+        nxt, self._next_guess = self._next_guess, None
+        if nxt is not None and nxt[0] is self._plan and nxt[1] == self._plan.age:
+            x_guess, u_guess = nxt[2], nxt[3]  # what _guess would give: made by prepare()
+        else:
+            x_guess, u_guess = self._guess(x0)
         t0 = time.perf_counter()
         try:
             out: _SolveOut | None = self._solver.solve(x0, x_ref, u_prev, x_guess, u_guess)

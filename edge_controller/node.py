@@ -308,6 +308,7 @@ class EdgeNode:
         }
         self._record("/edge/mission", self._start_event, publish_time_ns=time.monotonic_ns())
         self._offsets_s = self.mpc.settings.dt_pred_s * np.arange(1, self.mpc.settings.horizon + 1)
+        self._ref_memo: tuple | None = None
         loop = self._lockstep_loop if self.lockstep_delays_s is not None else self._control_loop
         self._mission, self._t0 = mission, t0
         landed = loop()
@@ -453,7 +454,7 @@ class EdgeNode:
         before it advances, and simulates the link's delays in its own time. The delays we
         expect are the link model's (configured), not measured ones."""
         d1_s, d2_s, d_down_s = self.lockstep_delays_s
-        last_stamp = None
+        last_stamp = prev_stamp = None
         deadline = time.monotonic() + self.cfg.vehicle_lost_s
         while not self._stop.is_set():
             self._pump(0.05, spin_s=LOCKSTEP_SPIN_S)
@@ -475,7 +476,32 @@ class EdgeNode:
             done = self._step(t_x0, d_down_s, lambda _t, t=t_send_v: t)
             if done is not None:
                 return done
+            if prev_stamp is not None:
+                # The next state most likely comes one period on (the link model's d1 may
+                # jitter: then what is prepared is not used, nothing else changes).
+                self._prepare((2 * stamp - prev_stamp) / 1000.0)
+            prev_stamp = stamp
         return False
+
+    def _prepare(self, t_state_next_s: float) -> None:
+        """Lockstep: the next step's work that needs no state, done while the vehicle runs its
+        period: the reference, the MPC's linearisation, the estimator's prior. Each is used
+        only if the next step asks for exactly what was prepared, so results do not change."""
+        d1_s, d2_s, d_down_s = self.lockstep_delays_s
+        if self._mission is None:
+            return
+        x_ref = self._reference_at(t_state_next_s + d1_s + d2_s + d_down_s - self._t0)
+        self.mpc.prepare(x_ref, self._u_prev)
+        if self.cfg.estimator.enabled:
+            self.estimator.prepare(t_state_next_s)
+
+    def _reference_at(self, t_ref_s: float) -> np.ndarray:
+        """The MPC's reference rows from mission time t_ref_s (the last one remembered)."""
+        memo = self._ref_memo
+        if memo is None or memo[0] is not self._mission or memo[1] != t_ref_s:
+            rows = self._mission.state_reference(t_ref_s + self._offsets_s)
+            memo = self._ref_memo = (self._mission, t_ref_s, rows)
+        return memo[2]
 
     def _step(self, t_x0: float, d_down_s: float, send_time_vehicle) -> bool | None:
         """One control step on the latest state. `t_x0` is the vehicle time the command is
@@ -521,7 +547,7 @@ class EdgeNode:
                 np.asarray(pos.pos_ned_m), np.asarray(pos.vel_ned_mps), att.roll_rad, att.pitch_rad
             )
         t_ref = t_x0 - t0
-        x_ref = mission.state_reference(t_ref + self._offsets_s)
+        x_ref = self._reference_at(t_ref)
         u_prev = self._u_prev
         res = self.mpc.step(x0, x_ref, u_prev)
         q, thrust = frames.model_input_to_attitude_target(

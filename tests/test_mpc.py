@@ -151,6 +151,31 @@ def test_closed_loop_recovers_from_offset() -> None:
     assert err < 0.02
 
 
+def test_prepared_step_equals_unprepared_step() -> None:
+    """The preparation phase changes when the linearisation is built, not the result: a flight
+    whose every next step is prepared gives bit-identical inputs to one that prepares none,
+    and a preparation made for another reference is not used (the fresh one is)."""
+    settings = MpcSettings(horizon=20, control_period_s=0.02)
+    plain, prepared = Mpc(MODEL, settings), Mpc(MODEL, settings)
+    plant = Rk4Plant()
+    plant.reset(_circle_state(0.0) + np.r_[0.2, -0.1, 0.1, 0, 0, 0, 0, 0])
+    u = U_HOVER
+    used = 0
+    for k in range(100):
+        t = 0.02 * k
+        x_ref = _circle_ref(20, 0.05, t)
+        a = plain.step(plant.state(), x_ref, u)
+        b = prepared.step(plant.state(), x_ref, u)
+        assert np.array_equal(a.u_plan, b.u_plan) and np.array_equal(a.x_plan, b.x_plan)
+        u = a.u
+        # Every third step is prepared for the wrong reference: it must not be used.
+        t_next = t + (0.013 if k % 3 == 2 else 0.02)
+        used += prepared.prepare(_circle_ref(20, 0.05, t_next), u) and k % 3 != 2
+        plant.advance(u, 0.02)
+    assert used > 60 and prepared.prepared_used == used - (k % 3 != 2)  # the last is unused
+    assert plain.prepared_used == 0
+
+
 # --------------------------------------------------------------------------------- fallback
 def _solved_controller(**kw) -> tuple[Mpc, np.ndarray, np.ndarray]:
     settings = MpcSettings(horizon=20, **kw)

@@ -198,10 +198,12 @@ class LockstepVehicle(VehicleServer):
         ig = self.integrator
         plan = self._planned_commands()
         k0 = self.step_index
+        row = None
         for j, cmd in enumerate(plan):
-            qc, thrust = dynamics.unpack_cmd(cmd)
-            ig.cmds[j, :4] = qc
-            ig.cmds[j, 4] = thrust
+            if j == 0 or cmd is not plan[j - 1]:
+                qc, thrust = dynamics.unpack_cmd(cmd)
+                row = (*qc, thrust)
+            ig.cmds[j] = row
             wind = self.wind.step(self.dt_s)
             self._winds_ahead.append(wind)
             ig.winds[j] = wind
@@ -212,10 +214,12 @@ class LockstepVehicle(VehicleServer):
         # Inside the fence before each step (the state it starts from), as _outside_geofence.
         before = np.vstack([self.state[None, :], states[:-1]])
         rel = before[:, dynamics.POS] - self.home_ned
-        inside = ~(
-            (np.hypot(rel[:, 0], rel[:, 1]) > self.fs_cfg.geofence_radius_m)
-            | (-rel[:, 2] > self.fs_cfg.geofence_max_alt_m)
-        )
+        inside = (
+            ~(
+                (np.hypot(rel[:, 0], rel[:, 1]) > self.fs_cfg.geofence_radius_m)
+                | (-rel[:, 2] > self.fs_cfg.geofence_max_alt_m)
+            )
+        ).tolist()
         for j in range(self.steps_per_period):
             t = (k0 + j) * self.dt_s
             skip = (
