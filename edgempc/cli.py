@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import platform
@@ -228,6 +229,14 @@ def _open_bus(args: argparse.Namespace, target_system: int):
     return EdgeBus(args.vehicle_id or f"vehicle{target_system}", cfg)
 
 
+def _freeze_heap() -> None:
+    """Move what start-up allocated (modules, solvers: most of the heap) out of the garbage
+    collector's sight. Its full collections walk every tracked object and stopped a control
+    loop for 30-40 ms a few times per run; afterwards they only see what the loop allocates."""
+    gc.collect()
+    gc.freeze()
+
+
 def _vehicle(args: argparse.Namespace) -> int:
     from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
@@ -282,6 +291,7 @@ def _vehicle(args: argparse.Namespace) -> int:
             raise ConfigError(str(exc)) from None
     else:
         server = VehicleServer(cfg, fs_cfg, ep, run_log)
+    _freeze_heap()
     serve(server, max_sim_s=args.max_sim_s)
     ep.close()
     return 0
@@ -340,6 +350,7 @@ def _edge(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    _freeze_heap()
     try:
         result = node.run()
     finally:

@@ -14,15 +14,14 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from configs.loader import from_dict
-from edge_controller.mpc import Mpc
-from edge_controller.settings import ControllerConfig
-from edgempc.report import mission_segments
-from edgempc.settings_io import controller_config
+
+if TYPE_CHECKING:
+    from edge_controller.settings import ControllerConfig
 from runlog.reader import LogError, RunLog, read_log
 
 INPUTS = ("T_mps2", "roll_d_rad", "pitch_d_rad")
@@ -46,6 +45,11 @@ def edge_log(path: Path) -> RunLog:
 
 
 def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
+    # Imported here: `edgempc vehicle` builds the same argument parser and needs none of it.
+    from edge_controller.mpc import Mpc
+    from edge_controller.settings import ControllerConfig
+    from edgempc.report import mission_segments
+
     """Re-solve every logged command; the differences per input, and the new commands."""
     logged_cfg = from_dict(
         ControllerConfig, json.loads(log.metadata["controller_config"]["json"]), "log"
@@ -96,6 +100,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from edgempc.settings_io import controller_config
+
     if args.refly:
         from edgempc.refly import refly
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
-from edgempc import figures, latency
+from edgempc import latency
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
 
@@ -219,6 +219,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 def _plots(run_dir: Path, series: dict) -> list[str]:
     import matplotlib.pyplot as plt
+
+    from edgempc import figures  # matplotlib: only when drawing (processes import this module)
 
     names = []
     for name, fig in figures.build(series).items():

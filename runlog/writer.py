@@ -54,6 +54,7 @@ class McapLog:
         self._max_queue = max_queue
         self._idle = threading.Event()  # the owner is waiting for input: write now
         self._lock = threading.Lock()  # the writer thread or the owner (write_some) writes
+        self._next_flush = time.monotonic() + flush_s
         self.dropped = 0
         self._flush_s = flush_s
         self._fh = self.path.open("wb")
@@ -92,6 +93,9 @@ class McapLog:
         spare that should not hand the interpreter to the writer thread (a spinning wait).
         True if it wrote one."""
         with self._lock:
+            if time.monotonic() >= self._next_flush:
+                self._flush()  # here too: a spinning owner may never let the thread run
+                return True
             if not self._queue or self._queue[0] is _STOP:
                 return False
             self._write(self._queue.popleft())
@@ -111,11 +115,12 @@ class McapLog:
 
     # ---- writer thread ------------------------------------------------------------------
     def _run(self) -> None:
-        next_flush = time.monotonic() + self._flush_s
         queue = self._queue
         while True:
             # Idle owner: write now. Busy for flush_s: write anyway, so the lag stays bounded.
-            idle = self._idle.wait(timeout=max(0.0, next_flush - time.monotonic()))
+            idle = self._idle.wait(timeout=max(0.0, self._next_flush - time.monotonic()))
+            if not idle and time.monotonic() < self._next_flush:
+                continue  # the owner flushed meanwhile (write_some): it keeps up by itself
             while queue and (not idle or self._idle.is_set()):
                 with self._lock:
                     item = queue.popleft() if queue else None
@@ -124,10 +129,9 @@ class McapLog:
                         return
                     if item is not None:
                         self._write(item)
-            if time.monotonic() >= next_flush:
-                with self._lock:
+            with self._lock:
+                if time.monotonic() >= self._next_flush:
                     self._flush()
-                next_flush = time.monotonic() + self._flush_s
             if idle and not queue:
                 time.sleep(0.005)  # idle and nothing to write: do not spin on the event
 
@@ -160,6 +164,7 @@ class McapLog:
         self._writer.add_message(channel, log_ns, data, max(0, publish_ns), self._seq[topic])
 
     def _flush(self) -> None:
+        self._next_flush = time.monotonic() + self._flush_s
         # The mcap writer closes a chunk only when it is full; closing it on a timer bounds what
         # a SIGKILL can lose. There is no public call for this, hence the private one.
         finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
