@@ -196,8 +196,6 @@ class _RtiHpipm:
         f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
 
         w = casadi.SX.sym("w", self.nw)
-        x0 = casadi.SX.sym("x0", NX)
-        u_prev = casadi.SX.sym("u_prev", NU)
         x_ref = casadi.SX.sym("x_ref", NX, n)  # column j-1 is the reference for x_j
         stage = casadi.reshape(casadi.vertcat(w, casadi.SX.zeros(NU)), _NZ + NU, n + 1)
         zs = stage[:_NZ, :]  # (11, N+1)
@@ -222,18 +220,15 @@ class _RtiHpipm:
         ubw = np.full((n + 1, _NZ + NU), np.inf)
         lbw[:, _NZ:] = [settings.thrust_min_mps2, -settings.max_tilt_rad, -settings.max_tilt_rad]
         ubw[:, _NZ:] = [settings.thrust_max_mps2, settings.max_tilt_rad, settings.max_tilt_rad]
-        lbw_v = casadi.DM(lbw.ravel()[: self.nw])
-        ubw_v = casadi.DM(ubw.ravel()[: self.nw])
-        z0 = casadi.vertcat(x0, u_prev)
-        lbx = casadi.vertcat(z0 - w[:_NZ], lbw_v[_NZ:] - w[_NZ:])
-        ubx = casadi.vertcat(z0 - w[:_NZ], ubw_v[_NZ:] - w[_NZ:])
-        # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, lbx <= dw <= ubx.
+        self._lbw, self._ubw = lbw.ravel()[: self.nw], ubw.ravel()[: self.nw]
+        # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, and the boxes of
+        # `bounds` (numpy: x0 and u_prev only fix the first stage).
         self.qp_data = casadi.Function(
             "rti_qp_data",
-            [w, x0, u_prev, x_ref],
-            [hess, grad, jac, -gaps, lbx, ubx],
-            ["w", "x0", "u_prev", "x_ref"],
-            ["h", "g", "a", "b", "lbx", "ubx"],
+            [w, x_ref],
+            [hess, grad, jac, -gaps],
+            ["w", "x_ref"],
+            ["h", "g", "a", "b"],
         )
         self.qp = casadi.conic(
             "rti_qp",
@@ -266,15 +261,23 @@ class _RtiHpipm:
         stage = np.append(w, np.zeros(NU)).reshape(self.n + 1, _NZ + NU)
         return stage[:, :NX].copy(), stage[:-1, _NZ:].copy()
 
-    def linearise(self, w: np.ndarray, u_prev: np.ndarray, x_ref: np.ndarray) -> tuple:
-        """The QP data at w; its first-state bounds are filled in by `solve` from x0 (they are
-        x0 - w[:8], the only place x0 enters)."""
-        h, g, a, b, lbx, ubx = self.qp_data(w, w[:NX], u_prev, x_ref.T)
-        return h, g, a, b, np.asarray(lbx).ravel(), np.asarray(ubx).ravel()
+    def bounds(
+        self, w: np.ndarray, x0: np.ndarray, u_prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's boxes on dw: the first stage fixed to [x0, u_prev] (the only place x0
+        enters: the initial-value embedding), the input limits on the rest."""
+        lbx, ubx = self._lbw - w, self._ubw - w
+        lbx[:NX] = ubx[:NX] = x0 - w[:NX]
+        lbx[NX:_NZ] = ubx[NX:_NZ] = u_prev - w[NX:_NZ]
+        return lbx, ubx
+
+    def linearise(self, w: np.ndarray, x_ref: np.ndarray) -> tuple:
+        """The QP data (h, g, a, b) at w."""
+        return tuple(self.qp_data(w, x_ref.T))
 
     def prepare(self, u_prev, x_ref, x_guess, u_guess) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
-        data = self.linearise(w, u_prev, x_ref)
+        data = self.linearise(w, x_ref)
         self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), w, data)
 
     def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> tuple | None:
@@ -295,11 +298,10 @@ class _RtiHpipm:
         status, success = "", True
         for _ in range(self.iterations):
             if data is None:
-                data = self.linearise(w, u_prev, x_ref)
-            h, g, a, b, lbx, ubx = data
+                data = self.linearise(w, x_ref)
+            h, g, a, b = data
             data = None
-            lbx, ubx = lbx.copy(), ubx.copy()
-            lbx[:NX] = ubx[:NX] = x0 - w[:NX]
+            lbx, ubx = self.bounds(w, x0, u_prev)
             sol = self.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
             stats = self.qp.stats()
             iters += int(stats.get("iter_count", 0))

@@ -48,6 +48,13 @@ def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lockstep-d2-ms", type=float, default=2.0, help="lockstep: the solve time charged, ms"
     )
+    p.add_argument(
+        "--lockstep-physics",
+        choices=("compiled", "python"),
+        default="compiled",
+        help="lockstep: the truth model's periods compiled (CasADi) or stepped in Python (the "
+        "benchmark's baseline; same dynamics)",
+    )
     for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
         p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
         p.add_argument(f"--{side}-jitter-ms", type=float, help=f"{what} jitter: uniform +-ms")
@@ -286,6 +293,7 @@ def _vehicle(args: argparse.Namespace) -> int:
                 control_rate_hz=args.lockstep_rate,
                 link=link_faults_from_args(args),
                 d2_s=args.lockstep_d2_ms / 1000.0,
+                compiled_physics=args.lockstep_physics == "compiled",
             )  # fmt: skip
         except LockstepError as exc:
             raise ConfigError(str(exc)) from None

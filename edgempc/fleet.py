@@ -389,7 +389,8 @@ _EDGE_OWN = {
 }
 # The vehicle's link-model flags serve lockstep only, which a fleet does not fly: the link
 # faults are applied on each edge's side of its link, as in `fly`.
-_VEHICLE_LINK = {"link_config", "lockstep_rate", "lockstep_d2_ms", "blackout", "delay_spike"}
+_VEHICLE_LINK = {"link_config", "lockstep_rate", "lockstep_d2_ms", "lockstep_physics"}
+_VEHICLE_LINK |= {"blackout", "delay_spike"}
 _VEHICLE_LINK |= {
     f"{side}_{k}" for side in ("uplink", "downlink") for k in ("delay_ms", "jitter_ms", "loss")
 }

@@ -97,6 +97,7 @@ def fly(args: argparse.Namespace) -> int:
     for spike in args.delay_spike or []:
         link_flags += ["--delay-spike", spike]
     link_flags += ["--lockstep-d2-ms", str(args.lockstep_d2_ms)]
+    link_flags += ["--lockstep-physics", args.lockstep_physics]
     if args.lockstep:
         # The vehicle simulates the link in sim time; the edge only needs its expected delays.
         vehicle_cmd += ["--lockstep-rate", str(ctrl.rate_hz)] + link_flags

@@ -58,6 +58,26 @@ def test_same_seed_same_flight_bit_for_bit(first, mission, tmp_path):
     assert sa["latency_ms"]["L_total"]["median"] > 50.0  # 20 + 2 + 30 ms, simulated
 
 
+def test_compiled_physics_flies_what_python_physics_flies(first, mission, tmp_path):
+    """The compiled period integrator (the default) and the Python truth model give the same
+    flight to rounding, with noise, jitter and loss on; and the compiled one did the work."""
+    a, _ = first
+    s = lockstep(tmp_path / "py", mission, "--lockstep-physics", "python")
+    assert s["completed"]
+    ta = read_log(a / "vehicle.mcap").topic("/vehicle/truth")
+    tb = read_log(tmp_path / "py" / "vehicle.mcap").topic("/vehicle/truth")
+    assert len(ta) == len(tb) > 500
+    worst = max(
+        max(abs(x - y) for x, y in zip(ma["pos_ned_m"], mb["pos_ned_m"], strict=True))
+        for ma, mb in zip(ta, tb, strict=True)
+    )
+    assert worst <= 1e-9
+    counters = read_log(a / "vehicle.mcap").topic("/vehicle/counters")[-1]
+    assert counters["compiled_steps"] >= 0.8 * counters["steps"]
+    py_counters = read_log(tmp_path / "py" / "vehicle.mcap").topic("/vehicle/counters")[-1]
+    assert py_counters["compiled_steps"] == 0
+
+
 def test_refly_reproduces_the_trajectory(first):
     a, _ = first
     proc = subprocess.run(

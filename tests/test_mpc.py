@@ -95,7 +95,8 @@ def test_hpipm_qp_matches_dense_solver() -> None:
     x_ref = _circle_ref(n, settings.dt_pred_s)
     x_ref[:, 0] += 3.0  # far away north: pitch command saturates
     w = rti.pack(np.tile(x0, (n + 1, 1)), np.tile(U_HOVER, (n, 1)), U_HOVER)
-    h, g, a, b, lbx, ubx = rti.qp_data(w, x0, U_HOVER, x_ref.T)
+    h, g, a, b = rti.qp_data(w, x_ref.T)
+    lbx, ubx = rti.bounds(w, x0, U_HOVER)
     sol = rti.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
     assert rti.qp.stats()["success"]
     dense = casadi.conic(

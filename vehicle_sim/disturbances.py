@@ -80,6 +80,11 @@ class WindModel:
         """Current wind velocity in NED, m/s."""
         return self._mean + self._gust
 
+    @property
+    def calm(self) -> bool:
+        """No gusts: the wind is the mean, always (and `step` draws nothing)."""
+        return self._calm
+
     def step(self, dt: float) -> np.ndarray:
         """Advance by ``dt`` and return the new wind velocity in NED, m/s.
 

@@ -198,27 +198,32 @@ class LockstepVehicle(VehicleServer):
         ig = self.integrator
         plan = self._planned_commands()
         k0 = self.step_index
-        row = None
-        for j, cmd in enumerate(plan):
-            if j == 0 or cmd is not plan[j - 1]:
-                qc, thrust = dynamics.unpack_cmd(cmd)
-                row = (*qc, thrust)
-            ig.cmds[j] = row
-            wind = self.wind.step(self.dt_s)
-            self._winds_ahead.append(wind)
-            ig.winds[j] = wind
+        n = self.steps_per_period
+        j0 = 0
+        for j in range(1, n + 1):  # one row per run of steps flying the same command
+            if j == n or plan[j] is not plan[j0]:
+                qc, thrust = dynamics.unpack_cmd(plan[j0])
+                ig.cmds[j0:j] = (*qc, thrust)
+                j0 = j
+        if self.wind.calm:  # nothing drawn: the mean for every step
+            self._winds_ahead.extend([self.wind.wind_ned] * n)
+            ig.winds[:] = self.wind.wind_ned
+        else:
+            for j in range(n):
+                wind = self.wind.step(self.dt_s)
+                self._winds_ahead.append(wind)
+                ig.winds[j] = wind
         ig.x0[:] = self.state
         states = ig.run().copy()
         if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
             return 0
-        # Inside the fence before each step (the state it starts from), as _outside_geofence.
+        # Well inside the fence before each step (the state it starts from); on its edge
+        # (within 1 um, where numpy's and math's hypot may round apart) the step is decided.
         before = np.vstack([self.state[None, :], states[:-1]])
         rel = before[:, dynamics.POS] - self.home_ned
         inside = (
-            ~(
-                (np.hypot(rel[:, 0], rel[:, 1]) > self.fs_cfg.geofence_radius_m)
-                | (-rel[:, 2] > self.fs_cfg.geofence_max_alt_m)
-            )
+            (np.hypot(rel[:, 0], rel[:, 1]) < self.fs_cfg.geofence_radius_m - 1e-6)
+            & (-rel[:, 2] < self.fs_cfg.geofence_max_alt_m - 1e-6)
         ).tolist()
         for j in range(self.steps_per_period):
             t = (k0 + j) * self.dt_s
@@ -239,6 +244,7 @@ class LockstepVehicle(VehicleServer):
                     return j + 1
             self._winds_ahead.popleft()
             self.state = states[j]
+            self.counters.compiled_steps += 1
             self._end_step()
             self._history.append((self.t_sim_s, self.state))
         return self.steps_per_period

@@ -105,6 +105,7 @@ class VehicleCounters:
     telemetry_sent: int = 0
     steps: int = 0
     overruns: int = 0  # ticks where the loop fell behind by more than max_catchup_s
+    compiled_steps: int = 0  # lockstep: physics steps integrated by the compiled period
 
     def refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
@@ -288,6 +289,8 @@ class VehicleServer:
                 "messages": stats.messages,
                 "kernel_drops": getattr(self.ep.link, "kernel_drops", 0),
                 "overruns": self.counters.overruns,
+                "steps": self.counters.steps,
+                "compiled_steps": self.counters.compiled_steps,
             },
             publish_time_ns=int(self.t_sim_s * 1e9),
         )
