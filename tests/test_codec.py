@@ -123,3 +123,13 @@ def test_every_mangled_datagram_is_either_decoded_or_counted_bad():
             unaccounted += 1
     assert rx.stats.datagrams == 2000
     assert unaccounted == 0
+
+
+def test_the_crc_is_computed_natively():
+    """pymavlink falls back to a Python CRC loop (~10 us a frame, twice per message on the
+    lockstep's critical path) unless fastcrc is installed: a dependency, so it must be in use."""
+    from pymavlink.generator import mavcrc
+
+    assert mavcrc.mcrf4xx is not None
+    frame = bytes(range(60))
+    assert mavcrc.x25crc(frame).crc == mavcrc.x25crc_slow(frame).crc
