@@ -217,6 +217,25 @@ def _selector(component: str, i: int, indent: str) -> str:
     return f'{indent}app.kubernetes.io/name: {component}\n{indent}edgempc/vehicle: "{i}"\n'
 
 
+def _deployment_head(name: str, app: str, i: int, image: str) -> str:
+    """A one-replica Recreate Deployment of vehicle i's pod, up to its container list."""
+    return (
+        "apiVersion: apps/v1\nkind: Deployment\n"
+        + _meta(name, app, i)
+        + "spec:\n  replicas: 1\n  strategy:\n    type: Recreate\n"
+        "  selector:\n    matchLabels:\n"
+        + _selector(app, i, "      ")
+        + "  template:\n    metadata:\n      labels:\n"
+        + _selector(app, i, "        ")
+        + "        app.kubernetes.io/part-of: edgempc\n"
+        "    spec:\n"
+        "      automountServiceAccountToken: false\n"
+        + _pod_security()
+        + _key_init(image)
+        + "      containers:\n"
+    )
+
+
 def render_edge(i: int, registry: str = "") -> str:
     image = f"{registry}edgempc-edge:{VERSION}"
     name = f"edge-vehicle-{i}"
@@ -226,20 +245,8 @@ def render_edge(i: int, registry: str = "") -> str:
         "# vehicle sends to. One replica, Recreate: never two edges flying one vehicle. No CPU\n"
         "# limit: CFS throttling would show up as solve deadline misses; the request reserves\n"
         "# what bench/fleet.py measured one edge needs.\n"
-        "apiVersion: apps/v1\nkind: Deployment\n"
-        + _meta(name, "edgempc-edge", i)
-        + "spec:\n  replicas: 1\n  strategy:\n    type: Recreate\n"
-        "  selector:\n    matchLabels:\n"
-        + _selector("edgempc-edge", i, "      ")
-        + "  template:\n    metadata:\n      labels:\n"
-        + _selector("edgempc-edge", i, "        ")
-        + "        app.kubernetes.io/part-of: edgempc\n"
-        "    spec:\n"
-        "      automountServiceAccountToken: false\n"
-        + _pod_security()
-        + _key_init(image)
-        + "      containers:\n"
-        "        - name: edge\n"
+        + _deployment_head(name, "edgempc-edge", i, image)
+        + "        - name: edge\n"
         f"          image: {image}\n"
         "          imagePullPolicy: IfNotPresent\n"
         "          args:\n" + _block(edge_args(i), "            ") + "          ports:\n"
@@ -271,20 +278,8 @@ def render_vehicle_sim(i: int, registry: str = "") -> str:
         + f"# Simulated vehicle {i} (MAVLink sysid {i}), flown by edge-vehicle-{i}. The image's\n"
         "# entrypoint resolves EDGE_HOST once (the link would resolve a name on every datagram)\n"
         "# and runs `edgempc vehicle --connect udpout:<that IP>:EDGE_PORT` plus these args.\n"
-        "apiVersion: apps/v1\nkind: Deployment\n"
-        + _meta(f"vehicle-sim-{i}", "edgempc-vehicle-sim", i)
-        + "spec:\n  replicas: 1\n  strategy:\n    type: Recreate\n"
-        "  selector:\n    matchLabels:\n"
-        + _selector("edgempc-vehicle-sim", i, "      ")
-        + "  template:\n    metadata:\n      labels:\n"
-        + _selector("edgempc-vehicle-sim", i, "        ")
-        + "        app.kubernetes.io/part-of: edgempc\n"
-        "    spec:\n"
-        "      automountServiceAccountToken: false\n"
-        + _pod_security()
-        + _key_init(image)
-        + "      containers:\n"
-        "        - name: vehicle\n"
+        + _deployment_head(f"vehicle-sim-{i}", "edgempc-vehicle-sim", i, image)
+        + "        - name: vehicle\n"
         f"          image: {image}\n"
         "          imagePullPolicy: IfNotPresent\n"
         "          env:\n"
