@@ -7,6 +7,8 @@ The vehicle and the edge run as two child processes, exactly as `edgempc vehicle
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import socket
 import subprocess
@@ -33,6 +35,19 @@ def default_run_dir(mission: str, horizon: int, rate_hz: float) -> Path:
 
 def _opt(flag: str, value: object) -> list[str]:
     return [] if value is None else [flag, str(value)]
+
+
+def _pin_apart(*pids: int) -> None:
+    """Lockstep: each process on a CPU of its own, for the whole run. The two take turns and
+    spin while they wait; left to the scheduler they were moved between CPUs and preempted
+    by each other's threads, and 5 % of the periods took over 3 ms (17 % of the run's wall
+    time) against 2 % (6 %) pinned. Not done with fewer CPUs than processes."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cpus) < len(pids):
+        return
+    for pid, cpu in zip(pids, cpus, strict=False):
+        with contextlib.suppress(OSError):  # exited already: its own error is what matters
+            os.sched_setaffinity(pid, {cpu})
 
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
@@ -126,6 +141,8 @@ def fly(args: argparse.Namespace) -> int:
         edge = subprocess.Popen(edge_cmd)
         time.sleep(0.3)
         vehicle = subprocess.Popen(vehicle_cmd, stderr=vlog)
+        if args.lockstep:
+            _pin_apart(edge.pid, vehicle.pid)
         interrupted = False
         try:
             edge_rc = edge.wait()

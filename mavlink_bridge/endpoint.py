@@ -10,9 +10,11 @@ from mavlink_bridge.link import Link, open_link
 from mavlink_bridge.messages import DecodeStats, Inbound, Message
 from mavlink_bridge.signing import SigningKey
 
-# How long a lockstep wait spins before it blocks: longer than one process's share of a
-# lockstep period (~1 ms), short enough that a stalled partner costs little CPU.
-LOCKSTEP_SPIN_S = 0.002
+# How long a lockstep wait spins before it blocks: well beyond one process's share of a
+# lockstep period (~1 ms) and its occasional stalls (a log chunk closed, a garbage collection:
+# a few ms), after which blocking would add a wake-up; short enough that a partner that is
+# stalled for long (start-up, pre-flight) costs little CPU.
+LOCKSTEP_SPIN_S = 0.02
 
 
 class MavEndpoint:

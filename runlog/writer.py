@@ -46,7 +46,9 @@ class McapLog:
         metadata: dict[str, dict[str, str]] | None = None,
         flush_s: float = 0.5,
         max_queue: int = 100_000,
-        chunk_size: int = 256 * 1024,
+        # Closing a chunk (index, compression) takes ~1.5 ms for 256 kB, on whichever thread
+        # writes the message that fills it: a lockstep owner's spin. 64 kB: ~0.4 ms each.
+        chunk_size: int = 64 * 1024,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
