@@ -161,6 +161,7 @@ class DelayedStateEstimator:
         self._cu: list[np.ndarray] = []  # the commands
         self._cmd_version = 0  # changes whenever the command buffer does
         self._memo: tuple | None = None  # the last propagation: (key, result)
+        self._gain_memo: tuple | None = None  # the last prior and gain: (key, result)
         self.counters = EstimatorCounters()
 
     @property
@@ -277,25 +278,42 @@ class DelayedStateEstimator:
         # the state: a prior integrated open loop that long is worth nothing.
         if not self.cfg.enabled or j == 0 or self._mt[j] - self._mt[j - 1] > self.cfg.history_s:
             return z.copy(), self._r.copy()
-        x_next, phi, qd = self._propagate(
-            self._px[j - 1], self._mt[j - 1], self._mt[j], with_cov=True
+        x_prior, gain, p_post = self._gain(
+            self._px[j - 1], self._pp[j - 1], self._mt[j - 1], self._mt[j]
         )
+        # filterpy's update of the state (EKF.update: x + dot(K, residual(z, Hx(x)))).
+        return x_prior + np.dot(gain, np.subtract(z, x_prior)), p_post.copy()
+
+    def prepare(self, t_next_s: float) -> None:
+        """Everything of the next fusion that its measurement does not enter, done now while
+        there is time: the newest posterior integrated to the expected stamp, the prior
+        covariance, the gain and the posterior covariance. If the measurement comes with that
+        stamp and no command has changed meanwhile, fusing it is one line (same numbers)."""
+        if self.cfg.enabled and self._mt and t_next_s > self._mt[-1]:
+            self._gain(self._px[-1], self._pp[-1], self._mt[-1], float(t_next_s))
+
+    def _gain(
+        self, x0: np.ndarray, p0: np.ndarray, t0: float, t1: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(prior state, Kalman gain, posterior covariance) of a measurement at t1 after the
+        posterior (x0, p0) at t0, from filterpy's EKF: none of it depends on the measurement
+        (H = I). The last one is remembered; its key holds all it depends on."""
+        key = (t0, t1, self._cmd_version, x0.tobytes(), p0.tobytes())
+        if self._gain_memo is not None and self._gain_memo[0] == key:
+            return self._gain_memo[1]
+        x_next, phi, qd = self._propagate(x0, t0, t1, with_cov=True)
         ekf = self._ekf
-        ekf.x = self._px[j - 1].copy()
-        ekf.P = self._pp[j - 1].copy()
-        ekf.x_next = np.array(x_next)
+        ekf.x = x0.copy()
+        ekf.P = p0.copy()
+        ekf.x_next = x_next
         ekf.F = phi
         ekf.Q = qd
         ekf.predict()
-        ekf.update(z, _identity_jacobian, _identity)
-        return ekf.x.copy(), ekf.P.copy()
-
-    def prepare(self, t_next_s: float) -> None:
-        """Integrate the newest posterior to the expected stamp of the next measurement now,
-        while there is time: if the measurement comes with that stamp and no command has
-        changed meanwhile, fusing it reuses this (same numbers, computed earlier)."""
-        if self.cfg.enabled and self._mt and t_next_s > self._mt[-1]:
-            self._propagate(self._px[-1], self._mt[-1], float(t_next_s), with_cov=True)
+        x_prior = ekf.x.copy()
+        ekf.update(x_prior, _identity_jacobian, _identity)  # K and P do not depend on z
+        out = (x_prior, ekf.K.copy(), ekf.P.copy())
+        self._gain_memo = (key, out)
+        return out
 
     def _propagate(
         self, x0: np.ndarray, t0: float, t1: float, with_cov: bool

@@ -306,6 +306,39 @@ def _fused(order) -> DelayedStateEstimator:
 IN_ORDER = _fused(range(len(MEAS_T)))
 
 
+def test_prepared_fusion_is_the_unprepared_fusion_and_filterpys():
+    """prepare() moves work, not results: interleaving commands, preparations (some for a
+    stamp that does not come) and measurements gives the posteriors of plain fusion, bit for
+    bit; and each fusion is filterpy's EKF predict + update on the propagated prior."""
+    plain = DelayedStateEstimator(P, EstimatorConfig())
+    ahead = DelayedStateEstimator(P, EstimatorConfig())
+    reused = 0
+    for k, (t, z) in enumerate(zip(MEAS_T, MEAS_Z, strict=True)):
+        for est in (plain, ahead):
+            est.add_command(MEAS_SC.t_cmd[k], MEAS_SC.u[k])
+        if k:
+            ahead.prepare(t if k % 4 else t + 0.005)  # every 4th guess is wrong
+            memo = ahead._gain_memo
+        for est in (plain, ahead):
+            assert est.add_measurement(t, z)
+        reused += bool(k) and k % 4 != 0 and ahead._gain_memo is memo
+        _, x_a, p_a = plain.latest()
+        _, x_b, p_b = ahead.latest()
+        assert np.array_equal(x_a, x_b) and np.array_equal(p_a, p_b)
+    assert reused >= 40
+    # The last fusion redone with filterpy alone.
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    j = len(plain._mt) - 1
+    x_next, phi, qd = plain._propagate(plain._px[j - 1], plain._mt[j - 1], plain._mt[j], True)
+    ekf = ExtendedKalmanFilter(dim_x=8, dim_z=8)
+    ekf.x, ekf.R = x_next, plain._r.copy()  # the prior state: the model propagated
+    ekf.P = phi @ plain._pp[j - 1] @ phi.T + qd  # filterpy's predict() on P
+    ekf.update(plain._mz[j], lambda x: np.eye(8), lambda x: x)
+    np.testing.assert_allclose(plain._px[j], ekf.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(plain._pp[j], ekf.P, rtol=0, atol=1e-12)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.floats(0.0, 0.0999), min_size=len(MEAS_T), max_size=len(MEAS_T)))
 def test_shuffled_within_100ms_gives_the_in_order_posterior(lags):
