@@ -10,12 +10,30 @@ estimator's own position error against the true state (from the vehicle log).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
+from configs.loader import dump_toml, to_dict
 from edgempc.runs import fly_cell
+from edgempc.settings_io import failsafe_config
+
+
+def _failsafe_for(delay_ms: float, run: Path) -> Path | None:
+    """The default failsafe settings, unless commands would arrive older than they allow (the
+    vehicle refuses those as stale, and then never hands the edge control): then the same with
+    max_command_age_s above the round trip plus a period's margin, written into the run."""
+    cfg = failsafe_config(None)
+    needed_s = 2 * delay_ms / 1000.0 + 0.1
+    if needed_s <= cfg.max_command_age_s:
+        return None
+    run.mkdir(parents=True, exist_ok=True)
+    path = run / "failsafe.toml"
+    relaxed = dataclasses.replace(cfg, max_command_age_s=round(needed_s + 0.2, 3))
+    path.write_text(dump_toml(to_dict(relaxed)))
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,8 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument(
         "--failsafe-config",
-        help="failsafe TOML: with 100 ms each way commands arrive > 0.2 s old, which the default"
-        " max_command_age_s refuses as stale",
+        help="failsafe TOML for every row (default: configs/failsafe.toml, with max_command_age_s"
+        " raised for the rows whose commands would arrive older than it allows)",
     )
     args = ap.parse_args(argv)
     rows = []
@@ -44,13 +62,18 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
                 flush=True,
             )
+            run = Path(args.out) / f"d{delay:g}_{comp}"
+            fs_file = args.failsafe_config or _failsafe_for(delay, run)
             s = fly_cell(
-                Path(args.out) / f"d{delay:g}_{comp}",
+                run,
                 "--mission", args.mission, "--duration", str(args.seconds),
                 "--uplink-delay-ms", str(delay), "--downlink-delay-ms", str(delay),
                 "--sensor-noise", "on", "--compensation", comp, "--seed", str(args.seed),
-                *(["--failsafe-config", args.failsafe_config] if args.failsafe_config else []),
+                *(["--failsafe-config", str(fs_file)] if fs_file else []),
             )  # fmt: skip
+            row["max_command_age_s"] = (
+                failsafe_config(fs_file).max_command_age_s if fs_file else None
+            )
             t = s.get("tracking", {})
             row[comp] = {
                 "completed": s.get("completed", False),
@@ -73,16 +96,18 @@ def main(argv: list[str] | None = None) -> int:
         "max off",
         "reduction",
         "est rms",
+        "cmd age s",
     )
     print(" ".join(f"{c:>10}" for c in cols))
     for r in rows:
         on, off = r["on"], r["off"]
         print(
             f"{r['delay_ms_each_way']:>10g} {on['L_total_median_ms'] or float('nan'):>10.1f} "
-            f"{on['rms_m']:>10.3f} {on['max_m']:>10.3f} "
-            f"{off['rms_m']:>10.3f} {off['max_m']:>10.3f} "
+            f"{on['rms_m'] or float('nan'):>10.3f} {on['max_m'] or float('nan'):>10.3f} "
+            f"{off['rms_m'] or float('nan'):>10.3f} {off['max_m'] or float('nan'):>10.3f} "
             f"{(r['rms_reduction'] or float('nan')) * 100:>9.0f}% "
-            f"{on['estimator_pos_rms_m']:>10.3f}"
+            f"{on['estimator_pos_rms_m'] or float('nan'):>10.3f} "
+            f"{r['max_command_age_s'] or failsafe_config(None).max_command_age_s:>10g}"
         )
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
