@@ -94,6 +94,8 @@ class McapLog:
         """Write one queued message now, on the caller's thread: for an owner with time to
         spare that should not hand the interpreter to the writer thread (a spinning wait).
         True if it wrote one."""
+        if self._closed:  # the writer thread owns the file until it is finished
+            return False
         with self._lock:
             if time.monotonic() >= self._next_flush:
                 self._flush()  # here too: a spinning owner may never let the thread run
