@@ -8,6 +8,11 @@ wakes (mavlink_bridge.endpoint.MavEndpoint.poll does both); an owner that stays 
 has its queue written anyway, so the lag stays bounded. Without the gate, a lockstep flight ran
 at 60 % of its speed with logging off; with it the loop's own steps are as fast as unlogged.
 
+Messages are encoded with orjson (numpy arrays natively, ~10x faster than the json module: 13
+vs 1.3 us for a command, 89 vs 6 us for a plan), which the writer did on the control loop's
+interpreter. JSON has no NaN: orjson writes NaN and inf as null (the json module wrote tokens
+that strict parsers, Foxglove's among them, reject). Nothing we log is meant to be non-finite.
+
 Every message is a JSON object on a JSON-schema channel. `publish_time` is the source's stamp
 (the vehicle's sim clock for vehicle data, the edge's monotonic clock for edge data), and
 `log_time` is the wall clock (CLOCK_REALTIME) when the message was handed to the logger, so the
@@ -24,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.writer import CompressionType, Writer
 
 _STOP = object()
@@ -164,7 +170,7 @@ class McapLog:
             self._channels[topic] = channel
             self._seq[topic] = 0
         self._seq[topic] += 1
-        data = json.dumps(payload, default=_json_default, allow_nan=True).encode()
+        data = orjson.dumps(payload, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
         self._writer.add_message(channel, log_ns, data, max(0, publish_ns), self._seq[topic])
 
     def _flush(self) -> None:
