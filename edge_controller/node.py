@@ -85,8 +85,10 @@ class EdgeNode:
         self.mission_cfg = mission_cfg
         self.ep = endpoint
         self.log = run_log or NullLog()
-        # The log is written while we wait (on our own thread while we spin).
-        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self.log.write_some
+        # The log is written while we wait (on our own thread while we spin), after any
+        # preparation left for the wait (see _prepare).
+        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self._on_spin
+        self._idle_tasks: list[Callable[[], object]] = []
         self.cut_s = cut_s
         # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
         self.lockstep_delays_s = lockstep_delays_s
@@ -485,15 +487,21 @@ class EdgeNode:
 
     def _prepare(self, t_state_next_s: float) -> None:
         """Lockstep: the next step's work that needs no state, done while the vehicle runs its
-        period: the reference, the MPC's linearisation, the estimator's prior. Each is used
-        only if the next step asks for exactly what was prepared, so results do not change."""
+        period: the reference and the MPC's linearisation now, the estimator's prior and gain
+        while we wait, if the state is not there first (then fusing computes them). Each is
+        used only if the next step asks for exactly what was prepared: results do not change."""
         d1_s, d2_s, d_down_s = self.lockstep_delays_s
-        if self._mission is None:
-            return
         x_ref = self._reference_at(t_state_next_s + d1_s + d2_s + d_down_s - self._t0)
         self.mpc.prepare(x_ref, self._u_prev)
         if self.cfg.estimator.enabled:
-            self.estimator.prepare(t_state_next_s)
+            self._idle_tasks = [lambda: self.estimator.prepare(t_state_next_s)]
+
+    def _on_spin(self) -> bool:
+        """Work for a spinning wait, a piece at a time: preparation first, then the log."""
+        if self._idle_tasks:
+            self._idle_tasks.pop(0)()
+            return True
+        return self.log.write_some()
 
     def _reference_at(self, t_ref_s: float) -> np.ndarray:
         """The MPC's reference rows from mission time t_ref_s (the last one remembered)."""
@@ -508,6 +516,7 @@ class EdgeNode:
         expected to take effect; `send_time_vehicle(t_send_ns)` maps our send time onto the
         vehicle clock. Returns True when landed, False to give up, None to go on."""
         t_step_ns = time.monotonic_ns()
+        self._idle_tasks.clear()  # preparation for this step that did not get done: not needed
         self._bus_tick()
         mission, t0 = self._mission, self._t0
         pos_in, att_in = self.pos, self.att
