@@ -30,6 +30,7 @@ from vehicle_sim.dynamics import (
     rollout,
     step,
     step_detailed,
+    unpack_cmd,
 )
 from vehicle_sim.params import VehicleParams
 
@@ -412,3 +413,29 @@ def test_step_cost_report():
     print(f"step() median cost: {median_us:.1f} us")
     # Generous bound (a loaded CI box): 400 Hz must leave most of the core to networking.
     assert median_us < 500.0
+
+
+def test_compiled_period_is_the_python_step():
+    """vehicle_sim/period.py (lockstep) integrates the same flight steps as dynamics.step, to
+    rounding, for changing commands and winds."""
+    from vehicle_sim.period import PeriodIntegrator
+
+    rng = np.random.default_rng(5)
+    ig = PeriodIntegrator(P, 20)
+    for _ in range(10):
+        s = make_state(
+            p_ned=(0.5, -0.3, -2.0), v_ned=rng.uniform(-2, 2, 3),
+            q=(1.0, *rng.uniform(-0.2, 0.2, 3)), omega_body=rng.uniform(-1, 1, 3), thrust_norm=0.5,
+        )  # fmt: skip
+        cmds = [
+            unpack_cmd(((1.0, *rng.uniform(-0.3, 0.3, 3)), rng.uniform(0.2, 0.9)))
+            for _ in range(20)
+        ]
+        ig.x0[:] = s
+        ig.cmds[:] = [(*q, thr) for q, thr in cmds]
+        ig.winds[:] = rng.uniform(-3, 3, (20, 3))
+        got = ig.run()
+        for j in range(20):
+            s, landed = step(s, cmds[j], P, P.dt_s, ig.winds[j])
+            assert not landed
+            np.testing.assert_allclose(got[j], s, rtol=0, atol=1e-12)
