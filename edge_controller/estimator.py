@@ -43,7 +43,6 @@ from edge_controller.propagation import Propagator
 # Two stamps closer than this are the same measurement (MAVLink stamps are 1 ms or 1 us).
 _STAMP_TOL_S = 1e-6
 _EYE = np.eye(NX)
-_BLOCKS = (16, 8, 4, 2, 1)  # RK4 steps per compiled call (edge_controller/propagation.py)
 
 
 @dataclass(frozen=True)
@@ -141,9 +140,6 @@ class DelayedStateEstimator:
             [cfg.pos_std_m**2] * 3 + [cfg.vel_std_mps**2] * 3 + [cfg.att_std_rad**2] * 2
         )
         self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
-        for size in _BLOCKS:  # build every block now: building one in flight would stall
-            self._prop.run(size, with_cov=True)
-            self._prop.run(size, with_cov=False)
         self._ekf = _ModelEKF(dim_x=NX, dim_z=NX)
         self._ekf.R = self._r.copy()
         self.reset()
@@ -160,7 +156,6 @@ class DelayedStateEstimator:
         self._ct: list[float] = []  # command apply times, sorted
         self._cu: list[np.ndarray] = []  # the commands
         self._cmd_version = 0  # changes whenever the command buffer does
-        self._memo: tuple | None = None  # the last propagation: (key, result)
         self._gain_memo: tuple | None = None  # the last prior and gain: (key, result)
         self.counters = EstimatorCounters()
 
@@ -318,19 +313,6 @@ class DelayedStateEstimator:
     def _propagate(
         self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        # One remembered result (see prepare); the key holds everything the result depends on.
-        key = (t0, t1, with_cov, self._cmd_version, x0.tobytes())
-        if self._memo is not None and self._memo[0] == key:
-            x, phi, qd = self._memo[1]
-            return x.copy(), None if phi is None else phi.copy(), None if qd is None else qd.copy()
-        out = self._integrate(x0, t0, t1, with_cov)
-        self._memo = (key, out)
-        x, phi, qd = out
-        return x.copy(), None if phi is None else phi.copy(), None if qd is None else qd.copy()
-
-    def _integrate(
-        self, x0: np.ndarray, t0: float, t1: float, with_cov: bool
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Integrate from (t0, x0) to t1 through the buffered piecewise-constant inputs.
 
         Each stretch between input changes is split into equal RK4 steps no longer than step_s
@@ -355,15 +337,7 @@ class DelayedStateEstimator:
                     n = max(1, math.ceil((b - a) / self.cfg.step_s - 1e-9))
                     pr.u[:] = u
                     pr.h[0] = (b - a) / n
-                    # n steps as unrolled blocks of 2^i steps (all built up front).
-                    for size in _BLOCKS:
-                        while n >= size:
-                            pr.run(size, with_cov)
-                            pr.x[:] = pr.x_out
-                            if with_cov:
-                                pr.phi[:] = pr.phi_out
-                                pr.qd[:] = pr.qd_out
-                            n -= size
+                    pr.advance(n, with_cov)
                 a = b
                 if b == nxt:
                     k += 1

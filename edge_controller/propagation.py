@@ -6,10 +6,10 @@ Per step of length h (A = df/dx at the step's start, CasADi's exact derivative o
     F   = I + A h + (A h)^2 / 2        second order, so a tilt error reaches the position
     Phi = F Phi,  Qd = F Qd F' + Q(h)  white acceleration per axis, white roll/pitch rate
     x   = RK4(x, u, h)
-The n steps are unrolled into one SX function per n (built on first use, kept), evaluated
-through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts each
-argument and costs ~75 us, the whole ten-step stretch evaluated this way ~5 us. In Python the
-same stretch cost ~0.4 ms, most of the lockstep edge's time after the solver.
+Runs of 16, 8, 4, 2 and 1 steps are unrolled into SX functions, any n a sum of them, each
+evaluated through a CasADi FunctionBuffer bound to this object's arrays (a plain call converts
+every argument: ~75 us). Ten steps with the covariance cost ~30 us this way, ~0.4 ms in the
+Python it replaced, most of the lockstep edge's time after the solver.
 """
 
 from __future__ import annotations
@@ -30,9 +30,13 @@ def _q_step(h: casadi.SX, accel_psd: float, att_psd: float) -> casadi.SX:
     return q
 
 
+BLOCKS = (16, 8, 4, 2, 1)  # steps per compiled function: any n is a sum of these
+
+
 class Propagator:
-    """Fill `x`, `u`, `h` (and `phi`, `qd` for `with_cov`), call `run(n, with_cov)`, read
-    `x_out` (and `phi_out`, `qd_out`). Matrices are (8, 8) arrays in Fortran order."""
+    """Fill `x`, `u`, `h` (and `phi`, `qd` for `with_cov`), call `advance(n, with_cov)`: they
+    then hold the state n steps of h on (and the transition and noise accumulated over them).
+    Matrices are (8, 8) arrays in Fortran order."""
 
     def __init__(self, model: ModelParams, accel_psd: float, att_psd: float) -> None:
         f = f_casadi(model)
@@ -52,10 +56,11 @@ class Propagator:
         self.x, self.u, self.h = np.zeros(NX), np.zeros(NU), np.zeros(1)
         self.phi = np.zeros((NX, NX), order="F")
         self.qd = np.zeros((NX, NX), order="F")
-        self.x_out = np.zeros(NX)
-        self.phi_out = np.zeros((NX, NX), order="F")
-        self.qd_out = np.zeros((NX, NX), order="F")
-        self._built: dict[tuple[int, bool], tuple] = {}
+        self._x_out = np.zeros(NX)
+        self._phi_out = np.zeros((NX, NX), order="F")
+        self._qd_out = np.zeros((NX, NX), order="F")
+        # All built now (~40 ms): building one in flight would stall the control loop.
+        self._built = {(n, cov): self._bind(n, cov) for n in BLOCKS for cov in (False, True)}
 
     def _bind(self, n: int, with_cov: bool) -> tuple:
         x0, u, h = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
@@ -71,10 +76,10 @@ class Propagator:
         if with_cov:
             fn = casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [x, phi, qd])
             args = (self.x, self.u, self.h, self.phi, self.qd)
-            results = (self.x_out, self.phi_out, self.qd_out)
+            results = (self._x_out, self._phi_out, self._qd_out)
         else:
             fn = casadi.Function(f"stretch_{n}", [x0, u, h], [x])
-            args, results = (self.x, self.u, self.h), (self.x_out,)
+            args, results = (self.x, self.u, self.h), (self._x_out,)
         buf, evaluate = fn.buffer()
         for i, arr in enumerate(args):
             buf.set_arg(i, memoryview(arr.reshape(-1, order="A")))
@@ -82,12 +87,15 @@ class Propagator:
             buf.set_res(i, memoryview(arr.reshape(-1, order="A")))
         return buf, evaluate
 
-    def run(self, n: int, with_cov: bool) -> None:
-        key = (n, with_cov)
-        entry = self._built.get(key)
-        if entry is None:
-            entry = self._built[key] = self._bind(n, with_cov)
-        buf, evaluate = entry
-        evaluate()
-        if buf.ret() != 0:
-            raise RuntimeError(f"estimator propagation failed (return code {buf.ret()})")
+    def advance(self, n: int, with_cov: bool) -> None:
+        for size in BLOCKS:
+            while n >= size:
+                buf, evaluate = self._built[(size, with_cov)]
+                evaluate()
+                if buf.ret() != 0:
+                    raise RuntimeError(f"estimator propagation failed (code {buf.ret()})")
+                self.x[:] = self._x_out
+                if with_cov:
+                    self.phi[:] = self._phi_out
+                    self.qd[:] = self._qd_out
+                n -= size

@@ -157,11 +157,11 @@ def test_compiled_prediction_is_the_reference_rk4():
         for _ in range(10):
             x, u = _random_point(rng)
             prop.x[:], prop.u[:], prop.h[0] = x, u, 0.005
-            prop.run(n, with_cov=False)
+            prop.advance(n, with_cov=False)
             want = x
             for _ in range(n):
                 want = rk4_step_numpy(want, u, P, 0.005)
-            np.testing.assert_allclose(prop.x_out, want, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(prop.x, want, rtol=0, atol=1e-12)
 
 
 def test_covariance_transition_is_the_linearised_prediction():
@@ -180,7 +180,7 @@ def test_covariance_transition_is_the_linearised_prediction():
         x, u = _random_point(rng)
         prop.x[:], prop.u[:], prop.h[0] = x, u, h
         prop.phi[:], prop.qd[:] = np.eye(8), 0.0
-        prop.run(n, with_cov=True)
+        prop.advance(n, with_cov=True)
         eps = 1e-6
         fd = np.column_stack(
             [(flow(x + eps * e, u) - flow(x - eps * e, u)) / (2 * eps) for e in np.eye(8)]
@@ -195,14 +195,14 @@ def test_covariance_transition_is_the_linearised_prediction():
             )  # fmt: skip
             phi_ref = (np.eye(8) + a * h + 0.5 * (a * h) @ (a * h)) @ phi_ref
             xs = rk4_step_numpy(xs, u, P, h)
-        np.testing.assert_allclose(prop.phi_out, phi_ref, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(prop.phi, phi_ref, rtol=0, atol=1e-7)
         # ...and what it says is close to the true linearisation of the prediction.
-        np.testing.assert_allclose(prop.phi_out, fd, rtol=0, atol=1e-2)
-        np.testing.assert_allclose(prop.qd_out, prop.qd_out.T, rtol=0, atol=1e-15)
-        assert np.linalg.eigvalsh(prop.qd_out).min() > -1e-15
+        np.testing.assert_allclose(prop.phi, fd, rtol=0, atol=1e-2)
+        np.testing.assert_allclose(prop.qd, prop.qd.T, rtol=0, atol=1e-15)
+        assert np.linalg.eigvalsh(prop.qd).min() > -1e-15
     prop.phi[:], prop.qd[:] = np.eye(8), 0.0
-    prop.run(1, with_cov=True)
-    q = prop.qd_out
+    prop.advance(1, with_cov=True)
+    q = prop.qd
     assert q[0, 0] == pytest.approx(0.5 * h**3 / 3) and q[0, 3] == pytest.approx(0.5 * h**2 / 2)
     assert q[3, 3] == pytest.approx(0.5 * h) and q[6, 6] == pytest.approx(0.01 * h)
 
