@@ -19,19 +19,19 @@ from pathlib import Path
 from configs.loader import dump_toml, to_dict
 from edgempc.runs import fly_cell
 from edgempc.settings_io import failsafe_config
+from failsafe.monitor import FailsafeConfig
 
 
-def _failsafe_for(delay_ms: float, run: Path) -> Path | None:
-    """The default failsafe settings, unless commands would arrive older than they allow (the
-    vehicle refuses those as stale, and then never hands the edge control): then the same with
-    max_command_age_s above the round trip plus a period's margin, written into the run."""
-    cfg = failsafe_config(None)
+def _failsafe_for(delay_ms: float, run: Path, default: FailsafeConfig) -> Path | None:
+    """None (the default failsafe settings), unless commands would arrive older than they
+    allow (the vehicle refuses those as stale and never hands the edge control): then a file
+    in the run with max_command_age_s above the round trip plus a period's margin."""
     needed_s = 2 * delay_ms / 1000.0 + 0.1
-    if needed_s <= cfg.max_command_age_s:
+    if needed_s <= default.max_command_age_s:
         return None
     run.mkdir(parents=True, exist_ok=True)
     path = run / "failsafe.toml"
-    relaxed = dataclasses.replace(cfg, max_command_age_s=round(needed_s + 0.2, 3))
+    relaxed = dataclasses.replace(default, max_command_age_s=round(needed_s + 0.2, 3))
     path.write_text(dump_toml(to_dict(relaxed)))
     return path
 
@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     rows = []
+    default_fs = failsafe_config(None)
     t_start = time.monotonic()
     for delay in (float(d) for d in args.delays_ms.split(",")):
         row = {"delay_ms_each_way": delay}
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             run = Path(args.out) / f"d{delay:g}_{comp}"
-            fs_file = args.failsafe_config or _failsafe_for(delay, run)
+            fs_file = args.failsafe_config or _failsafe_for(delay, run, default_fs)
             s = fly_cell(
                 run,
                 "--mission", args.mission, "--duration", str(args.seconds),
@@ -72,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
                 *(["--failsafe-config", str(fs_file)] if fs_file else []),
             )  # fmt: skip
             row["max_command_age_s"] = (
-                failsafe_config(fs_file).max_command_age_s if fs_file else None
-            )
+                failsafe_config(fs_file) if fs_file else default_fs
+            ).max_command_age_s
             t = s.get("tracking", {})
             row[comp] = {
                 "completed": s.get("completed", False),
@@ -107,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{off['rms_m'] or float('nan'):>10.3f} {off['max_m'] or float('nan'):>10.3f} "
             f"{(r['rms_reduction'] or float('nan')) * 100:>9.0f}% "
             f"{on['estimator_pos_rms_m'] or float('nan'):>10.3f} "
-            f"{r['max_command_age_s'] or failsafe_config(None).max_command_age_s:>10g}"
+            f"{r['max_command_age_s']:>10g}"
         )
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
