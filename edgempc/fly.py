@@ -40,8 +40,9 @@ def _opt(flag: str, value: object) -> list[str]:
 def _pin_apart(*pids: int) -> None:
     """Lockstep: each process on a CPU of its own, for the whole run. The two take turns and
     spin while they wait; left to the scheduler they were moved between CPUs and preempted
-    by each other's threads, and 5 % of the periods took over 3 ms (17 % of the run's wall
-    time) against 2 % (6 %) pinned. Not done with fewer CPUs than processes."""
+    by each other's threads: 5 % of the periods took over 3 ms, and those cost 17 % of the
+    run's wall time beyond the median period; pinned, 2 % and 6 %. Not done with fewer CPUs
+    than processes."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(cpus) < len(pids):
         return

@@ -26,7 +26,8 @@ class MavEndpoint:
         # Told True before poll blocks and False when it returns: the owner's log writer
         # works while the owner waits (runlog.writer.McapLog.set_idle).
         self.on_wait: Callable[[bool], None] | None = None
-        # Called between tries while poll spins; True if it did some work (a log message).
+        # Called between tries while poll spins; True if it did a piece of work (a log
+        # message, some preparation), False if it has none.
         self.on_spin: Callable[[], bool] | None = None
 
     @classmethod
@@ -49,8 +50,8 @@ class MavEndpoint:
         With `spin_s`, first try without blocking for up to that long, doing `on_spin` work in
         between, then block for the rest. For lockstep, where each process waits for the other
         for about a millisecond: a process woken from a blocking wait on this VM takes
-        ~100-200 us to run again (measured: 124 us median per round trip with 0.5 ms of work
-        on each side, 22 us spinning), i.e. 10-20 % of a lockstep period per hand-over.
+        ~100-200 us to run again, 10-20 % of a lockstep period per hand-over
+        (`python -m bench.micro` measures the hand-over both ways).
         """
         if spin_s > 0.0:
             end = time.monotonic() + min(spin_s, timeout_s)

@@ -5,13 +5,14 @@ loop: while it works, the loop runs at about half speed (Python hands the interp
 forth every switch interval). So the writer works while its owner is idle, told by
 `set_idle(True)` just before the owner blocks waiting for input and `set_idle(False)` when it
 wakes (mavlink_bridge.endpoint.MavEndpoint.poll does both); an owner that stays busy for flush_s
-has its queue written anyway, so the lag stays bounded. Without the gate, a lockstep flight ran
-at 60 % of its speed with logging off; with it the loop's own steps are as fast as unlogged.
+has its queue written anyway, so the lag stays bounded. A spinning owner (lockstep) writes on
+its own thread instead (`write_some`). Before the gate a lockstep flight ran at ~60 % of the
+speed it reached with logging switched off.
 
-Messages are encoded with orjson (numpy arrays natively, ~10x faster than the json module: 13
-vs 1.3 us for a command, 89 vs 6 us for a plan), which the writer did on the control loop's
-interpreter. JSON has no NaN: orjson writes NaN and inf as null (the json module wrote tokens
-that strict parsers, Foxglove's among them, reject). Nothing we log is meant to be non-finite.
+Messages are encoded with orjson (numpy arrays natively, ~10x faster than the json module;
+`python -m bench.micro`): less of the interpreter's time taken from the control loop. JSON has
+no NaN: orjson writes NaN and inf as null (the json module wrote tokens that strict parsers
+reject). Nothing we log is meant to be non-finite.
 
 Every message is a JSON object on a JSON-schema channel. `publish_time` is the source's stamp
 (the vehicle's sim clock for vehicle data, the edge's monotonic clock for edge data), and
@@ -52,8 +53,9 @@ class McapLog:
         metadata: dict[str, dict[str, str]] | None = None,
         flush_s: float = 0.5,
         max_queue: int = 100_000,
-        # Closing a chunk (index, compression) takes ~1.5 ms for 256 kB, on whichever thread
-        # writes the message that fills it: a lockstep owner's spin. 64 kB: ~0.4 ms each.
+        # Closing a chunk (index, compression) happens on whichever thread writes the message
+        # that fills it: a lockstep owner's spin. 64 kB: 0.13 ms a close, 256 kB: 0.42 ms
+        # (bench.micro; ~1.5 ms seen in lockstep flights).
         chunk_size: int = 64 * 1024,
     ) -> None:
         self.path = Path(path)

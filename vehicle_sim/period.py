@@ -1,11 +1,11 @@
 """The truth model's flight step, compiled with CasADi, over a whole control period at once.
 
 In lockstep (vehicle_sim/lockstep.py) a Python RK4 step of the 400 Hz truth model costs
-~18 us, twenty of them per 20 Hz period (~0.36 ms). The same step (`dynamics.flight_step`, one
+~18 us, twenty of them per 20 Hz period (~0.35 ms). The same step (`dynamics.flight_step`, one
 definition for floats and symbols), built as a CasADi SX function and unrolled over the period,
-integrates it in one call from Python in ~31 us. It models the air only: the caller checks that
-no step touched the ground (and falls back to `dynamics.step`, which has the contact rules,
-when one did).
+integrates it in one call from Python in ~25 us (`python -m bench.micro`). It models the air
+only: the caller checks that no step touched the ground (and falls back to `dynamics.step`,
+which has the contact rules, when one did).
 
 Results agree with `dynamics.step` to rounding (a test pins 1e-12), not bit for bit: CasADi
 orders the same arithmetic differently. A lockstep run is still repeatable, because which of

@@ -1,0 +1,162 @@
+"""The small costs the lockstep design rests on, each against its alternative in the same run.
+
+    python -m bench.micro [--repeats 2000]
+
+  hand-over   a UDP round trip between two processes that each work 0.5 ms between messages,
+              waiting blocked (select) vs spinning (`MavEndpoint.poll(spin_s=...)`);
+              overhead = round trip - the work
+  crc         pymavlink's MAVLink CRC of a 60-byte frame: fastcrc vs its Python loop
+  log json    encoding a plan-sized log message: orjson vs the json module (+ tolist)
+  period      the truth model over a 20 Hz period (20 steps): CasADi through a FunctionBuffer
+              vs a plain CasADi call vs dynamics.step in Python
+  chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
+
+Medians (p99 beside), microseconds, and the ratio alternative / chosen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import orjson
+from mcap.writer import CompressionType, Writer
+from pymavlink.generator import mavcrc
+
+from mavlink_bridge.endpoint import MavEndpoint
+from mavlink_bridge.link import open_link
+from mavlink_bridge.messages import Heartbeat
+from vehicle_sim import dynamics
+from vehicle_sim.params import VehicleParams
+from vehicle_sim.period import PeriodIntegrator
+
+WORK_S = 0.0005
+
+
+def _busy(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _times_us(fn: Callable[[], object], n: int) -> np.ndarray:
+    out = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t
+    return out[n // 10 :] * 1e6
+
+
+def _peer(port: int, spin_s: float, rounds: int) -> None:
+    ep = MavEndpoint(open_link(f"udpout:127.0.0.1:{port}"), 1, 1)
+    ep.send(Heartbeat())
+    for _ in range(rounds):
+        while not ep.poll(1.0, spin_s=spin_s):
+            pass
+        _busy(WORK_S)
+        ep.send(Heartbeat())
+
+
+def handover_us(spin_s: float, rounds: int) -> np.ndarray:
+    """Round-trip overhead beyond the two sides' work, per hand-over pair."""
+    link = open_link("udpin:127.0.0.1:0")
+    ep = MavEndpoint(link, 255, 190)
+    peer = multiprocessing.Process(target=_peer, args=(link.local_port, spin_s, rounds))
+    peer.start()
+    while not ep.poll(1.0):
+        pass
+    out = np.empty(rounds)
+    for i in range(rounds):
+        t = time.perf_counter()
+        ep.send(Heartbeat())
+        while not ep.poll(1.0, spin_s=spin_s):
+            pass
+        out[i] = time.perf_counter() - t - WORK_S
+        _busy(WORK_S)
+    peer.join(5.0)
+    ep.close()
+    return out[rounds // 10 :] * 1e6
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.micro", description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=2000)
+    n = ap.parse_args(argv).repeats
+    rows: list[tuple[str, str, np.ndarray, str, np.ndarray]] = []
+
+    print("hand-over ...", file=sys.stderr, flush=True)
+    rounds = max(200, n // 4)
+    rows.append(("hand-over", "spin", handover_us(0.02, rounds), "block", handover_us(0, rounds)))
+
+    frame = bytes(range(60))
+    rows.append(
+        ("crc", "fastcrc", _times_us(lambda: mavcrc.x25crc(frame), n),
+         "python", _times_us(lambda: mavcrc.x25crc_slow(frame), n))
+    )  # fmt: skip
+
+    plan = {"time_boot_ms": 1234, "x_plan": np.random.rand(21, 8), "u_plan": np.random.rand(20, 3),
+            "x_ref": np.random.rand(20, 8), "dt_pred_s": 0.05}  # fmt: skip
+
+    def tolist(o):
+        return o.tolist()
+
+    rows.append(
+        ("log json", "orjson",
+         _times_us(lambda: orjson.dumps(plan, option=orjson.OPT_SERIALIZE_NUMPY), n),
+         "json", _times_us(lambda: json.dumps(plan, default=tolist).encode(), n))
+    )  # fmt: skip
+
+    params = VehicleParams()
+    ig = PeriodIntegrator(params, 20)
+    ig.x0[:] = dynamics.hover_state(params)
+    qc, thr = dynamics.unpack_cmd(((0.99, 0.05, -0.08, 0.02), 0.6))
+    ig.cmds[:] = (*qc, thr)
+    plain = ig._fn
+    args = (ig.x0, ig.cmds.T, ig.winds.T, ig.consts)
+
+    def python_period():
+        s = ig.x0
+        for _ in range(20):
+            s, _ = dynamics.step(s, (qc, thr), params, params.dt_s)
+
+    buffered = _times_us(ig.run, n)
+    rows.append(("period", "buffer", buffered, "call", _times_us(lambda: plain(*args), n)))
+    rows.append(("period", "buffer", buffered, "python", _times_us(python_period, n // 4)))
+
+    truth = orjson.dumps(
+        {"t_vehicle_s": 1.25, "pos_ned_m": [0.1, 0.2, -1.0], "vel_ned_mps": [0.3, 0.1, 0.0],
+         "q_ned": [0.99, 0.01, 0.02, 0.1], "rpy_ned_rad": [0.1, 0.2, 0.3], "thrust_norm": 0.5,
+         "omega_frd_radps": [0.0, 0.0, 0.0], "thrust_cmd_norm": 0.5, "landed": False}
+    )  # fmt: skip
+
+    def chunk_close_us(chunk: int) -> np.ndarray:
+        """The slowest add_message calls, one per chunk closed (truth-log-sized messages)."""
+        w = Writer(io.BytesIO(), chunk_size=chunk, compression=CompressionType.ZSTD)
+        w.start()
+        ch = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b"{}"))
+        t = _times_us(lambda: w.add_message(ch, 0, truth, 0, 0), 40_000)
+        closes = max(1, len(truth) * t.size // chunk)
+        return np.sort(t)[-closes:]
+
+    rows.append(("chunk", "64 kB", chunk_close_us(64 * 1024), "256 kB", chunk_close_us(256 * 1024)))
+
+    print(f"{'what':<10} {'chosen':>8} {'p50 us':>9} {'p99 us':>9}   {'other':>8} {'p50 us':>9} "
+          f"{'p99 us':>9} {'ratio':>7}")  # fmt: skip
+    for what, a_name, a, b_name, b in rows:
+        ratio = np.median(b) / np.median(a)
+        print(
+            f"{what:<10} {a_name:>8} {np.median(a):>9.1f} {np.percentile(a, 99):>9.1f}   "
+            f"{b_name:>8} {np.median(b):>9.1f} {np.percentile(b, 99):>9.1f} {ratio:>6.1f}x"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
