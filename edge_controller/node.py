@@ -228,14 +228,31 @@ class EdgeNode:
             self._pump_until(time.monotonic_ns() + 20_000_000)
         self._wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)
 
-    def _command(self, command: int, params: tuple[float, ...], what: str, tries: int = 5) -> None:
+    def _command(
+        self,
+        command: int,
+        params: tuple[float, ...],
+        what: str,
+        tries: int = 5,
+        armed_after: bool | None = None,
+    ) -> None:
+        """COMMAND_LONG until its ACK. With `armed_after`, a HEARTBEAT sent after the first try
+        that shows that armed state counts as done too: on a lossy link every ACK can be lost
+        while the command itself got through (30 % loss each way: 3 % of 5-try arm/disarms)."""
         msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
+        t_first_ns = time.monotonic_ns()
         for attempt in range(tries):
             self.acks.clear()
             self.ep.send(dataclasses.replace(msg, confirmation=attempt))
             deadline = time.monotonic_ns() + 500_000_000
             while time.monotonic_ns() < deadline and not self._stop.is_set():
                 self._pump(0.05)
+                if (
+                    armed_after is not None
+                    and self.heartbeat_rx_ns > t_first_ns
+                    and self.heartbeat.armed == armed_after
+                ):
+                    return
                 for ack in self.acks:
                     if ack.command != command:
                         continue
@@ -287,7 +304,9 @@ class EdgeNode:
             lambda: self.pos is not None and self.att is not None,
             3.0,
         )
-        self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming")
+        self._command(
+            MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming", armed_after=True
+        )
         self._armed_ns = time.monotonic_ns()
         self._request_offboard()
         self.progress("edge: armed; taking off")
@@ -711,4 +730,6 @@ class EdgeNode:
             while time.monotonic_ns() < end and not self._stop.is_set():
                 idle(self.pos.msg.time_boot_ms if self.pos else 0)
                 self._pump_until(time.monotonic_ns() + self.period_ns)
-        self._command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming")
+        self._command(
+            MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming", armed_after=False
+        )
