@@ -249,6 +249,56 @@ class _RtiHpipm:
                 "error_on_fail": False,
             },
         )
+        self._bind_buffers(w, x_ref, hess, grad, jac, gaps)
+
+    def _bind_buffers(self, w, x_ref, hess, grad, jac, gaps) -> None:
+        """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
+        FunctionBuffer): the linearisation writes g, a and b where the QP reads them, and the
+        QP writes its step where `solve` reads it. Called through `Function.__call__`, the
+        same QP took 1.4x as long (conversions between numpy, DM and dicts, bench.micro)."""
+        if casadi.depends_on(hess, casadi.vertcat(w, casadi.vec(x_ref))):
+            raise AssertionError("the RTI cost must be quadratic: its Hessian a constant")
+        lin = casadi.Function(
+            "rti_linearise", [w, x_ref], [casadi.densify(grad), jac, casadi.densify(-gaps)]
+        )
+        self._w = np.zeros(self.nw)  # the point the QP data were built at
+        self._x_ref = np.zeros((self.n, NX))  # row-major (N, 8): the (8, N) symbol's nonzeros
+        self._data = {
+            "h": np.array(casadi.evalf(hess).nonzeros()),
+            "g": np.zeros(self.nw),
+            "a": np.zeros(jac.nnz()),
+            "lbx": np.zeros(self.nw),
+            "ubx": np.zeros(self.nw),
+        }
+        self._data["lba"] = self._data["uba"] = np.zeros(gaps.numel())  # jac dw = b exactly
+        self._lin_buf, self._lin_eval = lin.buffer()
+        for i, arr in enumerate((self._w, self._x_ref)):
+            self._lin_buf.set_arg(i, memoryview(arr))
+        for i, name in enumerate(("g", "a", "lba")):
+            self._lin_buf.set_res(i, memoryview(self._data[name]))
+        qp = self.qp
+        self._qp_args = [
+            self._data.get(qp.name_in(i), np.zeros(qp.nnz_in(i))) for i in range(qp.n_in())
+        ]
+        self._qp_res = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
+        self._dw = self._qp_res[qp.index_out("x")]
+        for name, arr in zip(qp.name_in(), self._qp_args, strict=True):
+            if arr.size != qp.nnz_in(name):
+                raise AssertionError(f"QP input {name}: {arr.size} numbers, not {qp.nnz_in(name)}")
+        self._qp_buf, self._qp_eval = qp.buffer()
+
+    def _run_qp(self) -> dict:
+        """Solve the QP held in the bound arrays; its stats. The HPIPM plugin keeps its own
+        pointers in the buffer's pointer arrays: after one evaluation the buffer reads and
+        writes elsewhere (the answer stays the first one's), so they are bound anew each time
+        (tests/test_mpc.py checks the answer against the plain call)."""
+        buf = self._qp_buf
+        for i, arr in enumerate(self._qp_args):
+            buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self._qp_res):
+            buf.set_res(i, memoryview(arr))
+        self._qp_eval()
+        return buf.stats()
 
     def pack(self, x_plan: np.ndarray, u_plan: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Plan -> decision vector w (the augmented states carry the previous inputs)."""
@@ -265,52 +315,59 @@ class _RtiHpipm:
         return stage[:, :NX].copy(), stage[:-1, _NZ:].copy()
 
     def bounds(
-        self, w: np.ndarray, x0: np.ndarray, u_prev: np.ndarray
+        self, w: np.ndarray, x0: np.ndarray, u_prev: np.ndarray, out: tuple | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """The QP's boxes on dw: the first stage fixed to [x0, u_prev] (the only place x0
-        enters: the initial-value embedding), the input limits on the rest."""
-        lbx, ubx = self._lbw - w, self._ubw - w
+        enters: the initial-value embedding), the input limits on the rest. Into `out`'s two
+        arrays if given."""
+        lbx, ubx = out if out is not None else (np.empty(self.nw), np.empty(self.nw))
+        np.subtract(self._lbw, w, out=lbx)
+        np.subtract(self._ubw, w, out=ubx)
         lbx[:NX] = ubx[:NX] = x0 - w[:NX]
         lbx[NX:_NZ] = ubx[NX:_NZ] = u_prev - w[NX:_NZ]
         return lbx, ubx
 
-    def linearise(self, w: np.ndarray, x_ref: np.ndarray) -> tuple:
-        """The QP data (h, g, a, b) at w."""
-        return tuple(self.qp_data(w, x_ref.T))
+    def _linearise(self, w: np.ndarray, x_ref: np.ndarray) -> None:
+        """The QP data (g, a, b) at w, into the bound arrays."""
+        self._w[:] = w
+        self._x_ref[:] = x_ref
+        self._lin_eval()
+        if self._lin_buf.ret() != 0:
+            raise RuntimeError(f"rti_linearise failed (return code {self._lin_buf.ret()})")
 
     def prepare(self, u_prev, x_ref, x_guess, u_guess) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
-        data = self.linearise(w, x_ref)
-        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), w, data)
+        self._linearise(w, x_ref)
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy())
 
-    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> tuple | None:
-        """(w, QP data) prepared for exactly these arguments (the guess: the same arrays)."""
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> bool:
+        """True if the bound arrays hold the QP prepared for exactly these arguments (the
+        guess: the same arrays)."""
         prep, self._prepared = self._prepared, None
         if prep is None:
-            return None
-        px, pu, pp, pr, w, data = prep
+            return False
+        px, pu, pp, pr = prep
         same = px is x_guess and pu is u_guess
         same = same and np.array_equal(pp, u_prev) and np.array_equal(pr, x_ref)
         self.prepared_used += same
-        return (w, data) if same else None
+        return same
 
     def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> _SolveOut:
         prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref)
-        w, data = prepared if prepared else (self.pack(x_guess, u_guess, u_prev), None)
+        w = self._w.copy() if prepared else self.pack(x_guess, u_guess, u_prev)
         iters = 0
         status, success = "", True
+        bound_out = (self._data["lbx"], self._data["ubx"])
         for _ in range(self.iterations):
-            if data is None:
-                data = self.linearise(w, x_ref)
-            h, g, a, b = data
-            data = None
-            lbx, ubx = self.bounds(w, x0, u_prev)
-            sol = self.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
-            stats = self.qp.stats()
+            if not prepared:
+                self._linearise(w, x_ref)
+            prepared = False
+            self.bounds(w, x0, u_prev, out=bound_out)
+            stats = self._run_qp()
             iters += int(stats.get("iter_count", 0))
             status = str(stats.get("return_status", stats.get("unified_return_status", "")))
             success = success and bool(stats.get("success", False))
-            w = w + np.asarray(sol["x"]).ravel()
+            w = w + self._dw
         x_plan, u_plan = self.unpack(w)
         return _SolveOut(x_plan, u_plan, status, success, iters)
 

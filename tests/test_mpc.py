@@ -112,6 +112,33 @@ def test_hpipm_qp_matches_dense_solver() -> None:
     assert np.isclose(u_plan[:, 2].max(), settings.max_tilt_rad)  # a bound really was active
 
 
+def test_buffered_qp_matches_plain_call_over_a_sequence() -> None:
+    """`solve` runs the QP through FunctionBuffers bound to numpy arrays, re-bound before each
+    evaluation (the HPIPM plugin moves the buffer's pointers: unbound, every answer after the
+    first is the first one again). Over QPs that change, it must give what the plain call
+    gives, to the last bit."""
+    settings = MpcSettings(horizon=20)
+    rti = mpc_mod._RtiHpipm(MODEL, settings)
+    n = settings.horizon
+    rng = np.random.default_rng(5)
+    answers = []
+    for k in range(4):
+        x0 = 0.1 * rng.normal(size=NX)
+        x_ref = _circle_ref(n, settings.dt_pred_s, 0.7 * k)
+        x_guess, u_guess = np.tile(x0, (n + 1, 1)), np.tile(U_HOVER, (n, 1))
+        w = rti.pack(x_guess, u_guess, U_HOVER)
+        h, g, a, b = rti.qp_data(w, x_ref.T)
+        lbx, ubx = rti.bounds(w, x0, U_HOVER)
+        plain = np.array(rti.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)["x"]).ravel()
+        out = rti.solve(x0, x_ref, U_HOVER, x_guess, u_guess)
+        want_x, want_u = rti.unpack(w + plain)
+        np.testing.assert_array_equal(out.u_plan, want_u)
+        np.testing.assert_array_equal(out.x_plan, want_x)
+        assert out.success and out.iterations > 0
+        answers.append(out.u_plan[0])
+    assert len({a.tobytes() for a in answers}) == len(answers)  # the QPs really differed
+
+
 # ---------------------------------------------------------------------- RTI vs ipopt, loop
 def test_rti_converges_to_ipopt_solution() -> None:
     n = 30
