@@ -10,6 +10,9 @@
   period      the truth model over a 20 Hz period (20 steps): CasADi through a FunctionBuffer
               vs a plain CasADi call vs dynamics.step in Python
   chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
+  mpc qp      the RTI's QP at N = 20 with its bounds and step (what `Mpc.step` solves once
+              prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
+              with numpy bounds (numpy -> DM -> dict -> numpy on every call)
 
 Medians (p99 beside), microseconds, and the ratio alternative / chosen.
 """
@@ -29,6 +32,9 @@ import orjson
 from mcap.writer import CompressionType, Writer
 from pymavlink.generator import mavcrc
 
+from edge_controller.missions import Mission, load_mission
+from edge_controller.model import ModelParams
+from edge_controller.mpc import MpcSettings, _RtiHpipm
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
 from mavlink_bridge.messages import Heartbeat
@@ -83,6 +89,33 @@ def handover_us(spin_s: float, rounds: int) -> np.ndarray:
     peer.join(5.0)
     ep.close()
     return out[rounds // 10 :] * 1e6
+
+
+def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(buffered, plain) times of the RTI's QP on one circle point: bounds, solve, step."""
+    rti = _RtiHpipm(ModelParams(), MpcSettings(horizon=20))
+    circle = Mission(load_mission("circle"), np.zeros(3))
+    x_ref = circle.state_reference(20.0 + 0.05 * np.arange(1, 21))
+    x0, u_prev = x_ref[0], ModelParams().hover_input()
+    w = rti.pack(np.tile(x0, (21, 1)), np.tile(u_prev, (20, 1)), u_prev)
+    rti.prepare(u_prev, x_ref, np.tile(x0, (21, 1)), np.tile(u_prev, (20, 1)))
+    bounds = (rti._data["lbx"], rti._data["ubx"])
+
+    def buffered():
+        rti.bounds(w, x0, u_prev, out=bounds)
+        rti._run_qp()
+        return w + rti._dw
+
+    h, g, a, b = rti.qp_data(w, x_ref.T)
+
+    def plain():
+        lbx, ubx = rti.bounds(w, x0, u_prev)
+        sol = rti.qp(h=h, g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
+        rti.qp.stats()
+        return w + np.asarray(sol["x"]).ravel()
+
+    assert np.array_equal(buffered(), plain())
+    return _times_us(buffered, n // 2), _times_us(plain, n // 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         return np.sort(t)[-closes:]
 
     rows.append(("chunk", "64 kB", chunk_close_us(64 * 1024), "256 kB", chunk_close_us(256 * 1024)))
+    qp_buffered, qp_plain = qp_rows(n)
+    rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
 
     print(f"{'what':<10} {'chosen':>8} {'p50 us':>9} {'p99 us':>9}   {'other':>8} {'p50 us':>9} "
           f"{'p99 us':>9} {'ratio':>7}")  # fmt: skip
