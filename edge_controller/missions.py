@@ -132,6 +132,8 @@ class Mission:
     def reference(self, t_mission_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Position (n, 3) and velocity (n, 3) of the reference at each mission time."""
         t = np.atleast_1d(np.asarray(t_mission_s, dtype=float))
+        if t.size and t.min() >= self.t_traj_start_s and t.max() < self.t_traj_end_s:
+            return self._trajectory(t - self.t_traj_start_s)  # most calls: no phase masks
         pos = np.empty((t.size, 3))
         vel = np.zeros((t.size, 3))
         c = self.config

@@ -163,6 +163,12 @@ def shift_plan(
     interpolation between stages lets the control period differ from the prediction step.
     """
     n = u_plan.shape[0]
+    whole = int(stages)
+    if whole == stages and whole >= 0:  # the common case (period = prediction step): slices
+        k_x, k_u = min(whole, n), min(whole, n - 1)
+        x = np.concatenate([x_plan[k_x:], np.repeat(x_plan[-1:], k_x, axis=0)])
+        u = np.concatenate([u_plan[k_u:], np.repeat(u_plan[-1:], k_u, axis=0)])
+        return x, u
 
     def _interp(a: np.ndarray, last: int) -> np.ndarray:
         t = np.minimum(np.arange(a.shape[0]) + stages, last)
