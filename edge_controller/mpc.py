@@ -292,15 +292,15 @@ class _RtiHpipm:
             if arr.size != qp.nnz_in(name):
                 raise AssertionError(f"QP input {name}: {arr.size} numbers, not {qp.nnz_in(name)}")
         self._qp_buf, self._qp_eval = qp.buffer()
+        for i, arr in enumerate(self._qp_args):
+            self._qp_buf.set_arg(i, memoryview(arr))
 
     def _run_qp(self) -> dict:
         """Solve the QP held in the bound arrays; its stats. The HPIPM plugin keeps its own
-        pointers in the buffer's pointer arrays: after one evaluation the buffer reads and
-        writes elsewhere (the answer stays the first one's), so they are bound anew each time
-        (tests/test_mpc.py checks the answer against the plain call)."""
+        pointer tables in the buffer's array of output pointers: after one evaluation the
+        answers go elsewhere (ours stay the first one's), so the outputs are bound anew each
+        time; the inputs stay put (tests/test_mpc.py checks the answers against plain calls)."""
         buf = self._qp_buf
-        for i, arr in enumerate(self._qp_args):
-            buf.set_arg(i, memoryview(arr))
         for i, arr in enumerate(self._qp_res):
             buf.set_res(i, memoryview(arr))
         self._qp_eval()

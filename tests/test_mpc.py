@@ -113,10 +113,10 @@ def test_hpipm_qp_matches_dense_solver() -> None:
 
 
 def test_buffered_qp_matches_plain_call_over_a_sequence() -> None:
-    """`solve` runs the QP through FunctionBuffers bound to numpy arrays, re-bound before each
-    evaluation (the HPIPM plugin moves the buffer's pointers: unbound, every answer after the
-    first is the first one again). Over QPs that change, it must give what the plain call
-    gives, to the last bit."""
+    """`solve` runs the QP through FunctionBuffers bound to numpy arrays, its outputs re-bound
+    before each evaluation (the HPIPM plugin overwrites the buffer's output pointers: not
+    re-bound, every answer after the first is the first one again). Over QPs that change, it
+    must give what the plain call gives, to the last bit."""
     settings = MpcSettings(horizon=20)
     rti = mpc_mod._RtiHpipm(MODEL, settings)
     n = settings.horizon
