@@ -124,6 +124,9 @@ class EdgeNode:
         self._stop = threading.Event()
         self._u_prev = cfg.model.hover_input()
         self._n_logged = 0
+        # States received and not yet logged, with their d1 (ms) as it was on arrival: logged
+        # once the command they lead to is out (or by the next poll), off the control path.
+        self._states_unlogged: list[tuple[Inbound, float | None]] = []
         # The whole predicted plan is large (N+1 states); logging it at about 5 Hz keeps the
         # edge log small while still showing how the plan evolves.
         self.prediction_log_every = max(1, round(cfg.rate_hz / 5))
@@ -133,6 +136,7 @@ class EdgeNode:
 
     # ---- inbound -------------------------------------------------------------------------
     def _pump(self, timeout_s: float, spin_s: float = 0.0) -> None:
+        self._log_states()
         for inbound in self.ep.poll(max(0.0, timeout_s), spin_s):
             if inbound.sysid != self.cfg.target_system:
                 continue
@@ -140,7 +144,7 @@ class EdgeNode:
             match msg:
                 case LocalPositionNed():
                     self.pos = inbound
-                    self._log_state(inbound)
+                    self._states_unlogged.append((inbound, self._d1_ms(inbound)))
                     self._measure()
                 case Attitude():
                     self.att = inbound
@@ -192,23 +196,28 @@ class EdgeNode:
                 return
             self._pump(remaining / 1e9)
 
-    def _log_state(self, inbound: Inbound) -> None:
-        msg = inbound.msg
-        assert isinstance(msg, LocalPositionNed)
-        d1_ms = None
-        if self.sync.synced:
-            d1_ms = (inbound.t_rx_ns - self.sync.to_edge_ns(msg.time_boot_ms / 1000)) / 1e6
-        self._record(
-            "/edge/state",
-            {
-                "time_boot_ms": msg.time_boot_ms,
-                "t_rx_ns": inbound.t_rx_ns,
-                "pos_ned_m": msg.pos_ned_m,
-                "vel_ned_mps": msg.vel_ned_mps,
-                "d1_ms": d1_ms,
-            },
-            publish_time_ns=inbound.t_rx_ns,
-        )
+    def _d1_ms(self, inbound: Inbound) -> float | None:
+        """How long the state took to arrive (ms), by the clock sync as it is now."""
+        if not self.sync.synced:
+            return None
+        return (inbound.t_rx_ns - self.sync.to_edge_ns(inbound.msg.time_boot_ms / 1000)) / 1e6
+
+    def _log_states(self) -> None:
+        """The states received since the last call, into the log (and onto the bus)."""
+        for inbound, d1_ms in self._states_unlogged:
+            msg = inbound.msg
+            self._record(
+                "/edge/state",
+                {
+                    "time_boot_ms": msg.time_boot_ms,
+                    "t_rx_ns": inbound.t_rx_ns,
+                    "pos_ned_m": msg.pos_ned_m,
+                    "vel_ned_mps": msg.vel_ned_mps,
+                    "d1_ms": d1_ms,
+                },
+                publish_time_ns=inbound.t_rx_ns,
+            )
+        self._states_unlogged.clear()
 
     # ---- set-up steps --------------------------------------------------------------------
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
@@ -282,6 +291,7 @@ class EdgeNode:
             self.result.reason = str(exc)
             self.progress(f"edge: {exc}")
         finally:
+            self._log_states()
             self.log.log(
                 "/edge/result",
                 dataclasses.asdict(self.result)
@@ -594,6 +604,7 @@ class EdgeNode:
             )
         )
         self.result.commands_sent += 1
+        self._log_states()
         # What the vehicle will really get: thrust clipped to the wire's 0..1.
         self._u_prev = np.array(
             [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.link import Link, open_link
@@ -43,6 +43,11 @@ class MavEndpoint:
     def send(self, msg: Message) -> bool:
         """Encode and send; False if the transport could not send (counted, never raised)."""
         return self.link.send(self.codec.encode(msg))
+
+    def send_many(self, msgs: Sequence[Message]) -> bool:
+        """Several messages in one datagram, as PX4 fills a UDP datagram per cycle: one system
+        call here and one wake-up and read at the receiver instead of one per message."""
+        return self.link.send(b"".join([self.codec.encode(m) for m in msgs]))
 
     def poll(self, timeout_s: float, spin_s: float = 0.0) -> list[Inbound]:
         """Everything that arrived, waiting up to `timeout_s` for the first datagram.

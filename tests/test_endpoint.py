@@ -1,14 +1,17 @@
 """MavEndpoint.poll: a spinning wait returns what arrives while it spins, does its `on_spin`
-work in between, then blocks for the rest of the timeout; the owner is told when it waits."""
+work in between, then blocks for the rest of the timeout; the owner is told when it waits.
+MavEndpoint.send_many: several messages in one datagram."""
 
 from __future__ import annotations
 
 import threading
 import time
 
+import pytest
+
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import MemoryLink
-from mavlink_bridge.messages import Heartbeat
+from mavlink_bridge.messages import Attitude, Heartbeat, LocalPositionNed
 
 
 def _pair() -> tuple[MavEndpoint, MavEndpoint]:
@@ -50,3 +53,18 @@ def test_a_plain_poll_does_not_spin():
     rx.on_wait = waits.append
     assert rx.poll(0.02) == []
     assert waits == [True, False]
+
+
+def test_send_many_is_one_datagram_with_each_message_in_order_on_one_stamp():
+    rx, tx = _pair()
+    pos = LocalPositionNed(1250, (1.0, 2.0, -3.0), (0.1, 0.2, 0.3))
+    att = Attitude(1250, 0.1, -0.2, 0.3, (0.01, 0.02, 0.03))
+    assert tx.send_many((pos, att))
+    assert tx.link.sent == 1
+    got = rx.poll(0.5)
+    assert [type(m.msg) for m in got] == [LocalPositionNed, Attitude]
+    assert got[0].msg.time_boot_ms == got[1].msg.time_boot_ms == 1250
+    assert got[0].msg.pos_ned_m == pytest.approx(pos.pos_ned_m)
+    assert got[1].msg.pitch_rad == pytest.approx(-0.2)
+    assert got[0].t_rx_ns == got[1].t_rx_ns
+    assert rx.stats.datagrams_ok == 1 and not sum(rx.stats.bad.values())

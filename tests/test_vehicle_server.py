@@ -4,6 +4,7 @@ import dataclasses
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from failsafe.monitor import FailsafeConfig, Mode
@@ -179,3 +180,20 @@ def test_link_loss_makes_the_vehicle_hold_its_altitude(start_vehicle):
     # Held, not fallen: the climb's momentum is braked within 0.5 m and it never drops.
     assert min(heights) > -z0 - 0.3 and max(heights) < -z0 + 0.5
     assert server.fs.since_s - t_last_cmd <= FailsafeConfig().link_timeout_s + 0.05
+
+
+@pytest.mark.parametrize("rate_hz", [0.0, -1.0, 1.0, 3.0, 7.0, 50.0, 100.0, 133.0, 400.0])
+def test_rates_due_on_an_array_is_rate_due_on_each_tick(rate_hz):
+    """Lockstep asks which ticks of a period `_emit` has work on in one go (`_rates_due`);
+    it must be `_rate_due` tick by tick, rates that do not divide the physics rate included."""
+    gcs = MavEndpoint.connect("udpin:127.0.0.1:0", 255, 191)
+    ep = MavEndpoint.connect(f"udpout:127.0.0.1:{gcs.link.local_port}", 1, 1)
+    try:
+        server = VehicleServer(VehicleConfig(), FailsafeConfig(), ep)
+        ks = np.arange(1, 20_001)
+        want = [server._rate_due(int(k), rate_hz) for k in ks]
+        assert server._rates_due(ks.astype(float), rate_hz).tolist() == want
+        assert any(want) == (rate_hz > 0)
+    finally:
+        ep.close()
+        gcs.close()

@@ -76,15 +76,28 @@ class LockstepVehicle(VehicleServer):
     def _mono_to_sim_s(self, t_mono_ns: int) -> float:
         return self._rx_s
 
+    def _emit_rates_hz(self) -> tuple[float, float, float]:
+        """The rates of what `_emit` sends or logs: truth, heartbeat, counters."""
+        return self.cfg.truth_log_rate_hz, self.cfg.heartbeat_rate_hz, 1.0
+
     def _emit(self, k: int) -> None:
         """Logs and heartbeats on sim time; states go out only once per control period. Truth
         is logged after the period's state has gone out, while the edge works on it."""
-        if self._rate_due(k, self.cfg.truth_log_rate_hz):
+        truth_hz, heartbeat_hz, counters_hz = self._emit_rates_hz()
+        if self._rate_due(k, truth_hz):
             self._truth_due.append(self._truth_snapshot())
-        if self._rate_due(k, self.cfg.heartbeat_rate_hz):
+        if self._rate_due(k, heartbeat_hz):
             self._send_heartbeat()
-        if self._rate_due(k, 1.0):
+        if self._rate_due(k, counters_hz):
             self._log_counters()
+
+    def _emits_due(self, k_first: int, n: int) -> list[bool]:
+        """For ticks k_first .. k_first + n - 1: whether `_emit` has anything due on it."""
+        ks = np.arange(k_first, k_first + n, dtype=float)
+        due = np.zeros(n, dtype=bool)
+        for rate_hz in self._emit_rates_hz():
+            due |= self._rates_due(ks, rate_hz)
+        return due.tolist()
 
     def _send_state(self, t_state_s: float, state: np.ndarray, noisy: bool = True) -> int:
         stamp_ms = int(round(t_state_s * 1000))
@@ -92,8 +105,13 @@ class LockstepVehicle(VehicleServer):
         if noisy:  # pre-flight repeats on the wall clock must not consume the noise stream
             p, v, q = self.noise.apply(p, v, q)
         roll, pitch, yaw = frames.quat_to_euler(q)
-        self.ep.send(LocalPositionNed(stamp_ms, tuple(p), tuple(v)))
-        self.ep.send(Attitude(stamp_ms, roll, pitch, yaw, tuple(state[dynamics.OMEGA])))
+        # One datagram: the edge reads the period's state in one go.
+        self.ep.send_many(
+            (
+                LocalPositionNed(stamp_ms, tuple(p), tuple(v)),
+                Attitude(stamp_ms, roll, pitch, yaw, tuple(state[dynamics.OMEGA])),
+            )
+        )
         return stamp_ms
 
     def _log_truth_due(self) -> None:
@@ -225,14 +243,16 @@ class LockstepVehicle(VehicleServer):
             (np.hypot(rel[:, 0], rel[:, 1]) < self.fs_cfg.geofence_radius_m - 1e-6)
             & (-rel[:, 2] < self.fs_cfg.geofence_max_alt_m - 1e-6)
         ).tolist()
-        for j in range(self.steps_per_period):
+        # Only a decided step can change these (what arrives is handled in _apply_due).
+        quiet = self._quiet()
+        emits = self._emits_due(k0 + 1, n)
+        for j in range(n):
             t = (k0 + j) * self.dt_s
+            pending = self._pending
             skip = (
-                inside[j]
-                and not self._cmd_arrived
-                and not (self._pending and self._pending[0][0] <= t + 1e-9)
-                and self.handback_start_s is None
-                and self.requested in (Requested.NONE, Requested.OFFBOARD)
+                quiet
+                and inside[j]
+                and not (pending and pending[0][0] <= t + 1e-9)
                 and edge_steady(self.fs, t, self.invalid_streak, self.fs_cfg)
             )
             if not skip:
@@ -242,12 +262,22 @@ class LockstepVehicle(VehicleServer):
                     self._end_step()
                     self._history.append((self.t_sim_s, self.state.copy()))
                     return j + 1
+                quiet = self._quiet()
             self._winds_ahead.popleft()
             self.state = states[j]
             self.counters.compiled_steps += 1
-            self._end_step()
+            self._end_step(emit=emits[j])
             self._history.append((self.t_sim_s, self.state))
-        return self.steps_per_period
+        return n
+
+    def _quiet(self) -> bool:
+        """No command just arrived, no hand-back blend and no onboard mode asked for: the
+        step-independent part of "nothing can change the vehicle's mind"."""
+        return (
+            not self._cmd_arrived
+            and self.handback_start_s is None
+            and self.requested in (Requested.NONE, Requested.OFFBOARD)
+        )
 
     def _planned_commands(self) -> list[tuple[tuple[float, ...], float]]:
         """The command the edge is expected to fly on each step of the coming period."""

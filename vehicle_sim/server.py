@@ -323,10 +323,12 @@ class VehicleServer:
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
             log.error("non-finite truth state at t=%.3f s; step discarded", self.t_sim_s)
 
-    def _end_step(self) -> None:
+    def _end_step(self, emit: bool = True) -> None:
+        """Tick over; `emit` False when the caller knows `_emit` has nothing due on it."""
         self.step_index += 1
         self.counters.steps += 1
-        self._emit(self.step_index)
+        if emit:
+            self._emit(self.step_index)
 
     def _rate_due(self, k: int, rate_hz: float) -> bool:
         """True on the physics ticks where a stream of `rate_hz` falls due (tick k)."""
@@ -334,6 +336,13 @@ class VehicleServer:
             return False
         per = self.p.physics_rate_hz / rate_hz
         return int(k / per) != int((k - 1) / per)
+
+    def _rates_due(self, ks: np.ndarray, rate_hz: float) -> np.ndarray:
+        """`_rate_due` on an array of ticks (k >= 1), the same divisions element by element."""
+        if rate_hz <= 0.0:
+            return np.zeros(ks.shape, dtype=bool)
+        per = self.p.physics_rate_hz / rate_hz
+        return np.floor(ks / per) != np.floor((ks - 1) / per)
 
     def stream_rate_hz(self, msg_id: int) -> float:
         """The rate a stream goes out at: SET_MESSAGE_INTERVAL's, else the configured one."""
