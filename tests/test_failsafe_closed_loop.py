@@ -18,6 +18,7 @@ from tests.closed_loop_util import write_mission
 pytestmark = pytest.mark.closed_loop
 FS = FailsafeConfig()
 DT = 1 / 400
+LOOP_LAG_S = 4 * DT  # how far behind the wall clock the vehicle's loop is allowed here
 
 
 def fly(tmp_path, mission, *args, expect_rc=0):
@@ -166,8 +167,12 @@ def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circl
         assert mode_at(b - 1e-6) == "HOLD", (a, b)
         entered = [h for h in holds if a < h < b]
         if entered:
-            # (a command counts from the physics step it is applied in: up to one step early)
-            assert a + FS.link_timeout_s - DT < entered[0] <= a + FS.link_timeout_s + DT + 1e-6
+            # A command counts from the physics step that handles it: one step after its
+            # arrival stamp, or a few earlier when the loop runs behind the wall clock (it may,
+            # by up to max_catchup_s, before sim time slips; 4.1 ms seen on a loaded CI run).
+            # Never late: the timeout fires within a step of its due time.
+            assert a + FS.link_timeout_s - LOOP_LAG_S < entered[0]
+            assert entered[0] <= a + FS.link_timeout_s + DT + 1e-6
     # ... and every HOLD began inside such a burst: none without one.
     for h in holds:
         assert any(a < h < b for a, b in gaps), h
