@@ -228,11 +228,12 @@ class _RtiHpipm:
         ubw[:, _NZ:] = [settings.thrust_max_mps2, settings.max_tilt_rad, settings.max_tilt_rad]
         self._lbw, self._ubw = lbw.ravel()[: self.nw], ubw.ravel()[: self.nw]
         # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, and the boxes of
-        # `bounds` (numpy: x0 and u_prev only fix the first stage).
+        # `bounds` (numpy: x0 and u_prev only fix the first stage). Dense g and b: the QP's
+        # inputs are, and the buffers below hold every number.
         self.qp_data = casadi.Function(
             "rti_qp_data",
             [w, x_ref],
-            [hess, grad, jac, -gaps],
+            [hess, casadi.densify(grad), jac, casadi.densify(-gaps)],
             ["w", "x_ref"],
             ["h", "g", "a", "b"],
         )
@@ -255,32 +256,23 @@ class _RtiHpipm:
                 "error_on_fail": False,
             },
         )
-        self._bind_buffers(w, x_ref, hess, grad, jac, gaps)
+        self._bind_buffers()
 
-    def _bind_buffers(self, w, x_ref, hess, grad, jac, gaps) -> None:
+    def _bind_buffers(self) -> None:
         """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
-        FunctionBuffer): the linearisation writes g, a and b where the QP reads them, and the
+        FunctionBuffer): the linearisation writes h, g, a and b where the QP reads them, and the
         QP writes its step where `solve` reads it. Called through `Function.__call__`, the
         same QP took 1.4x as long (conversions between numpy, DM and dicts, bench.micro)."""
-        if casadi.depends_on(hess, casadi.vertcat(w, casadi.vec(x_ref))):
-            raise AssertionError("the RTI cost must be quadratic: its Hessian a constant")
-        lin = casadi.Function(
-            "rti_linearise", [w, x_ref], [casadi.densify(grad), jac, casadi.densify(-gaps)]
-        )
+        lin = self.qp_data
         self._w = np.zeros(self.nw)  # the point the QP data were built at
         self._x_ref = np.zeros((self.n, NX))  # row-major (N, 8): the (8, N) symbol's nonzeros
-        self._data = {
-            "h": np.array(casadi.evalf(hess).nonzeros()),
-            "g": np.zeros(self.nw),
-            "a": np.zeros(jac.nnz()),
-            "lbx": np.zeros(self.nw),
-            "ubx": np.zeros(self.nw),
-        }
-        self._data["lba"] = self._data["uba"] = np.zeros(gaps.numel())  # jac dw = b exactly
+        self._data = {name: np.zeros(lin.nnz_out(name)) for name in ("h", "g", "a")}
+        self._data["lbx"], self._data["ubx"] = np.zeros(self.nw), np.zeros(self.nw)
+        self._data["lba"] = self._data["uba"] = np.zeros(lin.nnz_out("b"))  # jac dw = b exactly
         self._lin_buf, self._lin_eval = lin.buffer()
         for i, arr in enumerate((self._w, self._x_ref)):
             self._lin_buf.set_arg(i, memoryview(arr))
-        for i, name in enumerate(("g", "a", "lba")):
+        for i, name in enumerate(("h", "g", "a", "lba")):
             self._lin_buf.set_res(i, memoryview(self._data[name]))
         qp = self.qp
         self._qp_args = [
@@ -334,7 +326,7 @@ class _RtiHpipm:
         return lbx, ubx
 
     def _linearise(self, w: np.ndarray, x_ref: np.ndarray) -> None:
-        """The QP data (g, a, b) at w, into the bound arrays."""
+        """The QP data (h, g, a, b) at w, into the bound arrays."""
         self._w[:] = w
         self._x_ref[:] = x_ref
         self._lin_eval()
