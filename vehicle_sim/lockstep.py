@@ -186,7 +186,7 @@ class LockstepVehicle(VehicleServer):
 
     def _apply_due(self, t: float) -> None:
         """Commands whose simulated arrival falls on this step, handled as they arrive."""
-        while self._pending and self._pending[0][0] <= t + 1e-9:
+        while _arrives_by(self._pending, t):
             t_effect, _, inbound = heapq.heappop(self._pending)
             self._rx_s = t_effect
             self._handle(inbound)
@@ -248,11 +248,10 @@ class LockstepVehicle(VehicleServer):
         emits = self._emits_due(k0 + 1, n)
         for j in range(n):
             t = (k0 + j) * self.dt_s
-            pending = self._pending
             skip = (
                 quiet
                 and inside[j]
-                and not (pending and pending[0][0] <= t + 1e-9)
+                and not _arrives_by(self._pending, t)
                 and edge_steady(self.fs, t, self.invalid_streak, self.fs_cfg)
             )
             if not skip:
@@ -286,7 +285,7 @@ class LockstepVehicle(VehicleServer):
         plan = []
         for j in range(self.steps_per_period):
             t = (self.step_index + j) * self.dt_s
-            while due and due[0][0] <= t + 1e-9:
+            while _arrives_by(due, t):
                 t_effect, _, inbound = due.pop(0)
                 msg = inbound.msg
                 reason, _, vehicle_clock = self.judge_attitude_target(msg, inbound, t_effect)
@@ -309,3 +308,9 @@ class LockstepVehicle(VehicleServer):
                     return None
         self.unanswered += 1
         return None
+
+
+def _arrives_by(pending: list, t: float) -> bool:
+    """Whether the first of the (t_effect, ...) entries, sorted or a heap, takes effect at or
+    before step time t (1e-9 s absorbs the rounding of sums of periods and delays)."""
+    return bool(pending) and pending[0][0] <= t + 1e-9
