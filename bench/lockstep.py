@@ -10,7 +10,10 @@ clock), so process start-up and solver warm-up are not counted. Real time is fac
 The baseline, flown in the same run and interleaved with the default so that the machine's
 load falls on both alike: `--lockstep-physics python`, the truth model stepped in Python (how
 lockstep ran before its periods were compiled). Every cell is flown `--repeats` times; the
-table shows the median factor and the range, and the ratio of the medians.
+table shows the median factor and the range, and the ratio of the medians. Beside them, where
+a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
+edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
+its next state at the edge), and the tail: the wall time spent beyond the median period.
 """
 
 from __future__ import annotations
@@ -21,10 +24,14 @@ import statistics
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from edgempc.runs import fly_cell
 from runlog.reader import read_log
 
 TARGET_FACTOR, TARGET_RATE_HZ, TARGET_N = 50.0, 20.0, 20  # issue 5: >= 50x at N = 20
+PARTS = ("period_p50_us", "period_mean_us", "edge_p50_us", "uplink_p50_us", "vehicle_p50_us",
+         "tail")  # fmt: skip
 
 
 def factor(run: Path) -> tuple[float, float, float]:
@@ -33,6 +40,37 @@ def factor(run: Path) -> tuple[float, float, float]:
     sim_s = (cmds[-1]["time_boot_ms"] - cmds[0]["time_boot_ms"]) / 1000.0
     wall_s = (cmds[-1]["t_send_ns"] - cmds[0]["t_send_ns"]) / 1e9
     return sim_s, wall_s, sim_s / wall_s
+
+
+def period_parts(run: Path) -> dict[str, float]:
+    """Where a period went, medians in us, from both logs (one host: the edge's receive and send
+    stamps and the vehicle's receive stamps are all CLOCK_MONOTONIC): the period between
+    states, the edge's state-in to command-out, the command's trip, and the vehicle's command-in
+    to its next state's arrival at the edge; `tail` is the share of wall time spent beyond the
+    median period."""
+    edge, vehicle = read_log(run / "edge.mcap"), read_log(run / "vehicle.mcap")
+    states = sorted(
+        (s["t_rx_ns"], s["time_boot_ms"]) for s in edge.topic("/edge/state") if s["time_boot_ms"]
+    )
+    sent = {c["time_boot_ms"]: c["t_send_ns"] for c in edge.topic("/edge/command")}
+    rx = {c["state_stamp_ms"]: c["t_rx_mono_ns"] for c in vehicle.topic("/vehicle/command")}
+    period = np.diff([t for t, _ in states]) / 1e3
+    parts = np.array(
+        [
+            ((sent[s0] - t0) / 1e3, (rx[s0] - sent[s0]) / 1e3, (t1 - rx[s0]) / 1e3)
+            for (t0, s0), (t1, _) in zip(states[:-1], states[1:], strict=True)
+            if s0 in sent and s0 in rx
+        ]
+    )
+    med = float(np.median(period))
+    return {
+        "period_p50_us": med,
+        "period_mean_us": float(period.mean()),
+        "edge_p50_us": float(np.median(parts[:, 0])),
+        "uplink_p50_us": float(np.median(parts[:, 1])),
+        "vehicle_p50_us": float(np.median(parts[:, 2])),
+        "tail": float(np.clip(period - med, 0.0, None).sum() / period.sum()),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,13 +115,13 @@ def main(argv: list[str] | None = None) -> int:
             sim_s, wall_s, f = factor(run)
             runs[(rate, comp, physics)].append(
                 {"sim_s": sim_s, "wall_s": wall_s, "factor": f,
-                 "rms_m": s.get("tracking", {}).get("rms_m")}
+                 "rms_m": s.get("tracking", {}).get("rms_m"), **period_parts(run)}
             )  # fmt: skip
 
     rows = []
     print(
         f"{'rate_hz':>8} {'N':>4} {'comp':>5} {'physics':>9} {'sim_s':>6} {'x real':>7} "
-        f"{'range':>13} {'rms_m':>7} {'vs python':>9}"
+        f"{'range':>13} {'rms_m':>7} {'vs python':>9}   period us p50/mean  edge  up  vehicle tail"
     )
     for rate, comp, physics in cells:
         got = runs[(rate, comp, physics)]
@@ -98,11 +136,15 @@ def main(argv: list[str] | None = None) -> int:
             "factor_max": max(r["factor"] for r in got), "ratio_vs_python": ratio,
             "sim_s": got[0]["sim_s"], "rms_m": got[0]["rms_m"], "runs": got,
         }  # fmt: skip
+        parts = {k: statistics.median(r[k] for r in got) for k in PARTS}
+        row.update(parts)
         rows.append(row)
         print(
             f"{rate:>8g} {args.horizon:>4} {comp:>5} {physics:>9} {row['sim_s']:>6.1f} "
             f"{med:>7.1f} {row['factor_min']:>6.1f}-{row['factor_max']:<6.1f} "
-            f"{row['rms_m']:>7.4f} {ratio:>8.2f}x"
+            f"{row['rms_m']:>7.4f} {ratio:>8.2f}x   {parts['period_p50_us']:>9.0f}/"
+            f"{parts['period_mean_us']:<5.0f} {parts['edge_p50_us']:>7.0f} "
+            f"{parts['uplink_p50_us']:>3.0f} {parts['vehicle_p50_us']:>8.0f} {parts['tail']:>4.0%}"
         )
     target = [
         r
