@@ -10,11 +10,15 @@
   period      the truth model over a 20 Hz period (20 steps): CasADi through a FunctionBuffer
               vs a plain CasADi call vs dynamics.step in Python
   chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
+  propagate   the estimator's prediction over a 50 ms interval (10 RK4 steps) with its
+              covariance: `Propagator.advance` through its buffers vs plain calls of the same
+              compiled blocks
   mpc qp      the RTI's QP at N = 20 with its bounds and step (what `Mpc.step` solves once
               prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
               with numpy bounds (numpy -> DM -> dict -> numpy on every call)
 
-Medians (p99 beside), microseconds, and the ratio alternative / chosen.
+Medians (p99 beside), microseconds, and the ratio alternative / chosen. The propagate and
+mpc qp rows call the two in turn, so that the machine's changes of speed fall on both.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from pymavlink.generator import mavcrc
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import ModelParams
 from edge_controller.mpc import MpcSettings, _RtiHpipm
+from edge_controller.propagation import BLOCKS, Propagator
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
 from mavlink_bridge.messages import Heartbeat
@@ -58,6 +63,21 @@ def _times_us(fn: Callable[[], object], n: int) -> np.ndarray:
         fn()
         out[i] = time.perf_counter() - t
     return out[n // 10 :] * 1e6
+
+
+def _paired_times_us(
+    fa: Callable[[], object], fb: Callable[[], object], n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Times of fa and fb called in turn: a change in the machine's speed falls on both."""
+    a, b = np.empty(n), np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        fa()
+        a[i] = time.perf_counter() - t
+        t = time.perf_counter()
+        fb()
+        b[i] = time.perf_counter() - t
+    return a[n // 10 :] * 1e6, b[n // 10 :] * 1e6
 
 
 def _peer(port: int, spin_s: float, rounds: int) -> None:
@@ -91,6 +111,29 @@ def handover_us(spin_s: float, rounds: int) -> np.ndarray:
     return out[rounds // 10 :] * 1e6
 
 
+def propagate_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(buffered, plain) times of ten covariance steps from hover, as the estimator runs them."""
+    model = ModelParams()
+    prop = Propagator(model, 0.5, 0.05)
+    blocks = {size: prop._bind_function(size, True) for size in BLOCKS}
+    x0, u, h = np.zeros(8), model.hover_input(), 0.005
+
+    def buffered():
+        prop.x[:], prop.u[:], prop.h[0] = x0, u, h
+        prop.phi[:], prop.qd[:] = np.eye(8), 0.0
+        prop.advance(10, True)
+        return prop.x.copy()
+
+    def plain():
+        x, phi, qd = x0, np.eye(8), np.zeros((8, 8))
+        for size in (8, 2):  # 10 = 8 + 2, as advance splits it
+            x, phi, qd = blocks[size](x, u, h, phi, qd)
+        return np.asarray(x).ravel()
+
+    assert np.allclose(buffered(), plain(), rtol=0.0, atol=1e-12)
+    return _paired_times_us(buffered, plain, n // 2)
+
+
 def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     """(buffered, plain) times of the RTI's QP on one circle point: bounds, solve, step."""
     rti = _RtiHpipm(ModelParams(), MpcSettings(horizon=20))
@@ -115,7 +158,7 @@ def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
         return w + np.asarray(sol["x"]).ravel()
 
     assert np.array_equal(buffered(), plain())
-    return _times_us(buffered, n // 2), _times_us(plain, n // 2)
+    return _paired_times_us(buffered, plain, n // 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         return np.sort(t)[-closes:]
 
     rows.append(("chunk", "64 kB", chunk_close_us(64 * 1024), "256 kB", chunk_close_us(256 * 1024)))
+    prop_buffered, prop_plain = propagate_rows(n)
+    rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
 

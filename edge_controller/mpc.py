@@ -262,7 +262,8 @@ class _RtiHpipm:
         """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
         FunctionBuffer): the linearisation writes h, g, a and b where the QP reads them, and the
         QP writes its step where `solve` reads it. Called through `Function.__call__`, the
-        same QP took 1.4x as long (conversions between numpy, DM and dicts, bench.micro)."""
+        same QP took 1.4-2.2x as long (conversions between numpy, DM and dicts; `python -m
+        bench.micro`, row mpc qp, over several runs)."""
         lin = self.qp_data
         self._w = np.zeros(self.nw)  # the point the QP data were built at
         self._x_ref = np.zeros((self.n, NX))  # row-major (N, 8): the (8, N) symbol's nonzeros

@@ -7,9 +7,9 @@ Per step of length h (A = df/dx at the step's start, CasADi's exact derivative o
     Phi = F Phi,  Qd = F Qd F' + Q(h)  white acceleration per axis, white roll/pitch rate
     x   = RK4(x, u, h)
 Runs of 16, 8, 4, 2 and 1 steps are unrolled into SX functions, any n a sum of them, each
-evaluated through a CasADi FunctionBuffer bound to this object's arrays (a plain call converts
-every argument: ~75 us). Ten steps with the covariance cost ~30 us this way, ~0.4 ms in the
-Python it replaced, most of the lockstep edge's time after the solver.
+evaluated through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts
+every argument. Ten steps with the covariance took 33 us this way and 117 us through plain calls
+of the same blocks (`python -m bench.micro`, row propagate, one run).
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ class Propagator:
         # All built now (~40 ms): building one in flight would stall the control loop.
         self._built = {(n, cov): self._bind(n, cov) for n in BLOCKS for cov in (False, True)}
 
-    def _bind(self, n: int, with_cov: bool) -> tuple:
+    def _bind_function(self, n: int, with_cov: bool) -> casadi.Function:
+        """The unrolled run of n steps: (x, u, h[, phi, qd]) -> (x[, phi, qd])."""
         x0, u, h = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
         phi0, qd0 = casadi.SX.sym("phi", NX, NX), casadi.SX.sym("qd", NX, NX)
         q = _q_step(h, *self._psd)
@@ -74,13 +75,16 @@ class Propagator:
                 qd = tr @ qd @ tr.T + q
             x = self._rk4(x, u, h)
         if with_cov:
-            fn = casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [x, phi, qd])
+            return casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [x, phi, qd])
+        return casadi.Function(f"stretch_{n}", [x0, u, h], [x])
+
+    def _bind(self, n: int, with_cov: bool) -> tuple:
+        if with_cov:
             args = (self.x, self.u, self.h, self.phi, self.qd)
             results = (self._x_out, self._phi_out, self._qd_out)
         else:
-            fn = casadi.Function(f"stretch_{n}", [x0, u, h], [x])
             args, results = (self.x, self.u, self.h), (self._x_out,)
-        buf, evaluate = fn.buffer()
+        buf, evaluate = self._bind_function(n, with_cov).buffer()
         for i, arr in enumerate(args):
             buf.set_arg(i, memoryview(arr.reshape(-1, order="A")))
         for i, arr in enumerate(results):
