@@ -14,7 +14,7 @@ for everything, d1 + d2 + d_down = L_total per command by construction; the repo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -95,6 +95,10 @@ class LatencySeries:
     inter_command: np.ndarray
     identity_error: np.ndarray  # |d1 + d2 + d_down - L_total| per joined command
     t_command_vehicle_s: np.ndarray  # arrival time of each joined command (vehicle clock)
+    # d1 in two, per state (NaN where the vehicle logged no send time): how late the vehicle
+    # sent it against its own stamp, and the rest, the trip (with any injected delay).
+    d1_vehicle: np.ndarray = field(default_factory=lambda: np.array([]))
+    d1_transit: np.ndarray = field(default_factory=lambda: np.array([]))
 
 
 def timesync_offset_ns(edge: RunLog) -> tuple[int | None, float]:
@@ -134,6 +138,8 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
             for s in states
         ]
     )
+    lag_ms = {s["time_boot_ms"]: s["lag_ms"] for s in vehicle.topic("/vehicle/state_sent")}
+    d1_vehicle = np.array([lag_ms.get(s["time_boot_ms"], np.nan) for s in states], dtype=float)
     commands = edge.topic("/edge/command")
     # Commands are joined on (state stamp, MAVLink seq): unique, since 256 commands never share a
     # state stamp, and robust to loss and reordering (a duplicate's second copy is ignored).
@@ -169,11 +175,18 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
         inter_command=inter,
         identity_error=np.array(ident),
         t_command_vehicle_s=np.array(t_cmd),
+        d1_vehicle=d1_vehicle,
+        d1_transit=d1 - d1_vehicle if d1.size else np.array([]),
     )
 
 
 def latency_table(series: LatencySeries) -> dict[str, dict[str, float]]:
     return {m: paper_rows(getattr(series, m)) for m in METRICS}
+
+
+def d1_parts(series: LatencySeries) -> dict[str, dict[str, float]]:
+    """d1's two parts in the paper's rows: the vehicle's lateness and the trip."""
+    return {"vehicle": paper_rows(series.d1_vehicle), "transit": paper_rows(series.d1_transit)}
 
 
 def markdown_table(table: dict[str, dict[str, float]]) -> list[str]:

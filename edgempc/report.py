@@ -200,8 +200,10 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             # Sim time and wall time are unrelated here: d1 and d_down were simulated (the
             # link model), not measured; L_total and the interval are on the vehicle's clock.
             lat.d1 = lat.d_down = lat.identity_error = np.array([])
+            lat.d1_vehicle = lat.d1_transit = np.array([])
             clock = dataclasses.replace(clock, source="lockstep: delays simulated, not measured")
         summary["latency_ms"] = latency.latency_table(lat)
+        summary["d1_parts_ms"] = latency.d1_parts(lat)
         ts = clock.timesync_offset_ms
         summary["clock"] = {
             "offset_ms": clock.offset_ns / 1e6,
@@ -268,6 +270,14 @@ def write_report(run_dir: Path) -> dict[str, Any]:
             "",
         ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
+        parts = summary["d1_parts_ms"]
+        if parts["vehicle"]["n"]:
+            lines += [
+                f"d1 = the vehicle's lateness in sending (median {parts['vehicle']['median']:.3f},"
+                f" max {parts['vehicle']['max']:.3f} ms) + the trip (median "
+                f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
+                "",
+            ]
         (run_dir / "latency.csv").write_text(latency.csv_table(summary["latency_ms"]))
     fs = summary["failsafe"]
     if fs["transitions"]:

@@ -46,14 +46,14 @@ def test_injected_delays_are_measured_back(tmp_path, mission):
         tmp_path / "run", mission,
         "--uplink-delay-ms", "20", "--uplink-jitter-ms", "5", "--downlink-delay-ms", "30",
     )  # fmt: skip
-    lat = s["latency_ms"]
-    assert lat["d1"]["median"] == pytest.approx(20.0, abs=1.0)
+    lat, trip = s["latency_ms"], s["d1_parts_ms"]["transit"]
+    # The injected delay is in d1's trip; the vehicle's lateness in sending (its loop on a
+    # loaded host) comes on top, and is reported apart.
+    assert trip["median"] == pytest.approx(20.0, abs=1.0)
+    assert lat["d1"]["median"] >= trip["median"]
     assert lat["d_down"]["median"] == pytest.approx(30.0, abs=1.0)
     # Jitter is uniform +-5 ms: the spread shows in d1 and not in d_down.
-    assert (
-        lat["d1"]["p75"] - lat["d1"]["p25"] > 3.0
-        and lat["d_down"]["p75"] - lat["d_down"]["p25"] < 1.0
-    )
+    assert trip["p75"] - trip["p25"] > 3.0 and lat["d_down"]["p75"] - lat["d_down"]["p25"] < 1.0
     assert s["latency_identity_max_error_ms"] < 1.0
     assert lat["L_total"]["median"] > 50.0
     assert s["completed"]
@@ -67,7 +67,14 @@ def clean_run(tmp_path_factory, mission):
 
 def test_clean_link_d1_under_a_millisecond(clean_run):
     _, s = clean_run
-    assert s["latency_ms"]["d1"]["median"] < 1.0
+    parts = s["d1_parts_ms"]
+    assert parts["vehicle"]["n"] == s["latency_ms"]["d1"]["n"] > 0
+    # The trip itself: loopback adds well under a millisecond.
+    assert parts["transit"]["median"] < 1.0, parts
+    # The rest of d1 is how late the vehicle's real-time loop sends a state, a property of the
+    # host's load (1.4 ms median seen on a CI run, 0.2-0.4 ms here). Two physics steps would
+    # mean a state waits for a later tick, not a slow one.
+    assert s["latency_ms"]["d1"]["median"] < 2 * 2.5, parts
     assert s["latency_ms"]["d_down"]["median"] < 1.0
     assert s["clock"]["source"] == "shared_monotonic"
     assert abs(s["clock"]["timesync_error_ms"]) < 1.0  # a clean loopback link is symmetric

@@ -419,7 +419,9 @@ class VehicleServer:
                 self.state[dynamics.POS], self.state[dynamics.VEL], self.state[dynamics.QUAT]
             )
             t_ms = int(round(self.t_sim_s * 1000))
+            t_send_ns = time.monotonic_ns()
             self.ep.send(LocalPositionNed(t_ms, tuple(p), tuple(v)))
+            self._log_state_sent(t_ms, t_send_ns)
             if self._rate_due(k, self.stream_rate_hz(MSG_ID_ATTITUDE)):
                 roll, pitch, yaw = frames.quat_to_euler(q)
                 w = self.state[dynamics.OMEGA]
@@ -434,6 +436,17 @@ class VehicleServer:
             self._log_truth()
         if self._rate_due(k, 1.0):
             self._log_counters()
+
+    def _log_state_sent(self, stamp_ms: int, t_send_ns: int) -> None:
+        """How late a state left against its own stamp (this vehicle's clock): the part of d1
+        that is the vehicle's, not the link's. A real-time loop that runs behind the wall clock
+        (a loaded host) sends its states late, and the edge sees them that much older."""
+        lag_ms = (t_send_ns - self._boot_ns) / 1e6 - stamp_ms
+        self.log.log(
+            "/vehicle/state_sent",
+            {"time_boot_ms": stamp_ms, "lag_ms": lag_ms},
+            publish_time_ns=stamp_ms * 1_000_000,
+        )
 
     # ---- what the vehicle says it is ---------------------------------------------------------
     def flight_mode(self) -> int:
