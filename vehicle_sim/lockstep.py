@@ -246,7 +246,8 @@ class LockstepVehicle(VehicleServer):
         # Only a decided step can change these (what arrives is handled in _apply_due).
         quiet = self._quiet()
         emits = self._emits_due(k0 + 1, n)
-        for j in range(n):
+        j = 0
+        while j < n:
             t = (k0 + j) * self.dt_s
             skip = (
                 quiet
@@ -254,20 +255,48 @@ class LockstepVehicle(VehicleServer):
                 and not _arrives_by(self._pending, t)
                 and edge_steady(self.fs, t, self.invalid_streak, self.fs_cfg)
             )
-            if not skip:
-                self._apply_due(t)
-                if self._decide(t) != plan[j]:
-                    self._integrate()
-                    self._end_step()
-                    self._history.append((self.t_sim_s, self.state.copy()))
-                    return j + 1
-                quiet = self._quiet()
-            self._winds_ahead.popleft()
-            self.state = states[j]
-            self.counters.compiled_steps += 1
-            self._end_step(emit=emits[j])
-            self._history.append((self.t_sim_s, self.state))
+            if skip:
+                # Nothing changes on a skipped step, so neither do the tests above: the run of
+                # skipped steps ends where one of them first fails (edge_steady only ever
+                # turns False as t grows), and is taken in one go.
+                end = j + 1
+                while end < n and inside[end]:
+                    t = (k0 + end) * self.dt_s
+                    if _arrives_by(self._pending, t) or not edge_steady(
+                        self.fs, t, self.invalid_streak, self.fs_cfg
+                    ):
+                        break
+                    end += 1
+                self._take_precomputed(states, emits, j, end)
+                j = end
+                continue
+            self._apply_due(t)
+            if self._decide(t) != plan[j]:
+                self._integrate()
+                self._end_step()
+                self._history.append((self.t_sim_s, self.state.copy()))
+                return j + 1
+            quiet = self._quiet()
+            self._take_precomputed(states, emits, j, j + 1)
+            j += 1
         return n
+
+    def _take_precomputed(self, states: np.ndarray, emits: list[bool], a: int, b: int) -> None:
+        """Steps a .. b - 1 of the period stand as the compiled call integrated them: the
+        state, the clock and the counters move on, and `_emit` runs on the steps it is due."""
+        k0, c = self.step_index - a, self.counters
+        steps0, compiled0 = c.steps - a, c.compiled_steps - a
+        winds, history, dt = self._winds_ahead, self._history, self.dt_s
+        for j in range(a, b):
+            winds.popleft()
+            k = k0 + j + 1
+            if emits[j]:  # what _emit reads, as it was after this step
+                self.state, self.step_index = states[j], k
+                c.steps, c.compiled_steps = steps0 + j + 1, compiled0 + j + 1
+                self._emit(k)
+            history.append((k * dt, states[j]))
+        self.state, self.step_index = states[b - 1], k0 + b
+        c.steps, c.compiled_steps = steps0 + b, compiled0 + b
 
     def _quiet(self) -> bool:
         """No command just arrived, no hand-back blend and no onboard mode asked for: the
