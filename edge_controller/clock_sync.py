@@ -33,6 +33,8 @@ class ClockSync:
         self.tolerance_frac = tolerance_frac  # ... or within this fraction of it, if larger
         self._pending: deque[int] = deque(maxlen=64)  # ts1 of requests not yet answered
         self.samples: deque[SyncSample] = deque(maxlen=window)
+        # The estimate changes only with a new sample; every state and command maps through it.
+        self._offset_ns: int | None = None
 
     def request(self, now_ns: int) -> Timesync:
         self._pending.append(now_ns)
@@ -48,6 +50,7 @@ class ClockSync:
             return None
         sample = SyncSample(t_rx_ns, rtt, msg.tc1_ns - (msg.ts1_ns + t_rx_ns) // 2)
         self.samples.append(sample)
+        self._offset_ns = None
         return sample
 
     @property
@@ -64,11 +67,13 @@ class ClockSync:
 
     @property
     def offset_ns(self) -> int:
-        kept = self.kept()
-        if not kept:
-            raise RuntimeError("no TIMESYNC reply yet")
-        offsets = sorted(s.offset_ns for s in kept)
-        return offsets[len(offsets) // 2]
+        if self._offset_ns is None:
+            kept = self.kept()
+            if not kept:
+                raise RuntimeError("no TIMESYNC reply yet")
+            offsets = sorted(s.offset_ns for s in kept)
+            self._offset_ns = offsets[len(offsets) // 2]
+        return self._offset_ns
 
     def to_vehicle_s(self, t_edge_ns: int) -> float:
         return (t_edge_ns + self.offset_ns) / 1e9
