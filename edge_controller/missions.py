@@ -175,6 +175,8 @@ class Mission:
         r = self.config.ramp_s
         if r <= 0:
             return tau, np.ones_like(tau)
+        if tau.min() >= r:  # past the ramp (most calls): the expressions below, at x = 1
+            return r * 0.5 + (tau - r), np.ones_like(tau)
         x = np.clip(tau / r, 0.0, 1.0)
         # s = integral of the quintic smoothstep: r * (x^4 * (2.5 - 3x + x^2)) for x <= 1.
         inside = r * x**4 * (2.5 - 3 * x + x**2)

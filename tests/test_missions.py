@@ -60,3 +60,14 @@ def test_waypoints_visit_every_point():
     p, _ = m.reference(t)
     d = np.linalg.norm(p[:, None, :] - m.waypoint_points()[None], axis=2).min(axis=0)
     assert (d < 1e-2).all()
+
+
+@pytest.mark.parametrize("name", ["circle", "spiral", "fast_circle"])
+def test_a_horizon_gives_the_rows_the_whole_flight_gives(name):
+    # The MPC asks for 20-row horizons, which take shortcuts (inside the trajectory phase, past
+    # the speed ramp); the same times inside one long call, across every phase, take none.
+    m = mission(name)
+    t = np.arange(0.0, m.t_land_end_s, 0.05)
+    whole = m.state_reference(t)
+    for i in range(0, t.size - 20, 7):
+        assert np.array_equal(m.state_reference(t[i : i + 20]), whole[i : i + 20]), t[i]
