@@ -65,7 +65,7 @@ def clean_run(tmp_path_factory, mission):
     return out, fly(out, mission)
 
 
-def test_clean_link_d1_under_a_millisecond(clean_run):
+def test_clean_link_adds_under_a_millisecond_to_d1(clean_run):
     _, s = clean_run
     parts = s["d1_parts_ms"]
     assert parts["vehicle"]["n"] == s["latency_ms"]["d1"]["n"] > 0
