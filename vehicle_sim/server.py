@@ -323,12 +323,10 @@ class VehicleServer:
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
             log.error("non-finite truth state at t=%.3f s; step discarded", self.t_sim_s)
 
-    def _end_step(self, emit: bool = True) -> None:
-        """Tick over; `emit` False when the caller knows `_emit` has nothing due on it."""
+    def _end_step(self) -> None:
         self.step_index += 1
         self.counters.steps += 1
-        if emit:
-            self._emit(self.step_index)
+        self._emit(self.step_index)
 
     def _rate_due(self, k: int, rate_hz: float) -> bool:
         """True on the physics ticks where a stream of `rate_hz` falls due (tick k)."""
@@ -441,7 +439,7 @@ class VehicleServer:
         """How late a state left against its own stamp (this vehicle's clock): the part of d1
         that is the vehicle's, not the link's. A real-time loop that runs behind the wall clock
         (a loaded host) sends its states late, and the edge sees them that much older."""
-        lag_ms = (t_send_ns - self._boot_ns) / 1e6 - stamp_ms
+        lag_ms = self._mono_to_sim_s(t_send_ns) * 1e3 - stamp_ms
         self.log.log(
             "/vehicle/state_sent",
             {"time_boot_ms": stamp_ms, "lag_ms": lag_ms},
