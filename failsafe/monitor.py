@@ -10,9 +10,15 @@ second copy of the numbers.
     DISARMED -arm-> IDLE -valid command-> EDGE
     EDGE -(no valid command for link_timeout_s | max_invalid_streak invalid in a row |
            outside the geofence)-> HOLD            (on the ground: -> IDLE instead)
-    HOLD -valid commands streamed for recover_s, inside the fence-> EDGE (bumpless: the vehicle
-           blends from the hold command to the edge's over handback_s)
+    HOLD -valid commands streamed for recover_s since the HOLD began (and since the last
+           invalid one), inside the fence, the edge's command not leaving it within
+           fence_lookahead_s-> EDGE (bumpless: the vehicle blends from the hold command to the
+           edge's over handback_s)
     HOLD -held for hold_timeout_s-> LAND -touchdown-> LANDED -> disarmed by the vehicle
+
+The hold timer belongs to an episode, not to one HOLD: a HOLD that follows an EDGE stint
+shorter than hold_timeout_s goes on counting from where the last one stopped, so a vehicle that
+flaps between HOLD and EDGE still lands once it has held for hold_timeout_s in all.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 
 from configs.loader import check_range
+from failsafe.geofence import Geofence
 
 
 class Mode(StrEnum):
@@ -45,6 +52,8 @@ class FailsafeConfig:
     max_command_age_s: float = 0.2  # a command whose state stamp is older is stale (refused)
     geofence_radius_m: float = 30.0  # horizontal distance from home; beyond it -> HOLD
     geofence_max_alt_m: float = 15.0  # height above home; above it -> HOLD
+    # HOLD -> EDGE only if the edge's command, flown from here for this long, stays inside.
+    fence_lookahead_s: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("link_timeout_s", self.link_timeout_s, 0.02, 10.0, "s")
@@ -56,6 +65,11 @@ class FailsafeConfig:
         check_range("max_command_age_s", self.max_command_age_s, 0.01, 10.0, "s")
         check_range("geofence_radius_m", self.geofence_radius_m, 1.0, 10_000.0, "m")
         check_range("geofence_max_alt_m", self.geofence_max_alt_m, 0.5, 10_000.0, "m")
+        check_range("fence_lookahead_s", self.fence_lookahead_s, 0.0, 10.0, "s")
+
+    @property
+    def geofence(self) -> Geofence:
+        return Geofence(self.geofence_radius_m, self.geofence_max_alt_m)
 
 
 @dataclass(frozen=True)
@@ -64,6 +78,8 @@ class FailsafeState:
     since_s: float = 0.0  # vehicle time the current mode began
     last_cmd_s: float | None = None  # vehicle time of the last valid edge command
     stream_start_s: float | None = None  # start of the current unbroken valid command stream
+    held_s: float = 0.0  # time held in the earlier HOLDs of this episode (see the module doc)
+    last_invalid_s: float | None = None  # in HOLD: the last step an edge command was refused
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,8 @@ class Inputs:
     cmd_arrived: bool = False  # a valid edge command arrived since the last call
     invalid_streak: int = 0  # commands refused in a row since the last valid one
     outside_geofence: bool = False
+    # The edge's latest command, flown from here, leaves the fence within fence_lookahead_s.
+    cmd_leaves_fence: bool = False
 
 
 @dataclass(frozen=True)
@@ -110,16 +128,31 @@ def evaluate(
             if cause is not None:
                 if inp.landed:
                     return go(Mode.IDLE, f"{cause}, on the ground")
+                if inp.t_s - s.since_s >= cfg.hold_timeout_s:  # flew long enough: a new episode
+                    s = replace(s, held_s=0.0)
                 return go(Mode.HOLD, cause)
         case Mode.HOLD:
+            if inp.invalid_streak > 0:
+                s = replace(s, last_invalid_s=inp.t_s)
+            held_s = s.held_s + (inp.t_s - s.since_s)
+            # recover_s of valid commands, counted from the latest of: the stream's start, the
+            # HOLD's start and the last invalid command (a stream from before the HOLD, or one
+            # with refusals in it, does not count).
+            since = max(s.since_s, s.last_invalid_s if s.last_invalid_s is not None else -1.0)
             streaming = (
                 s.stream_start_s is not None
                 and quiet_s <= cfg.recover_gap_s
-                and inp.t_s - s.stream_start_s >= cfg.recover_s
+                and inp.t_s - max(since, s.stream_start_s) >= cfg.recover_s
             )
-            if streaming and not inp.outside_geofence and inp.invalid_streak == 0:
+            if (
+                streaming
+                and not inp.outside_geofence
+                and not inp.cmd_leaves_fence
+                and inp.invalid_streak == 0
+            ):
+                s = replace(s, held_s=held_s, last_invalid_s=None)
                 return go(Mode.EDGE, f"valid edge commands streamed for {cfg.recover_s} s")
-            if inp.t_s - s.since_s >= cfg.hold_timeout_s:
+            if held_s >= cfg.hold_timeout_s:
                 return go(Mode.LAND, f"held for {cfg.hold_timeout_s} s without the edge")
         case Mode.LAND:
             if inp.landed:

@@ -158,3 +158,126 @@ def test_edge_steady_means_evaluate_changes_nothing(last_cmd_s, dt_s, streak, ti
         assert new == state and transition is None
     else:
         assert new.mode is Mode.HOLD and transition is not None
+
+
+def stream(s, t_from, t_to, cfg=CFG, period=0.02, **inputs):
+    """Valid commands every `period` from t_from to t_to; the state and the transitions."""
+    transitions, t = [], t_from
+    while t <= t_to + 1e-9:
+        s, tr = run(s, cfg, t_s=t, cmd_arrived=True, **inputs)
+        if tr is not None:
+            transitions.append(tr)
+        t += period
+    return s, transitions
+
+
+def test_after_an_invalid_run_recover_s_counts_from_the_hold_not_the_stream():
+    """The valid stream began before the HOLD: it must not count toward the hand-back."""
+    s = in_edge(t=1.0)
+    s, _ = stream(s, 1.02, 3.0)  # streaming for 2 s
+    s, tr = run(s, t_s=3.01, invalid_streak=CFG.max_invalid_streak)
+    assert s.mode is Mode.HOLD
+    s, trs = stream(s, 3.02, 3.01 + CFG.recover_s - 0.02)
+    assert s.mode is Mode.HOLD and trs == []
+    s, trs = stream(s, 3.01 + CFG.recover_s, 3.01 + CFG.recover_s + 0.05)
+    assert s.mode is Mode.EDGE and len(trs) == 1
+    assert trs[0].t_s - 3.01 >= CFG.recover_s
+
+
+def test_an_invalid_command_in_hold_restarts_the_recover_count():
+    s = hold_at(5.0)
+    s, _ = stream(s, 5.02, 5.4)
+    s, _ = run(s, t_s=5.41, invalid_streak=1)
+    s, trs = stream(s, 5.42, 5.41 + CFG.recover_s - 0.01)
+    assert s.mode is Mode.HOLD and trs == []
+    s, trs = stream(s, 5.41 + CFG.recover_s, 5.5 + CFG.recover_s)
+    assert s.mode is Mode.EDGE
+
+
+def test_no_hand_back_while_the_command_would_leave_the_fence_then_land():
+    """The fence-ceiling case: the edge keeps asking to climb through the ceiling."""
+    s = in_edge(t=1.0)
+    s, tr = run(s, t_s=1.01, cmd_arrived=True, outside_geofence=True)
+    assert s.mode is Mode.HOLD
+    s, trs = stream(s, 1.03, 1.01 + CFG.hold_timeout_s + 0.1, cmd_leaves_fence=True)
+    assert [tr.new for tr in trs] == [Mode.LAND]
+    assert trs[0].t_s == pytest.approx(1.01 + CFG.hold_timeout_s, abs=0.021)
+
+
+def test_the_hold_timer_runs_on_across_flaps():
+    """Blackouts of 0.8 s every 1.8 s: each HOLD hands back, but the holds add up to a landing
+    after hold_timeout_s of holding in all, not never."""
+    cfg = FailsafeConfig(hold_timeout_s=2.0)
+    s = in_edge(t=1.0)
+    t, modes, held = 1.0, [], 0.0
+    for _ in range(10):
+        s, trs = stream(s, t + 0.02, t + 1.0, cfg)
+        modes += [tr.new for tr in trs]
+        t += 1.8  # 0.8 s without commands
+        s, tr = run(s, cfg, t_s=t)
+        modes += [tr.new] if tr else []
+        if s.mode is Mode.LAND:
+            break
+    assert Mode.LAND in modes
+    n_holds = modes.count(Mode.HOLD)
+    assert 3 <= n_holds <= 6, modes  # each HOLD held ~0.55 s + recover_s: about 2 s in 3-4
+
+
+def test_a_long_edge_stint_starts_a_new_hold_episode():
+    cfg = FailsafeConfig(hold_timeout_s=2.0)
+    s = hold_at(5.0)
+    s, trs = stream(s, 6.5, 7.05, cfg)  # held 1.5 s, then the hand-back
+    assert s.mode is Mode.EDGE
+    s, _ = stream(s, 7.06, 9.5, cfg)  # ~2.5 s in EDGE >= hold_timeout_s
+    s, tr = run(s, cfg, t_s=9.5 + cfg.link_timeout_s + DT)
+    assert s.mode is Mode.HOLD and s.held_s == 0.0
+    s, tr = run(s, cfg, t_s=9.5 + cfg.link_timeout_s + 1.5)
+    assert s.mode is Mode.HOLD  # 1.5 s of this episode, not 3 s
+
+
+@st.composite
+def input_sequences(draw):
+    """Random failsafe inputs at physics-step-like times over 30 s: streams, gaps, invalid runs,
+    fence breaches and commands that would leave it."""
+    n = draw(st.integers(10, 200))
+    steps = draw(
+        st.lists(
+            st.tuples(
+                st.floats(0.001, 0.6),  # time to the next call
+                st.booleans(),  # a valid command arrived
+                st.integers(0, 15),  # invalid streak
+                st.booleans(),  # outside the fence
+                st.booleans(),  # the command would leave it
+            ),
+            min_size=n,
+            max_size=n,
+        )
+    )
+    return steps
+
+
+@given(seq=input_sequences(), recover_s=st.sampled_from([0.0, 0.2, 0.5, 1.0]))
+def test_no_hold_shorter_than_recover_s_and_one_hand_back_per_recover_s(seq, recover_s):
+    """Whatever comes in: a HOLD that ends in EDGE lasted at least recover_s, so HOLD -> EDGE
+    happens at most once per recover_s; and a HOLD ends only in EDGE, LAND or on the ground."""
+    cfg = FailsafeConfig(recover_s=recover_s, hold_timeout_s=3.0)
+    s, _ = run(FailsafeState(Mode.IDLE), cfg, t_s=0.0, cmd_arrived=True)
+    t, hold_start, handbacks = 0.0, None, []
+    for dt, arrived, streak, outside, leaves in seq:
+        t += dt
+        s, tr = run(
+            s, cfg, t_s=t, cmd_arrived=arrived and streak == 0, invalid_streak=streak,
+            outside_geofence=outside, cmd_leaves_fence=leaves,
+        )  # fmt: skip
+        if tr is None:
+            continue
+        if tr.new is Mode.HOLD:
+            hold_start = t
+        elif tr.old is Mode.HOLD:
+            assert tr.new in (Mode.EDGE, Mode.LAND), tr
+            if tr.new is Mode.EDGE:
+                assert t - hold_start >= recover_s - 1e-9
+                assert not outside and not leaves and streak == 0
+                handbacks.append(t)
+    for a, b in zip(handbacks, handbacks[1:], strict=False):
+        assert b - a >= recover_s - 1e-9

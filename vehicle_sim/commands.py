@@ -40,15 +40,44 @@ def denied(reason: str) -> Outcome:
     return Outcome(MavResult.DENIED, reason)
 
 
-def handle(v: VehicleServer, command: int, params: tuple[float, ...]) -> Outcome:
-    """Carry out one command on the vehicle `v` (params: the seven float parameters)."""
+# Commands that only ask (for a message, the capabilities, home): anyone may, as on PX4. Every
+# other command changes the vehicle and passes the sender policy first (failsafe/senders.py).
+READ_ONLY = frozenset(
+    {
+        mm.MAV_CMD_REQUEST_MESSAGE,
+        mm.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        mm.MAV_CMD_GET_HOME_POSITION,
+    }
+)
+NAMES = {
+    mm.MAV_CMD_COMPONENT_ARM_DISARM: "ARM_DISARM",
+    mm.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
+    mm.MAV_CMD_NAV_TAKEOFF: "NAV_TAKEOFF",
+    mm.MAV_CMD_NAV_LAND: "NAV_LAND",
+    mm.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
+}
+
+
+def is_read_only(command: int) -> bool:
+    return command in READ_ONLY
+
+
+def command_name(command: int) -> str:
+    return NAMES.get(command, f"command {command}")
+
+
+def handle(
+    v: VehicleServer, command: int, params: tuple[float, ...], sender: tuple[int, int]
+) -> Outcome:
+    """Carry out one command on the vehicle `v` (params: the seven float parameters) for
+    `sender` (system id, component id), which the sender policy has already let through."""
     if any(math.isinf(p) for p in params):
         return denied("infinite parameter")
     match command:
         case mm.MAV_CMD_COMPONENT_ARM_DISARM:
             if math.isnan(params[0]):
                 return denied("arm: param1 must be 0 or 1")
-            return v.arm_disarm(params[0] >= 0.5, params[1] == ARM_DISARM_FORCE_MAGIC)
+            return v.arm_disarm(params[0] >= 0.5, params[1] == ARM_DISARM_FORCE_MAGIC, sender)
         case mm.MAV_CMD_DO_SET_MODE:
             return _set_mode(v, params)
         case mm.MAV_CMD_NAV_TAKEOFF:

@@ -238,11 +238,7 @@ class LockstepVehicle(VehicleServer):
         # Well inside the fence before each step (the state it starts from); on its edge
         # (within 1 um, where numpy's and math's hypot may round apart) the step is decided.
         before = np.vstack([self.state[None, :], states[:-1]])
-        rel = before[:, dynamics.POS] - self.home_ned
-        inside = (
-            (np.hypot(rel[:, 0], rel[:, 1]) < self.fs_cfg.geofence_radius_m - 1e-6)
-            & (-rel[:, 2] < self.fs_cfg.geofence_max_alt_m - 1e-6)
-        ).tolist()
+        inside = self.fs_cfg.geofence.well_inside(before[:, dynamics.POS] - self.home_ned).tolist()
         # Only a decided step can change these (what arrives is handled in _apply_due).
         quiet = self._quiet()
         emits = self._emits_due(k0 + 1, n)

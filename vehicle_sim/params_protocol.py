@@ -133,6 +133,12 @@ def param_value(settings: Settings, index: int) -> ParamValue:
     )
 
 
+def current_value(name: str, settings: Settings) -> list[ParamValue]:
+    """The parameter's current value (for a set that was refused before it was tried)."""
+    index = BY_NAME.get(name)
+    return [] if index is None else [param_value(settings, index)]
+
+
 def handle(
     msg: ParamRequestList | ParamRequestRead | ParamSet, settings: Settings
 ) -> tuple[Settings, list[Message]]:

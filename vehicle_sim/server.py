@@ -25,6 +25,7 @@ import numpy as np
 
 from failsafe.hold_controller import hold_command, land_command
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
+from failsafe.senders import SenderPolicy, listed
 from mavlink_bridge import frames
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import (
@@ -176,6 +177,7 @@ class VehicleServer:
         self.applied_thrust = 0.0
         self.hold_pos_ned = np.zeros(3)
         self.home_ned = np.zeros(3)  # where the vehicle was armed: the geofence's centre
+        self.senders = SenderPolicy(cfg.command_senders, signing=endpoint.codec.signing is not None)
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.handback_start_s: float | None = None  # HOLD -> EDGE blend under way since
         self._hold_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # last hold command (blend start)
@@ -482,13 +484,22 @@ class VehicleServer:
 
     # ---- failsafe and the command actually flown -------------------------------------------
     def _outside_geofence(self) -> bool:
-        rel = self.state[dynamics.POS] - self.home_ned
-        return bool(
-            math.hypot(rel[0], rel[1]) > self.fs_cfg.geofence_radius_m
-            or -rel[2] > self.fs_cfg.geofence_max_alt_m
+        return self.fs_cfg.geofence.outside(self.state[dynamics.POS] - self.home_ned)
+
+    def _cmd_leaves_fence(self) -> bool:
+        """In HOLD: whether the edge's latest command would take the vehicle out of the fence
+        (then it is not handed control back, however well its commands stream)."""
+        return self.fs_cfg.geofence.predicts_exit(
+            self.state[dynamics.POS] - self.home_ned,
+            self.state[dynamics.VEL],
+            self.cmd_q,
+            self.cmd_thrust,
+            self.cfg.hold.hover_thrust,
+            self.fs_cfg.fence_lookahead_s,
         )
 
     def _update_failsafe(self, t: float) -> None:
+        holding = self.armed and self.fs.mode is Mode.HOLD
         inputs = Inputs(
             t_s=t,
             armed=self.armed,
@@ -496,6 +507,7 @@ class VehicleServer:
             cmd_arrived=self._cmd_arrived,
             invalid_streak=self.invalid_streak,
             outside_geofence=self.armed and self._outside_geofence(),
+            cmd_leaves_fence=holding and self._cmd_leaves_fence(),
         )
         self._cmd_arrived = False
         self.fs, transition = evaluate(self.fs, inputs, self.fs_cfg)
@@ -526,14 +538,7 @@ class VehicleServer:
 
     def _inside_fence(self, p_ned: np.ndarray) -> np.ndarray:
         """The nearest point inside the geofence (a hold outside it would be a trap)."""
-        margin = 0.5
-        rel = p_ned - self.home_ned
-        r = math.hypot(rel[0], rel[1])
-        limit = self.fs_cfg.geofence_radius_m - margin
-        if r > limit:
-            rel[:2] *= limit / r
-        rel[2] = max(rel[2], -(self.fs_cfg.geofence_max_alt_m - margin))
-        return self.home_ned + rel
+        return self.home_ned + self.fs_cfg.geofence.nearest_inside(p_ned - self.home_ned)
 
     def _command_for_mode(self) -> tuple[tuple[float, ...], float]:
         mode = self.fs.mode
@@ -705,32 +710,44 @@ class VehicleServer:
                 params = (*msg.params, float(msg.x), float(msg.y), msg.z)
                 self._on_command(msg.command, params, msg, inbound)
             case ParamRequestList() | ParamRequestRead() | ParamSet():
-                self._on_param(msg)
+                self._on_param(msg, inbound)
             case Timesync() if msg.tc1_ns == 0:
                 t_rx_ns = int(self._mono_to_sim_s(inbound.t_rx_ns) * 1e9)
                 self.ep.send(Timesync(tc1_ns=max(1, t_rx_ns), ts1_ns=msg.ts1_ns))
             case _:
                 pass
 
-    @staticmethod
-    def _listed(inbound: Inbound, senders: tuple[tuple[int, ...], ...]) -> bool:
-        return any(
-            inbound.sysid == sysid and compid in (0, inbound.compid) for sysid, compid in senders
-        )
+    def _sender_refusal(self, inbound: Inbound) -> str | None:
+        return self.senders.refusal(inbound.sysid, inbound.compid, inbound.signed)
 
-    def _from_edge(self, inbound: Inbound) -> bool:
-        return self._listed(inbound, self.cfg.command_senders)
+    def _log_refusal(self, t_s: float, reason: str, inbound: Inbound, what: str) -> None:
+        """Every refusal counted and logged with the sender's ids and what it asked for."""
+        self.counters.refuse(reason)
+        self.log.log(
+            "/vehicle/refused",
+            {
+                "t_vehicle_s": t_s,
+                "reason": reason,
+                "what": what,
+                "sysid": inbound.sysid,
+                "compid": inbound.compid,
+                "signed": inbound.signed,
+            },
+            publish_time_ns=int(t_s * 1e9),
+        )
 
     def judge_attitude_target(
         self, msg: SetAttitudeTarget, inbound: Inbound, t_rx_s: float
     ) -> tuple[str | None, bool, bool]:
         """(why the command must be refused or None, sent by the edge, stamped on our clock).
         No side effects: lockstep also asks it ahead of time (vehicle_sim/lockstep.py)."""
-        from_edge = self._from_edge(inbound)
-        reason = None if from_edge else "unknown_sender"
+        reason = self._sender_refusal(inbound)
+        from_edge = reason is None
         if reason is None:
             reason = check_attitude_command(msg, self.cfg)
-        vehicle_clock = from_edge and self._listed(inbound, self.cfg.vehicle_clock_senders)
+        vehicle_clock = from_edge and listed(
+            inbound.sysid, inbound.compid, self.cfg.vehicle_clock_senders
+        )
         if reason is None and vehicle_clock:
             # Only senders that stamp with our clock can be checked for staleness; the rest
             # (MAVSDK: its own boot time) are guarded by the arrival-time link timeout alone.
@@ -755,12 +772,7 @@ class VehicleServer:
         if reason is not None:
             if from_edge and reason != "disarmed":
                 self.invalid_streak += 1
-            self.counters.refuse(reason)
-            self.log.log(
-                "/vehicle/refused",
-                {"t_vehicle_s": t_rx_s, "reason": reason, "sysid": inbound.sysid},
-                publish_time_ns=int(t_rx_s * 1e9),
-            )
+            self._log_refusal(t_rx_s, reason, inbound, "SET_ATTITUDE_TARGET")
             return
         self.invalid_streak = 0
         q = unit_quaternion(msg.q_ned)
@@ -802,7 +814,19 @@ class VehicleServer:
         ):
             self.counters.refuse("wrong_target")  # another system's or component's
             return
-        outcome = commands.handle(self, command, params)
+        refusal = None if commands.is_read_only(command) else self._sender_refusal(inbound)
+        if refusal is not None:
+            # Answered (a client must not wait out retries) but not announced: a STATUSTEXT per
+            # stranger's command would let anyone flood the link with our replies.
+            name = commands.command_name(command)
+            self._log_refusal(self.t_sim_s, refusal, inbound, name)
+            self.ep.send(CommandAck(command, int(MavResult.DENIED), inbound.sysid, inbound.compid))
+            log.warning(
+                "t=%.3f s refused %s from %d/%d: %s",
+                self.t_sim_s, name, inbound.sysid, inbound.compid, refusal,
+            )  # fmt: skip
+            return
+        outcome = commands.handle(self, command, params, (inbound.sysid, inbound.compid))
         if outcome.result is MavResult.UNSUPPORTED:
             self.counters.refuse("unsupported_command")
         elif outcome.result is not MavResult.ACCEPTED:
@@ -813,28 +837,56 @@ class VehicleServer:
         for reply in outcome.then:
             self.ep.send(reply)
 
-    def arm_disarm(self, arm: bool, force: bool) -> Outcome:
+    def arm_disarm(self, arm: bool, force: bool, sender: tuple[int, int]) -> Outcome:
         if arm:
             if not self.armed and not self.landed and not force:
                 return denied("arm: not on the ground")
             if not self.armed:
                 self.home_ned = self.state[dynamics.POS].copy()
                 self.armed = True
+                self._log_arming("armed", sender, force)
                 return accepted(self.home_position())  # PX4 sends the new home on arming
             return accepted()
-        if self.armed and not self.landed and not force:
+        airborne = self.armed and not self.landed
+        if airborne and not force:
             return denied("disarm: in the air (force needed)")  # never cut motors in flight
+        if self.armed:
+            self._log_arming("disarmed in flight" if airborne else "disarmed", sender, force)
         self.armed = False
         self.requested = Requested.NONE
+        if self.fs.mode is not Mode.DISARMED:  # the transition names who did it
+            old, t = self.fs.mode, self.t_sim_s
+            self.fs = dataclasses.replace(self.fs, mode=Mode.DISARMED, since_s=t)
+            how = " (forced, in flight)" if airborne else ""
+            cause = f"disarmed by {sender[0]}/{sender[1]}{how}"
+            self._on_transition(Transition(old, Mode.DISARMED, t, cause))
         return accepted()
 
-    def _on_param(self, msg: ParamRequestList | ParamRequestRead | ParamSet) -> None:
+    def _log_arming(self, event: str, sender: tuple[int, int], force: bool) -> None:
+        log.warning("t=%.3f s %s by %d/%d%s", self.t_sim_s, event, *sender, " (force)" * force)
+        self.log.log(
+            "/vehicle/arming",
+            {"t_vehicle_s": self.t_sim_s, "event": event, "sysid": sender[0],
+             "compid": sender[1], "force": force},
+            publish_time_ns=int(self.t_sim_s * 1e9),
+        )  # fmt: skip
+
+    def _on_param(
+        self, msg: ParamRequestList | ParamRequestRead | ParamSet, inbound: Inbound
+    ) -> None:
         if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
             0,
             self.cfg.component_id,
         ):
             return
         settings = params_protocol.Settings(self.cfg, self.fs_cfg)
+        refusal = self._sender_refusal(inbound) if isinstance(msg, ParamSet) else None
+        if refusal is not None:
+            # As for a refused value: the current one goes back, so the client sees no change.
+            self._log_refusal(self.t_sim_s, refusal, inbound, f"PARAM_SET {msg.param_id}")
+            for reply in params_protocol.current_value(msg.param_id, settings):
+                self.ep.send(reply)
+            return
         new, replies = params_protocol.handle(msg, settings)
         if new is not settings:
             self.cfg, self.fs_cfg = new.vehicle, new.failsafe
