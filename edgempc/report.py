@@ -18,6 +18,7 @@ import numpy as np
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
+from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
 
@@ -146,6 +147,24 @@ def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
     return {"transitions": transitions, "hold_s": hold_s}
 
 
+def flight_verdict(result: dict[str, Any], failsafe: dict[str, Any]) -> tuple[bool, str]:
+    """(completed, reason): the edge's word that it flew the whole mission, unless the vehicle's
+    log shows the flight left the bounds it was flown for: a geofence breach, or an onboard
+    landing (the failsafe ended the mission, whatever the edge saw)."""
+    completed = bool(result.get("completed", False))
+    reason = result.get("reason", "edge log has no result (killed?)")
+    transitions = failsafe["transitions"]
+    breach = next((tr for tr in transitions if tr["cause"].startswith(GEOFENCE_CAUSE)), None)
+    landing = next((tr for tr in transitions if tr["to"] == "LAND"), None)
+    if landing is not None:
+        held = [tr for tr in transitions if tr["to"] == "HOLD" and tr["t_s"] <= landing["t_s"]]
+        why = f" after {held[-1]['cause']}" if held else ""
+        return False, f"the vehicle's failsafe landed it at t={landing['t_s']:.1f} s{why}; {reason}"
+    if breach is not None:
+        return False, f"the vehicle {breach['cause']} at t={breach['t_s']:.1f} s; {reason}"
+    return completed, reason
+
+
 def refusals(vehicle: RunLog) -> dict[str, int]:
     """What the vehicle refused, by reason: bad frames and refused commands (last count)."""
     counters = vehicle.topic("/vehicle/counters")
@@ -162,9 +181,11 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     commands = edge.topic("/edge/command")
     solve = _percentiles([c["solve_ms"] for c in commands])
     track, series = tracking(vehicle, edge)
+    failsafe = failsafe_summary(vehicle)
+    completed, reason = flight_verdict(result, failsafe)
     summary = {
         "mission": mission["name"],
-        "completed": bool(result.get("completed", False)),
+        "completed": completed,
         "horizon": int(ctrl["mpc"]["horizon"]),
         "rate_hz": float(ctrl["rate_hz"]),
         "duration_s": float(track.get("flown_s", 0.0)),
@@ -180,10 +201,10 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "solver": ctrl["mpc"]["solver"],
         "dt_pred_s": float(ctrl["mpc"]["dt_pred_s"]),
         "horizon_time_s": float(ctrl["mpc"]["horizon"] * ctrl["mpc"]["dt_pred_s"]),
-        "reason": result.get("reason", "edge log has no result (killed?)"),
+        "reason": reason,
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
-        "failsafe": failsafe_summary(vehicle),
+        "failsafe": failsafe,
         "estimator": estimator_summary(vehicle, edge, ctrl, series),
         "lockstep": edge.metadata.get("run", {}).get("lockstep", "false") == "true",
         "refused": refusals(vehicle),

@@ -29,6 +29,9 @@ from enum import StrEnum
 from configs.loader import check_range
 from failsafe.geofence import Geofence
 
+# The start of the cause of a geofence HOLD (report.py tells a breach from a link fault by it).
+GEOFENCE_CAUSE = "left the geofence"
+
 
 class Mode(StrEnum):
     DISARMED = "DISARMED"  # motors off
@@ -166,7 +169,7 @@ def _edge_fault(inp: Inputs, quiet_s: float, cfg: FailsafeConfig) -> str | None:
     """Why the edge must not fly the vehicle any more, or None."""
     if inp.outside_geofence:
         return (
-            f"left the geofence ({cfg.geofence_radius_m} m radius, {cfg.geofence_max_alt_m} m high)"
+            f"{GEOFENCE_CAUSE} ({cfg.geofence_radius_m} m radius, {cfg.geofence_max_alt_m} m high)"
         )
     if inp.invalid_streak >= cfg.max_invalid_streak:
         return f"{cfg.max_invalid_streak} invalid commands in a row"

@@ -120,7 +120,8 @@ def test_thirty_second_blackout_mid_trajectory_lands_and_disarms(tmp_path):
     assert t_land - t_hold == pytest.approx(FS.hold_timeout_s, abs=0.01)
     assert altitude_excursion(v, t_hold, t_land) <= 0.3
     assert v.topic("/vehicle/truth")[-1]["landed"] is True
-    assert "disarmed" in s["reason"]
+    assert "failsafe landed it" in s["reason"] and "disarmed" in s["reason"]
+    assert s["completed"] is False
     t, z = truth(v)
     assert z[(t >= t0 + 2.5) & (t <= t_land)].min() > 0.2
 

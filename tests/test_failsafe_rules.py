@@ -209,7 +209,7 @@ def test_the_hold_timer_runs_on_across_flaps():
     after hold_timeout_s of holding in all, not never."""
     cfg = FailsafeConfig(hold_timeout_s=2.0)
     s = in_edge(t=1.0)
-    t, modes, held = 1.0, [], 0.0
+    t, modes = 1.0, []
     for _ in range(10):
         s, trs = stream(s, t + 0.02, t + 1.0, cfg)
         modes += [tr.new for tr in trs]
