@@ -7,7 +7,11 @@ DONE = {"completed": True, "reason": "mission complete"}
 
 
 def fs(*transitions):
-    return {"transitions": [dict(zip(("t_s", "from", "to", "cause"), t)) for t in transitions]}
+    return {
+        "transitions": [
+            dict(zip(("t_s", "from", "to", "cause"), t, strict=True)) for t in transitions
+        ]
+    }
 
 
 def test_a_clean_flight_and_one_that_recovered_from_a_blackout_are_completed():
