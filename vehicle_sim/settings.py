@@ -20,10 +20,11 @@ class VehicleConfig:
     extended_sys_state_rate_hz: float = 2.0  # EXTENDED_SYS_STATE (landed state), as PX4 streams
     truth_log_rate_hz: float = 100.0  # true state into vehicle.mcap
     seed: int = 0  # seeds wind and sensor noise (both off by default)
-    # Who may fly the vehicle: (system id, component id) pairs, component 0 = any. Attitude
-    # targets from anyone else are refused as unknown_sender. Default: the edge's ids and
-    # MAVSDK's defaults for a ground station (sysid 245, compid 190, MAV_COMP_ID_MISSIONPLANNER).
-    command_senders: tuple[tuple[int, int], ...] = ((255, 191), (245, 190))
+    # Who may command the vehicle (failsafe/senders.py: setpoints, arming, modes, take-off and
+    # landing, stream rates, parameter writes): (system id, component id) pairs, component 0 =
+    # any. Default: the edge's ids and the ground-station defaults of MAVSDK (245, 190),
+    # QGroundControl (255, 190) and MAVProxy (255, 230).
+    command_senders: tuple[tuple[int, int], ...] = ((255, 191), (245, 190), (255, 190), (255, 230))
     # Those of command_senders that speak the edge's protocol: SET_ATTITUDE_TARGET.time_boot_ms
     # is the vehicle stamp of the state the command was computed from, so it is checked against
     # max_command_age_s (stale / future_stamp), and their commands fly from IDLE without a mode

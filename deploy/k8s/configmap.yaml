@@ -44,10 +44,13 @@ data:
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
     seed = 0
-    # Who may fly it: our edge (255, 191) and MAVSDK's ground-station defaults (245, 190). Only
-    # vehicle_clock_senders stamp commands with the vehicle's clock (checked for staleness) and fly
-    # without DO_SET_MODE; the others are PX4-style offboard clients (see vehicle_sim/settings.py).
-    command_senders = [[255, 191], [245, 190]]
+    # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
+    # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
+    # ground-station defaults (245, 190), QGroundControl's (255, 190) and MAVProxy's (255, 230).
+    # Everyone else is refused and logged with its ids. Only vehicle_clock_senders stamp commands
+    # with the vehicle's clock (checked for staleness) and fly without DO_SET_MODE; the others are
+    # PX4-style offboard clients (see vehicle_sim/settings.py). With signing on, the ids are proof.
+    command_senders = [[255, 191], [245, 190], [255, 190], [255, 230]]
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
@@ -75,7 +78,9 @@ data:
     att_std_rad = 0.0
   failsafe.toml: |
     # Onboard failsafe (failsafe/monitor.py). EDGE -> HOLD after link_timeout_s without a valid
-    # command; HOLD -> LAND after hold_timeout_s; HOLD -> EDGE after recover_s of streaming commands.
+    # command; HOLD -> LAND after hold_timeout_s held in all (a HOLD that follows a short EDGE stint
+    # counts on); HOLD -> EDGE after recover_s of valid commands since the HOLD began, and only if
+    # the edge's command would not leave the geofence within fence_lookahead_s.
     link_timeout_s = 0.25
     hold_timeout_s = 10.0
     recover_s = 0.5
@@ -139,10 +144,13 @@ data:
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
     seed = 0
-    # Who may fly it: our edge (255, 191) and MAVSDK's ground-station defaults (245, 190). Only
-    # vehicle_clock_senders stamp commands with the vehicle's clock (checked for staleness) and fly
-    # without DO_SET_MODE; the others are PX4-style offboard clients (see vehicle_sim/settings.py).
-    command_senders = [[255, 191], [245, 190]]
+    # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
+    # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
+    # ground-station defaults (245, 190), QGroundControl's (255, 190) and MAVProxy's (255, 230).
+    # Everyone else is refused and logged with its ids. Only vehicle_clock_senders stamp commands
+    # with the vehicle's clock (checked for staleness) and fly without DO_SET_MODE; the others are
+    # PX4-style offboard clients (see vehicle_sim/settings.py). With signing on, the ids are proof.
+    command_senders = [[255, 191], [245, 190], [255, 190], [255, 230]]
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
@@ -206,10 +214,13 @@ data:
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
     seed = 0
-    # Who may fly it: our edge (255, 191) and MAVSDK's ground-station defaults (245, 190). Only
-    # vehicle_clock_senders stamp commands with the vehicle's clock (checked for staleness) and fly
-    # without DO_SET_MODE; the others are PX4-style offboard clients (see vehicle_sim/settings.py).
-    command_senders = [[255, 191], [245, 190]]
+    # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
+    # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
+    # ground-station defaults (245, 190), QGroundControl's (255, 190) and MAVProxy's (255, 230).
+    # Everyone else is refused and logged with its ids. Only vehicle_clock_senders stamp commands
+    # with the vehicle's clock (checked for staleness) and fly without DO_SET_MODE; the others are
+    # PX4-style offboard clients (see vehicle_sim/settings.py). With signing on, the ids are proof.
+    command_senders = [[255, 191], [245, 190], [255, 190], [255, 230]]
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
