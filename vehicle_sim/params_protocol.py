@@ -94,6 +94,7 @@ PARAMS: tuple[Param, ...] = (
     Param("FS_CMD_AGE_S", REAL, *_fs("max_command_age_s"), "stale command age, s"),
     Param("GF_MAX_HOR_DIST", REAL, *_fs("geofence_radius_m"), "geofence radius, m"),
     Param("GF_MAX_VER_DIST", REAL, *_fs("geofence_max_alt_m"), "geofence height, m"),
+    Param("FS_FENCE_LOOK_S", REAL, *_fs("fence_lookahead_s"), "hand-back fence look-ahead, s"),
     Param("MIS_TAKEOFF_ALT", REAL, *_veh("takeoff_alt_m"), "default take-off height, m"),
     Param("MPC_TKO_SPEED", REAL, *_veh("takeoff_speed_mps"), "take-off climb rate, m/s"),
     Param("MPC_LAND_SPEED", REAL, *_hold("land_speed_mps"), "onboard land speed, m/s"),
