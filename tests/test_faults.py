@@ -390,10 +390,15 @@ MIXED = DirectionFaults(
 )
 
 
+# Arrival stamps a minute in the past, the same for every call: the link delivers what is due
+# by now, so a fixed stamp (once 1,000 s) would be in the future on a machine up for less.
+PAST_NS = time.monotonic_ns() - 60 * S
+
+
 def uplink_outcome(seed: int, up: DirectionFaults = MIXED):
     inner = ScriptedLink()
     link = FaultyLink(inner, LinkFaults(uplink=up, seed=seed))
-    inner.inbox = [Datagram(payload(i), 1_000 * S + i * MS) for i in range(2000)]
+    inner.inbox = [Datagram(payload(i), PAST_NS + i * MS) for i in range(2000)]
     out = link.recv(0.0)
     link.close()
     return [(d.data, d.t_rx_ns) for d in out]
