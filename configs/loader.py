@@ -35,15 +35,41 @@ def check_range(name: str, value: float, lo: float, hi: float, unit: str = "") -
         raise ValueError(f"{name} must be in [{lo}, {hi}]{u}, got {value!r}")
 
 
+def check_finite(obj: Any) -> None:
+    """Raise ValueError naming the first float field of dataclass `obj` (or entry of a tuple
+    field) that is NaN or infinite: no setting means them, and NaN passes every `not x > 0`."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        items = value if isinstance(value, tuple | list) else (value,)
+        for i, v in enumerate(items):
+            for j, w in enumerate(v if isinstance(v, tuple | list) else (v,)):
+                if isinstance(w, float) and not math.isfinite(w):
+                    at = f"[{i}]" if items is value else ""
+                    at += f"[{j}]" if isinstance(v, tuple | list) else ""
+                    raise ValueError(f"{f.name}{at} must be a finite number, got {w!r}")
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
+    """The file's table; every way a path can be unusable is a ConfigError naming it."""
     path = Path(path)
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a settings file") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: cannot read the file (permission denied)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): not a TOML file?") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    if not data:
+        # An empty file used to mean "all defaults", which hid a truncated or wrong file.
+        raise ConfigError(f"{path}: empty (no settings): delete it or give settings")
+    return data
 
 
 def load(cls: type[T], path: str | Path) -> T:
@@ -96,6 +122,8 @@ def _coerce(tp: Any, value: Any, where: str, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: {key} must be a number, got {value!r}")
+        if not math.isfinite(value):  # TOML has nan and inf literals; no setting means them
+            raise ConfigError(f"{where}: {key} must be a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

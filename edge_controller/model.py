@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import casadi
 import numpy as np
 
+from configs.loader import check_finite, check_range
 from mavlink_bridge.frames import GRAVITY_MPS2
 
 NX = 8  # number of states
@@ -40,6 +41,17 @@ class ModelParams:
     k_pitch: float = 1.0  # static gain of the pitch attitude loop, rad/rad
     tau_roll_s: float = 0.12  # time constant of the roll attitude loop, s
     tau_pitch_s: float = 0.12  # time constant of the pitch attitude loop, s
+
+    def __post_init__(self) -> None:
+        # A gain <= 0 inverts or kills the attitude response (the MPC then steers the wrong way
+        # and still "completes"); tau 0 divides by zero; NaN reaches CasADi as a traceback.
+        check_finite(self)
+        check_range("g", self.g, 1.0, 20.0, "m/s^2")
+        for axis in "xyz":
+            check_range(f"drag_{axis}", getattr(self, f"drag_{axis}"), 0.0, 5.0, "1/s")
+        for axis in ("roll", "pitch"):
+            check_range(f"k_{axis}", getattr(self, f"k_{axis}"), 0.1, 10.0, "rad/rad")
+            check_range(f"tau_{axis}_s", getattr(self, f"tau_{axis}_s"), 0.01, 5.0, "s")
 
     def hover_input(self) -> np.ndarray:
         """The input that holds the vehicle level at rest, u_d = [g, 0, 0]."""

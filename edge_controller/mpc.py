@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import casadi
 import numpy as np
 
+from configs.loader import check_finite, check_range
 from edge_controller.model import NU, NX, ModelParams, euler_step_casadi
 
 SOLVERS = ("rti_hpipm", "opti_ipopt")
@@ -68,6 +69,7 @@ class MpcSettings:
     qp_max_iter: int = 50  # HPIPM interior-point iteration limit per QP
 
     def __post_init__(self) -> None:
+        check_finite(self)  # the `not x > 0` checks below let inf through
         lo, hi = HORIZON_RANGE
         if not isinstance(self.horizon, int) or not lo <= self.horizon <= hi:
             raise ValueError(f"horizon must be an int in [{lo}, {hi}], got {self.horizon!r}")
@@ -81,6 +83,8 @@ class MpcSettings:
                 _check_weights("q_f", qf, NX)
             elif qf.shape != (NX, NX) or not np.all(np.isfinite(qf)):
                 raise ValueError(f"q_f must be None, {NX} weights or a finite {NX}x{NX} matrix")
+        check_range("thrust_min_mps2", self.thrust_min_mps2, 0.0, 100.0, "m/s^2")
+        check_range("thrust_max_mps2", self.thrust_max_mps2, 0.0, 100.0, "m/s^2")
         if not self.thrust_min_mps2 < self.thrust_max_mps2:
             raise ValueError("thrust_min_mps2 must be < thrust_max_mps2")
         if not 0.0 < self.max_tilt_rad < math.pi / 2:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from configs.loader import check_finite
 from mavlink_bridge.frames import GRAVITY_MPS2, euler_to_quat
 
 
@@ -74,6 +75,7 @@ class HoldParams:
 
     def __post_init__(self) -> None:
         """Reject gains and limits that would make the cascade meaningless."""
+        check_finite(self)  # `not x > 0` below lets inf through
         positive = (
             "kp_pos_xy_per_s",
             "kp_pos_z_per_s",
@@ -85,6 +87,8 @@ class HoldParams:
             "land_slow_speed_mps",
             "land_ramp_per_s",
             "land_detect_speed_mps",
+            "land_slow_height_m",
+            "land_detect_height_m",
             "gravity_mps2",
         )
         for name in positive:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from configs.loader import check_finite, check_range
+
 Vec3 = tuple[float, float, float]
 
 
@@ -34,13 +36,15 @@ class WindConfig:
     time_constant_s: float = 2.0
 
     def __post_init__(self) -> None:
-        """Gusts need a positive correlation time and non-negative sigmas."""
-        if not self.time_constant_s > 0.0:
-            raise ValueError("time_constant_s must be > 0")
+        """Gusts need a positive correlation time and non-negative sigmas; a NaN wind froze
+        the physics on the ground (every step discarded)."""
+        check_finite(self)
+        check_range("time_constant_s", self.time_constant_s, 0.01, 3600.0, "s")
         if len(self.mean_ned) != 3 or len(self.sigma_mps) != 3:
             raise ValueError("mean_ned and sigma_mps need three components")
-        if any(not s >= 0.0 for s in self.sigma_mps):
-            raise ValueError("sigma_mps must be >= 0")
+        for i in range(3):
+            check_range(f"mean_ned[{i}]", self.mean_ned[i], -50.0, 50.0, "m/s")
+            check_range(f"sigma_mps[{i}]", self.sigma_mps[i], 0.0, 20.0, "m/s")
         object.__setattr__(self, "mean_ned", tuple(float(v) for v in self.mean_ned))
         object.__setattr__(self, "sigma_mps", tuple(float(v) for v in self.sigma_mps))
 
@@ -113,9 +117,10 @@ class SensorNoiseConfig:
     att_std_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        """Standard deviations cannot be negative."""
-        if any(not v >= 0.0 for v in (self.pos_std_m, self.vel_std_mps, self.att_std_rad)):
-            raise ValueError("noise standard deviations must be >= 0")
+        """Standard deviations cannot be negative (nor NaN: it would poison every state)."""
+        check_range("pos_std_m", self.pos_std_m, 0.0, 10.0, "m")
+        check_range("vel_std_mps", self.vel_std_mps, 0.0, 10.0, "m/s")
+        check_range("att_std_rad", self.att_std_rad, 0.0, 1.0, "rad")
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

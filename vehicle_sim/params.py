@@ -31,11 +31,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from configs.loader import check_finite, check_range
 from mavlink_bridge.frames import GRAVITY_MPS2
 
 # Lowest physics rate accepted: the fastest pole of the truth model (the rate loop, 1/tau_rate)
 # must stay well inside RK4's stability region, and 200 Hz keeps dt/tau_rate <= 0.25 by default.
 MIN_PHYSICS_RATE_HZ = 200.0
+# Highest: the vehicle steps its physics in real time in Python; far above this it cannot keep
+# up and falls behind for good (1e9 Hz hung it).
+MAX_PHYSICS_RATE_HZ = 2000.0
 
 # Measured ratio (least-squares first-order tau) / tau_att_s for 0.1 rad roll and pitch steps
 # with tau_rate_s / tau_att_s ~ 0.2, fitted over 1.0 s at 400 Hz (tests/test_vehicle_dynamics.py):
@@ -80,10 +84,10 @@ class VehicleParams:
 
     def __post_init__(self) -> None:
         """Reject configurations the integrator or the physics cannot honour."""
-        if not self.physics_rate_hz >= MIN_PHYSICS_RATE_HZ:
-            raise ValueError(
-                f"physics_rate_hz must be >= {MIN_PHYSICS_RATE_HZ}, got {self.physics_rate_hz}"
-            )
+        check_finite(self)
+        check_range(
+            "physics_rate_hz", self.physics_rate_hz, MIN_PHYSICS_RATE_HZ, MAX_PHYSICS_RATE_HZ, "Hz"
+        )
         if not 0.0 < self.hover_thrust < 1.0:
             raise ValueError(f"hover_thrust must be in (0, 1), got {self.hover_thrust}")
         for name in ("tau_att_s", "tau_att_yaw_s", "tau_rate_s", "tau_thrust_s"):
