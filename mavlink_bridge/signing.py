@@ -14,6 +14,7 @@ restores them when the datagram carried a bad signature.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import stat
@@ -41,6 +42,12 @@ class SigningKey:
     def __post_init__(self) -> None:
         if len(self.key) != KEY_LEN:
             raise SigningError(f"signing key must be {KEY_LEN} bytes, got {len(self.key)}")
+        if len(set(self.key)) == 1:
+            # All zeros (or one byte repeated) is a placeholder, not a secret: anyone can sign.
+            raise SigningError(
+                f"signing key is {KEY_LEN} times the byte 0x{self.key[0]:02x}, not a secret: make "
+                "a random one (mavlink_bridge.signing.write_key)"
+            )
         if not 0 <= self.link_id <= 255:
             raise SigningError(f"link_id must be in [0, 255], got {self.link_id}")
 
@@ -59,21 +66,33 @@ def load_key(path: str | Path) -> bytes:
         mode = path.stat().st_mode
     except FileNotFoundError:
         raise SigningError(f"{path}: signing key file not found") from None
+    except OSError as exc:
+        raise SigningError(f"{path}: cannot read the signing key ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise SigningError(f"{path}: is a directory, not a signing key file")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise SigningError(
             f"{path}: signing key file is accessible by group/others (mode {stat.S_IMODE(mode):o});"
             " run: chmod 600 " + str(path)
         )
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SigningError(f"{path}: cannot read the signing key ({exc.strerror})") from None
     text = data.strip()
+    key = None
     if len(text) == 2 * KEY_LEN:
-        try:
-            return bytes.fromhex(text.decode())
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(data) == KEY_LEN:
-        return data
-    raise SigningError(f"{path}: expected {KEY_LEN} raw bytes or {2 * KEY_LEN} hex characters")
+        with contextlib.suppress(UnicodeDecodeError, ValueError):  # then: 32 raw bytes?
+            key = bytes.fromhex(text.decode())
+    if key is None and len(data) == KEY_LEN:
+        key = data
+    if key is None:
+        raise SigningError(f"{path}: expected {KEY_LEN} raw bytes or {2 * KEY_LEN} hex characters")
+    try:
+        SigningKey(key)  # the key's own rules (not degenerate), with the file's name
+    except SigningError as exc:
+        raise SigningError(f"{path}: {exc}") from None
+    return key
 
 
 def write_key(path: str | Path, key: bytes | None = None) -> bytes:

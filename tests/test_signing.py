@@ -135,3 +135,17 @@ def test_over_udp_only_signed_commands_are_flown(signed_vehicle):
     assert bad.get("replayed") == 20 and bad.get("unsigned") == 21 and bad.get("wrong_key") == 20
     echoes = [m.msg for m in got if isinstance(m.msg, AttitudeTarget)]
     assert echoes and all(abs(e.thrust_norm - 0.3) < 1e-6 for e in echoes)
+
+
+def test_degenerate_and_unusable_key_files_are_refused(tmp_path):
+    for byte in (0x00, 0xFF):
+        p = tmp_path / f"key{byte}"
+        write_key(p, bytes([byte]) * 32)
+        with pytest.raises(SigningError, match=rf"{p}: signing key is 32 times the byte 0x"):
+            load_key(p)
+    with pytest.raises(SigningError, match="not a secret"):
+        SigningKey(bytes(32))
+    d = tmp_path / "dir"
+    d.mkdir(mode=0o700)
+    with pytest.raises(SigningError, match=r"dir: is a directory, not a signing key file"):
+        load_key(d)
