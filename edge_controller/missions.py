@@ -23,6 +23,20 @@ from configs.loader import MISSION_DIR, ConfigError, check_range, load
 MissionKind = Literal["circle", "spiral", "waypoints", "hover"]
 
 PHASES = ("takeoff", "hover", "trajectory", "land")
+MAX_DURATION_S = 3600.0  # longest trajectory phase, s (and longest --duration cut)
+# The geofence check samples the reference this often: at the fastest mission speed (5 m/s)
+# samples are 0.1 m apart; a waypoint path's corners (where it is farthest out) are exact.
+GEOFENCE_SAMPLE_S = 0.02
+
+
+def check_cut_s(cut_s: float) -> float:
+    """A trajectory cut (`--duration`): finite and > 0. NaN once made the edge and the report
+    cut at different times, and a negative cut meant NaN in summary.json."""
+    if not (isinstance(cut_s, int | float) and math.isfinite(cut_s)) or not (
+        0.0 < cut_s <= MAX_DURATION_S
+    ):
+        raise ValueError(f"duration must be in (0, {MAX_DURATION_S:g}] s, got {cut_s!r}")
+    return float(cut_s)
 
 
 @dataclass(frozen=True)
@@ -47,7 +61,7 @@ class MissionConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("circle", "spiral", "waypoints", "hover"):
             raise ValueError(f"kind must be circle, spiral, waypoints or hover, got {self.kind!r}")
-        check_range("duration_s", self.duration_s, 0.0, 3600.0, "s")
+        check_range("duration_s", self.duration_s, 0.0, MAX_DURATION_S, "s")
         check_range("takeoff_alt_m", self.takeoff_alt_m, 0.3, 50.0, "m")
         check_range("takeoff_s", self.takeoff_s, 1.0, 60.0, "s")
         check_range("hover_s", self.hover_s, 0.0, 600.0, "s")
@@ -109,7 +123,7 @@ class Mission:
         else:
             self.traj_duration_s = config.duration_s
         if cut_s is not None:
-            self.traj_duration_s = min(self.traj_duration_s, max(0.0, cut_s))
+            self.traj_duration_s = min(self.traj_duration_s, check_cut_s(cut_s))
         self.t_traj_end_s = self.t_traj_start_s + self.traj_duration_s
         self.end_m = self._trajectory(np.array([self.traj_duration_s]))[0][0]
         self.t_descent_start_s = self.t_traj_end_s + config.brake_s
@@ -236,3 +250,36 @@ class Mission:
         return np.array([np.array(wp, dtype=float) for wp in self.config.waypoints_m]).reshape(
             -1, 3
         )
+
+
+def geofence_violation(
+    config: MissionConfig,
+    radius_m: float,
+    max_alt_m: float,
+    cut_s: float | None = None,
+    start_m: np.ndarray | None = None,
+) -> str | None:
+    """Where the mission's whole reference (take-off, trajectory, landing) first leaves a
+    geofence centred on the take-off point, as one line; None if it stays inside.
+
+    The vehicle's fence (failsafe.monitor) holds the vehicle as soon as it is outside, so a
+    mission that leaves it can only end in a hold: better refused before take-off. Height is
+    above the take-off point, distance horizontal from it, as the vehicle measures them."""
+    m = Mission(config, np.zeros(3) if start_m is None else start_m, cut_s=cut_s)
+    t = np.arange(0.0, m.t_land_end_s, GEOFENCE_SAMPLE_S)
+    corners = m.t_traj_start_s + np.cumsum([d for _, _, d in m._segments])
+    t = np.union1d(t, np.append(corners[corners < m.t_traj_end_s], m.t_traj_end_s))
+    pos, _ = m.reference(t)
+    rel = pos - m.start_m
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    outside = (dist > radius_m) | (rel[:, 2] > max_alt_m)
+    if not outside.any():
+        return None
+    i = int(np.argmax(outside))
+    point = ", ".join(f"{round(float(v), 2) + 0.0:g}" for v in pos[i])
+    fence = (
+        f"ceiling {max_alt_m:g} m"
+        if rel[i, 2] > max_alt_m
+        else f"{dist[i]:.2f} m from the take-off point, radius {radius_m:g} m"
+    )
+    return f"mission {config.name} leaves the geofence at t={t[i]:.1f} s: ({point}) m, {fence}"

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from edge_controller.missions import Mission, load_mission
+from edge_controller.missions import Mission, MissionConfig, geofence_violation, load_mission
 
 
 def mission(name, **kw):
@@ -71,3 +71,47 @@ def test_a_horizon_gives_the_rows_the_whole_flight_gives(name):
     whole = m.state_reference(t)
     for i in range(0, t.size - 20, 7):
         assert np.array_equal(m.state_reference(t[i : i + 20]), whole[i : i + 20]), t[i]
+
+
+def test_cut_must_be_finite_and_positive():
+    for bad in (-1.0, 0.0, float("nan"), float("inf"), 1e6):
+        with pytest.raises(ValueError, match=r"duration must be in \(0, 3600\] s"):
+            mission("circle", cut_s=bad)
+
+
+def test_shipped_missions_stay_inside_the_default_geofence():
+    from failsafe.monitor import FailsafeConfig
+
+    fs = FailsafeConfig()
+    for name in ("circle", "spiral", "fast_circle", "waypoints"):
+        cfg = load_mission(name)
+        assert geofence_violation(cfg, fs.geofence_radius_m, fs.geofence_max_alt_m) is None
+        assert geofence_violation(cfg, 1.0, fs.geofence_max_alt_m) is not None  # a tight fence
+
+
+def _waypoints(points, **kw):
+    return MissionConfig(name="w", kind="waypoints", waypoints_m=tuple(points), **kw)
+
+
+def test_geofence_names_the_first_point_that_leaves():
+    # 0.5 m/s from the 1 m hover straight up to 20 m: past the 15 m ceiling 28 s into the climb.
+    msg = geofence_violation(_waypoints([(0.0, 0.0, 20.0)]), 30.0, 15.0)
+    t_out = 4.0 + 3.0 + (15.0 - 1.0) / 0.5
+    assert msg.startswith("mission w leaves the geofence at t=")
+    assert f"at t={t_out:.1f} s: (0, 0, 15" in msg and msg.endswith("m, ceiling 15 m")
+    msg = geofence_violation(_waypoints([(40.0, 0.0, 1.0)]), 30.0, 15.0)
+    assert msg.endswith(": (30.01, 0, 1) m, 30.01 m from the take-off point, radius 30 m")
+
+
+def test_geofence_sees_a_corner_between_samples_and_the_take_off():
+    # A corner just outside, visited for an instant: found although no sample lands on it.
+    pts = [(0.0, 29.0, 1.0), (0.0, 30.001, 1.0), (0.0, 29.0, 1.0)]
+    cfg = _waypoints(pts, speed_mps=5.0)
+    assert "30.00 m from the take-off point" in geofence_violation(cfg, 30.0, 15.0)
+    assert geofence_violation(cfg, 30.01, 15.0) is None
+    high = MissionConfig(name="up", kind="hover", duration_s=5.0, takeoff_alt_m=20.0)
+    assert "t=" in geofence_violation(high, 30.0, 15.0)
+    # Cut before the trajectory leaves: the flight that is flown is inside.
+    far = MissionConfig(name="c", kind="circle", radius_m=20.0, duration_s=100.0, period_s=60.0)
+    assert geofence_violation(far, 30.0, 15.0) is not None
+    assert geofence_violation(far, 30.0, 15.0, cut_s=5.0) is None
