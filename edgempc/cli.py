@@ -6,18 +6,64 @@ import argparse
 import gc
 import json
 import logging
+import math
 import platform
 import signal
 import sys
+import typing
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from configs.loader import ConfigError
+from configs.loader import ConfigError, check_range
+from edge_controller.missions import check_cut_s
 from edgempc.bus import BusError
 from mavlink_bridge.signing import SigningError
 from runlog.reader import LogError
 
 EXIT_CONFIG = 2
 EXIT_FLIGHT = 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line and exit 2, like every other error the user can fix (argparse
+    would print the whole usage first)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def flag(kind: type, check: Callable[[Any], object]) -> Callable[[str], Any]:
+    """An argparse type: `kind(text)`, then `check(value)`, whose ValueError (the owner's
+    message, with the range) becomes argparse's one-line usage error."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {kind.__name__}: {text!r}") from None
+        try:
+            check(value)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+def _in(name: str, lo: float, hi: float, unit: str = "") -> Callable[[float], None]:
+    return lambda value: check_range(name, value, lo, hi, unit)
+
+
+def _lockstep_d2_ms(value: float) -> None:
+    # Here only the sign and finiteness: the bound (the control period) is checked where the
+    # rate is known, by vehicle_sim.lockstep.check_d2_s.
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ValueError(f"must be a finite number of ms >= 0, got {value!r}")
+
+
+PORT = flag(int, _in("port", 0, 65535))  # 0 = a free port
 
 
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
@@ -27,7 +73,11 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=int, help="NMPC horizon N (20..100)")
     p.add_argument("--rate", type=float, help="control rate in Hz (20..100)")
     p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
-    p.add_argument("--duration", type=float, help="cut the trajectory phase to this many seconds")
+    p.add_argument(
+        "--duration",
+        type=flag(float, check_cut_s),
+        help="cut the trajectory phase to this many seconds (> 0)",
+    )
     p.add_argument("--controller-config", help="controller TOML (default configs/controller.toml)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     p.add_argument(
@@ -46,7 +96,10 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
 def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
     p.add_argument(
-        "--lockstep-d2-ms", type=float, default=2.0, help="lockstep: the solve time charged, ms"
+        "--lockstep-d2-ms",
+        type=flag(float, _lockstep_d2_ms),
+        default=2.0,
+        help="lockstep: the solve time charged, ms (0 to below the control period)",
     )
     p.add_argument(
         "--lockstep-physics",
@@ -74,7 +127,7 @@ def _add_link_args(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="edgempc", description=__doc__)
+    ap = _Parser(prog="edgempc", description=__doc__)
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -82,12 +135,23 @@ def _parser() -> argparse.ArgumentParser:
         "fly", help="fly a mission: vehicle + edge over UDP on loopback, then report"
     )
     _add_edge_args(fly)
-    fly.add_argument("--out", help="run folder (default runs/<time>_<mission>_N<h>_<rate>hz)")
+    fly.add_argument(
+        "--out",
+        help="run folder (default runs/<time>_<mission>_N<h>_<rate>hz). A run folder of ours "
+        "(vehicle.mcap, edge.mcap or summary.json in it) is rewritten: its old logs, report, "
+        "figures and tables are deleted first; any other non-empty folder is refused without "
+        "--force",
+    )
+    fly.add_argument(
+        "--force",
+        action="store_true",
+        help="write the run into a non-empty --out that is not a run folder (its files stay)",
+    )
     fly.add_argument("--vehicle-config", help="vehicle TOML (default configs/vehicle.toml)")
     fly.add_argument("--failsafe-config", help="failsafe TOML (default configs/failsafe.toml)")
     fly.add_argument("--seed", type=int, help="seed for wind, sensor noise and link faults")
     fly.add_argument(
-        "--port", type=int, default=0, help="UDP port of the edge (default: a free one)"
+        "--port", type=PORT, default=0, help="UDP port of the edge, 0..65535 (0: a free one)"
     )
     fly.add_argument(
         "--sensor-noise", choices=("on", "off"), help="noise on the vehicle's telemetry"
@@ -105,19 +169,29 @@ def _parser() -> argparse.ArgumentParser:
     veh.add_argument("--vehicle-config")
     veh.add_argument("--failsafe-config")
     veh.add_argument("--seed", type=int)
-    veh.add_argument("--out", help="folder for vehicle.mcap (default: no log)")
-    veh.add_argument("--max-sim-s", type=float, help="stop after this much sim time")
+    veh.add_argument(
+        "--out", help="folder for vehicle.mcap (default: no log); vehicle.mcap is overwritten"
+    )
+    veh.add_argument(
+        "--max-sim-s",
+        type=flag(float, _in("max-sim-s", 0.01, 1e6, "s")),
+        help="stop after this much sim time",
+    )
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")
     veh.add_argument(
-        "--lockstep-rate", type=float, help="lockstep at this control rate (Hz); the link model"
+        "--lockstep-rate",
+        type=flag(float, _in("lockstep-rate", 1.0, 1000.0, "Hz")),
+        help="lockstep at this control rate (Hz); the link model",
     )
     _add_link_args(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
     _add_edge_args(edge)
-    edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
+    edge.add_argument(
+        "--out", help="folder for edge.mcap (default: no log); edge.mcap is overwritten"
+    )
     edge.add_argument("--seed", type=int, help="seed for link faults")
     edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
@@ -194,7 +268,15 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
     except (ConfigError, ConnectionError, BusError, LogError, SigningError) as exc:
         # What the user can fix (a setting, an address, a key file, a log): a message, no trace.
-        kind = {ConfigError: "config", BusError: "bus", LogError: "log", SigningError: "signing"}
+        from edgempc.runs import RunDirError
+
+        kind = {
+            RunDirError: "run folder",
+            ConfigError: "config",
+            BusError: "bus",
+            LogError: "log",
+            SigningError: "signing",
+        }
         name = next((v for k, v in kind.items() if isinstance(exc, k)), "connection")
         print(f"edgempc: {name} error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -245,6 +327,7 @@ def _freeze_heap() -> None:
 
 
 def _vehicle(args: argparse.Namespace) -> int:
+    from edgempc.runs import ensure_dir
     from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.link import open_link
@@ -254,6 +337,8 @@ def _vehicle(args: argparse.Namespace) -> int:
 
     cfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
     fs_cfg = failsafe_config(args.failsafe_config)
+    if args.out:
+        ensure_dir(Path(args.out))  # not cleared: under `fly` the edge writes there too
     key_file = args.signing_key or cfg.signing_key_file
     signing = None
     if key_file:
@@ -308,6 +393,7 @@ def _vehicle(args: argparse.Namespace) -> int:
 def _edge(args: argparse.Namespace) -> int:
     from edge_controller.missions import load_mission
     from edge_controller.node import EdgeNode
+    from edgempc.runs import ensure_dir
     from edgempc.settings_io import as_metadata, controller_config, versions
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faults import FaultyLink
@@ -320,6 +406,8 @@ def _edge(args: argparse.Namespace) -> int:
     )
     mission = load_mission(args.mission)
     faults = link_faults_from_args(args)
+    if args.out:
+        ensure_dir(Path(args.out))  # not cleared: under `fly` the vehicle writes there too
     link = open_link(args.connect)
     lockstep_delays = None
     if args.lockstep:

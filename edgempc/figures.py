@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from edgempc.latency import LatencySeries  # noqa: E402
+from edgempc.runs import FIGURES  # noqa: E402
 
 
 def trajectory_3d(t, p, r) -> Figure:
@@ -89,4 +90,6 @@ def build(series: dict) -> dict[str, Figure]:
         t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
         out["trajectory_3d.png"] = trajectory_3d(t, p, r)
         out["axes_and_error.png"] = axes_and_error(t, p, r)
+    # A rerun clears the figures edgempc.runs knows of: a new one must be listed there.
+    assert set(out) <= set(FIGURES), set(out) - set(FIGURES)
     return out

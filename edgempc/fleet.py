@@ -363,11 +363,18 @@ def fleet_table(summaries: Sequence[Mapping[str, Any]]) -> str:
 
 
 # ---- `edgempc fly --vehicles K` ---------------------------------------------------------------
+def check_vehicle_count(k: int) -> None:
+    if not (isinstance(k, int) and 1 <= k <= MAX_VEHICLES):
+        raise ValueError(f"--vehicles must be in [1, {MAX_VEHICLES}], got {k!r}")
+
+
 def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     """Add `--vehicles K` to the `fly` parser."""
+    from edgempc.cli import flag
+
     p.add_argument(
         "--vehicles",
-        type=int,
+        type=flag(int, check_vehicle_count),
         default=1,
         metavar="K",
         help="fly K vehicles at once (sysids 1..K, one edge process and UDP port each); "
@@ -430,21 +437,28 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
     """
     from edge_controller.missions import load_mission
     from edgempc.fly import default_run_dir
-    from edgempc.settings_io import controller_config, failsafe_config, vehicle_config
+    from edgempc.settings_io import (
+        check_geofence,
+        controller_config,
+        failsafe_config,
+        vehicle_config,
+    )
 
     k = int(args.vehicles)
     if getattr(args, "lockstep", False):
         from configs.loader import ConfigError
 
         raise ConfigError("--vehicles with --lockstep is not supported: fly the fleet in real time")
-    if not 1 <= k <= MAX_VEHICLES:
+    try:
+        check_vehicle_count(k)  # the flag checked it; this is also an API
+    except ValueError as exc:
         from configs.loader import ConfigError
 
-        raise ConfigError(f"--vehicles must be in [1, {MAX_VEHICLES}], got {k}")
+        raise ConfigError(str(exc)) from None
     ctrl = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
     vehicle_config(args.vehicle_config, args.seed)
-    failsafe_config(args.failsafe_config)
-    load_mission(args.mission)
+    fs_cfg = failsafe_config(args.failsafe_config)
+    check_geofence(load_mission(args.mission), fs_cfg, args.failsafe_config, args.duration)
     if args.signing_key:
         from mavlink_bridge.signing import load_key
 
@@ -455,8 +469,10 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
         single = default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
         out = single.with_name(f"{single.name}_x{k}")
     from edgempc.cli import link_faults_from_args
+    from edgempc.runs import prepare_run_dir
 
     link_faults_from_args(args)  # a bad fault flag fails here, before any process starts
+    prepare_run_dir(out, force=getattr(args, "force", False))  # last: it clears an old run
     try:
         summaries = fly_fleet(
             k,

@@ -19,7 +19,13 @@ from pathlib import Path
 
 from configs.loader import ConfigError
 from edge_controller.missions import load_mission
-from edgempc.settings_io import controller_config, failsafe_config, vehicle_config
+from edgempc.runs import prepare_run_dir
+from edgempc.settings_io import (
+    check_geofence,
+    controller_config,
+    failsafe_config,
+    vehicle_config,
+)
 
 
 def free_udp_port() -> int:
@@ -76,8 +82,15 @@ def fly(args: argparse.Namespace) -> int:
             f"--lockstep needs the physics rate ({vcfg.params.physics_rate_hz:g} Hz) to be a whole "
             f"multiple of the control rate ({ctrl.rate_hz:g} Hz)"
         )
-    failsafe_config(args.failsafe_config)
-    load_mission(args.mission)
+    if args.lockstep:
+        from vehicle_sim.lockstep import LockstepError, check_d2_s
+
+        try:
+            check_d2_s(args.lockstep_d2_ms / 1000.0, ctrl.rate_hz)
+        except LockstepError as exc:
+            raise ConfigError(f"--lockstep-d2-ms: {exc}") from None
+    fs_cfg = failsafe_config(args.failsafe_config)
+    check_geofence(load_mission(args.mission), fs_cfg, args.failsafe_config, args.duration)
     from edgempc.cli import link_faults_from_args
 
     link_faults_from_args(args)
@@ -94,7 +107,7 @@ def fly(args: argparse.Namespace) -> int:
         if args.out
         else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
+    prepare_run_dir(run_dir, force=args.force)  # last: it clears an old run of ours
     port = args.port or free_udp_port()
     py = [sys.executable, "-m", "edgempc.cli"]
     vehicle_cmd = py + ["vehicle", "--connect", f"udpout:127.0.0.1:{port}", "--out", str(run_dir)]

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from configs.loader import dump_toml
-from edgempc.runs import fly_cell
+from edgempc.runs import ensure_dir, fly_cell
 from runlog.reader import LogError, RunLog, read_log
 
 
@@ -87,7 +87,7 @@ def refly(args) -> int:
     run = Path(args.log)
     run = run.parent if run.suffix == ".mcap" else run
     vehicle, edge = read_log(run / "vehicle.mcap"), read_log(run / "edge.mcap")
-    out = Path(args.out) if args.out else run / "refly"
+    out = ensure_dir(Path(args.out) if args.out else run / "refly")
     configs = write_configs(vehicle, edge, out / "config")
     seed = vehicle.metadata.get("run", {}).get("seed", "0")
     cut = edge.metadata.get("run", {}).get("duration_cut_s", "None")

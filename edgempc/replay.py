@@ -96,10 +96,15 @@ def add_arguments(p) -> None:
         "--refly", action="store_true", help="fly the recorded mission again (lockstep)"
     )
     p.add_argument("--controller-config", help="another controller TOML to compare with")
-    p.add_argument("--out", help="folder for the replay's report (default: beside the log)")
+    p.add_argument(
+        "--out",
+        help="folder for the replay's results (default: beside the log): replay_resolve.json, "
+        "or for --refly config/ and the new run in run/ (rewritten if it is a run of ours)",
+    )
 
 
 def run(args) -> int:
+    from edgempc.runs import ensure_dir
     from edgempc.settings_io import controller_config
 
     if args.refly:
@@ -119,7 +124,7 @@ def run(args) -> int:
         lines.append(f"{k:<12} {out['max_abs'][k]:>12.3e} {out['rms'][k]:>12.3e}")
     print("\n".join(lines))
     target = Path(args.out) if args.out else log.path.parent
-    target.mkdir(parents=True, exist_ok=True)
+    ensure_dir(target)
     summary = {k: v for k, v in out.items() if k not in ("new_u", "logged_u")}
     (target / "replay_resolve.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"replay: {target / 'replay_resolve.json'}", file=sys.stderr)

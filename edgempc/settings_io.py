@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
+from edge_controller.missions import MissionConfig, geofence_violation
 from edge_controller.settings import ControllerConfig
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.faults import LinkFaults, parse_blackout, parse_spike
@@ -68,6 +69,19 @@ def vehicle_config(
 
 def failsafe_config(path: str | Path | None = None) -> FailsafeConfig:
     return load(FailsafeConfig, path or DEFAULT_FAILSAFE)
+
+
+def check_geofence(
+    mission: MissionConfig,
+    fs: FailsafeConfig,
+    fs_path: str | Path | None = None,
+    cut_s: float | None = None,
+) -> None:
+    """A mission whose reference leaves the vehicle's geofence (centred on the take-off point)
+    is refused before take-off: flown, it would end in the fence's hold."""
+    leaves = geofence_violation(mission, fs.geofence_radius_m, fs.geofence_max_alt_m, cut_s)
+    if leaves:
+        raise ConfigError(f"{leaves} (the fence of {fs_path or DEFAULT_FAILSAFE})")
 
 
 def link_faults(

@@ -140,7 +140,11 @@ def test_fly_fleet_from_args_validates_before_starting(tmp_path):
     from edgempc.fleet import fly_fleet_from_args
 
     ap = _fly_parser()
-    args = ap.parse_args(["fly", "--vehicles", "0", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit) as exit_:  # the flag refuses it: one line, exit 2
+        ap.parse_args(["fly", "--vehicles", "0", "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2
+    args = ap.parse_args(["fly", "--vehicles", "2", "--out", str(tmp_path / "x")])
+    args.vehicles = 0  # fly_fleet_from_args is also an API: it checks too
     with pytest.raises(ConfigError, match="--vehicles"):
         fly_fleet_from_args(args)
     args = ap.parse_args(["fly", "--vehicles", "2", "--mission", "nope", "--out", str(tmp_path)])

@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import heapq
 import itertools
+import math
 import time
 
 import numpy as np
@@ -37,6 +38,18 @@ from vehicle_sim.server import VehicleServer, unit_quaternion
 
 class LockstepError(ValueError):
     pass
+
+
+def check_d2_s(d2_s: float, control_rate_hz: float) -> None:
+    """The solve time charged (d2) is >= 0 and ends within the control period: the edge answers
+    each state before the next one is due, and a negative d2 would apply a command before it
+    was computed."""
+    period_s = 1.0 / control_rate_hz
+    if not (math.isfinite(d2_s) and 0.0 <= d2_s < period_s):
+        raise LockstepError(
+            f"lockstep d2 must be in [0, {period_s * 1000:g}) ms (the control period at "
+            f"{control_rate_hz:g} Hz), got {d2_s * 1000:g} ms"
+        )
 
 
 class LockstepVehicle(VehicleServer):
@@ -58,6 +71,7 @@ class LockstepVehicle(VehicleServer):
                 f"multiple of the control rate ({control_rate_hz:g} Hz)"
             )
         self.steps_per_period = round(per)
+        check_d2_s(d2_s, control_rate_hz)
         self.link = SimulatedLink(link or LinkFaults())
         self.d2_s = d2_s  # the solve time the model charges (the real one costs no sim time)
         self.answer_timeout_s = answer_timeout_s

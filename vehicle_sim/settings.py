@@ -48,6 +48,7 @@ class VehicleConfig:
     def __post_init__(self) -> None:
         check_range("system_id", self.system_id, 1, 255)
         check_range("component_id", self.component_id, 0, 255)
+        check_range("seed", self.seed, 0, 2**63 - 1)  # numpy's generators take no negative seed
         rate = self.params.physics_rate_hz
         check_range("telemetry_rate_hz", self.telemetry_rate_hz, 1.0, rate, "Hz")
         check_range("heartbeat_rate_hz", self.heartbeat_rate_hz, 0.2, 10.0, "Hz")
