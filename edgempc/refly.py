@@ -87,6 +87,9 @@ def refly(args) -> int:
     run = Path(args.log)
     run = run.parent if run.suffix == ".mcap" else run
     vehicle, edge = read_log(run / "vehicle.mcap"), read_log(run / "edge.mcap")
+    for log in (vehicle, edge):
+        if log.truncated:
+            print(f"edgempc replay: {log.truncation_warning('comparing')}", file=sys.stderr)
     out = ensure_dir(Path(args.out) if args.out else run / "refly")
     configs = write_configs(vehicle, edge, out / "config")
     seed = vehicle.metadata.get("run", {}).get("seed", "0")

@@ -112,6 +112,8 @@ def run(args) -> int:
 
         return refly(args)
     log = edge_log(Path(args.log))
+    if log.truncated:
+        print(f"edgempc replay: {log.truncation_warning('replaying')}", file=sys.stderr)
     cfg = controller_config(args.controller_config) if args.controller_config else None
     out = resolve(log, cfg)
     lines = [

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,8 @@ from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
+
+_log = logging.getLogger("edgempc report")
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -155,6 +158,9 @@ def refusals(vehicle: RunLog) -> dict[str, int]:
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     vehicle = read_log(run_dir / "vehicle.mcap")
     edge = read_log(run_dir / "edge.mcap")
+    for log in (vehicle, edge):
+        if log.truncated:  # the figures hold only what is there: say so, not only in the JSON
+            _log.warning(log.truncation_warning("reporting on"))
     ctrl = _meta_json(edge, "controller_config")
     mission = _meta_json(edge, "mission")
     results = edge.topic("/edge/result")
@@ -234,6 +240,12 @@ def _plots(run_dir: Path, series: dict) -> list[str]:
 
 def write_report(run_dir: Path) -> dict[str, Any]:
     summary, series = summarise(run_dir)
+    # An earlier report of this folder may have drawn figures (or a latency table) this one
+    # has no data for: they would describe another flight.
+    from edgempc.runs import FIGURES
+
+    for name in (*FIGURES, "latency.csv"):
+        (run_dir / name).unlink(missing_ok=True)
     figures = _plots(run_dir, series)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
     t, s = summary["tracking"], summary["solve_ms"]

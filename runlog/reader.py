@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
+
+_MAGIC = b"\x89MCAP0\r\n"
 
 
 class LogError(ValueError):
@@ -23,23 +23,69 @@ class RunLog:
     messages: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False  # the file ended before its footer (writer killed)
+    # Why, when truncated: "no summary section" (it ends between records) or "ends mid-record".
+    truncation: str = ""
 
     def topic(self, name: str) -> list[dict[str, Any]]:
         return self.messages.get(name, [])
 
+    @property
+    def message_count(self) -> int:
+        return sum(len(v) for v in self.messages.values())
+
+    def truncation_warning(self, doing: str) -> str:
+        """One line for stderr, e.g. doing="replaying"; "" when the file is whole."""
+        if not self.truncated:
+            return ""
+        return (
+            f"{self.path.name} is truncated ({self.truncation}): {doing} the "
+            f"{self.message_count} messages before the cut"
+        )
+
+
+class _Counted:
+    """The file as the MCAP reader sees it, counting how far it has read (to tell a file that
+    ends too soon from one that is corrupt before its end)."""
+
+    def __init__(self, fh) -> None:
+        self._fh = fh
+        self.pos = 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._fh.read(n)
+        self.pos += len(data)
+        return data
+
 
 def read_log(path: str | Path) -> RunLog:
-    """All messages by topic (payload dicts plus `_publish_ns` and `_log_ns`) and metadata."""
+    """All messages by topic (payload dicts plus `_publish_ns` and `_log_ns`) and metadata.
+
+    A file that simply ends too soon (its writer was killed) gives what it holds, marked
+    `truncated`; one that is damaged before its end (a chunk's CRC, its compression or a
+    record is wrong) is a LogError: what it holds cannot be trusted."""
     path = Path(path)
     if not path.exists():
         raise LogError(f"{path}: no such log file")
-    if path.stat().st_size == 0:
+    if path.is_dir():
+        raise LogError(f"{path}: is a directory, not a log file")
+    size = path.stat().st_size
+    if size == 0:
         raise LogError(f"{path}: empty file (its writer died before writing anything?)")
     out = RunLog(path)
     channels: dict[int, Channel] = {}
-    with path.open("rb") as fh:
+    boundary = 0  # where the last whole record (a chunk counts as one) ended
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read the log ({exc.strerror})") from None
+    with fh:
+        if fh.read(8) != _MAGIC:
+            raise LogError(f"{path}: not a readable MCAP file (it does not start as one)")
+        fh.seek(0)
+        counted = _Counted(fh)
         try:
-            for record in StreamReader(fh, skip_magic=False).records:
+            for record in StreamReader(counted, skip_magic=False, validate_crcs=True).records:
+                boundary = counted.pos
                 if isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message):
@@ -52,16 +98,20 @@ def read_log(path: str | Path) -> RunLog:
                     out.messages.setdefault(ch.topic, []).append(payload)
                 elif isinstance(record, Metadata):
                     out.metadata[record.name] = dict(record.metadata)
-        except (McapError, EOFError, ValueError, struct.error) as exc:
+        # Any decoder may fail on a damaged file (mcap, zstandard, json, struct): all of them
+        # become a LogError or a truncation below, never a traceback.
+        except Exception as exc:  # noqa: BLE001
+            at_end = counted.pos >= size
+            if not at_end:
+                raise LogError(
+                    f"{path}: corrupt MCAP near byte {boundary} of {size} "
+                    f"({type(exc).__name__}: {str(exc)[:80] or 'no detail'})"
+                ) from None
             if not out.messages and not channels:
-                with path.open("rb") as fh:
-                    magic_ok = fh.read(8) == b"\x89MCAP0\r\n"
-                if magic_ok:
-                    size = path.stat().st_size
-                    raise LogError(
-                        f"{path}: truncated MCAP: the file ends after {size} bytes, before any "
-                        "channel or message (the writer was killed at once?)"
-                    ) from None
-                raise LogError(f"{path}: not a readable MCAP file ({exc})") from None
+                raise LogError(
+                    f"{path}: truncated MCAP: the file ends after {size} bytes, before any "
+                    "channel or message (the writer was killed at once?)"
+                ) from None
             out.truncated = True
+            out.truncation = "no summary section" if boundary == size else "ends mid-record"
     return out
