@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Channel, DataEnd, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -23,7 +23,8 @@ class RunLog:
     messages: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False  # the file ended before its footer (writer killed)
-    # Why, when truncated: "no summary section" (it ends between records) or "ends mid-record".
+    # Why, when truncated: "no summary section" (it ends between records), "ends mid-record",
+    # or "summary section cut short" (all data is there, the index at the end is not).
     truncation: str = ""
 
     def topic(self, name: str) -> list[dict[str, Any]]:
@@ -45,14 +46,18 @@ class RunLog:
 
 class _Counted:
     """The file as the MCAP reader sees it, counting how far it has read (to tell a file that
-    ends too soon from one that is corrupt before its end)."""
+    ends too soon from one that is corrupt before its end, and a clean cut from a torn record)."""
 
     def __init__(self, fh) -> None:
         self._fh = fh
         self.pos = 0
+        self.boundary = 0  # where the last whole record (a chunk counts as one) ended
+        self.clean_end: bool | None = None  # the first short read: at a boundary, nothing read?
 
     def read(self, n: int = -1) -> bytes:
         data = self._fh.read(n)
+        if self.clean_end is None and 0 <= len(data) < n:
+            self.clean_end = not data and self.pos == self.boundary
         self.pos += len(data)
         return data
 
@@ -73,7 +78,6 @@ def read_log(path: str | Path) -> RunLog:
         raise LogError(f"{path}: empty file (its writer died before writing anything?)")
     out = RunLog(path)
     channels: dict[int, Channel] = {}
-    boundary = 0  # where the last whole record (a chunk counts as one) ended
     try:
         fh = path.open("rb")
     except OSError as exc:
@@ -83,9 +87,12 @@ def read_log(path: str | Path) -> RunLog:
             raise LogError(f"{path}: not a readable MCAP file (it does not start as one)")
         fh.seek(0)
         counted = _Counted(fh)
+        summary_started = False
         try:
             for record in StreamReader(counted, skip_magic=False, validate_crcs=True).records:
-                boundary = counted.pos
+                counted.boundary = counted.pos
+                if isinstance(record, DataEnd):
+                    summary_started = True
                 if isinstance(record, Channel):
                     channels[record.id] = record
                 elif isinstance(record, Message):
@@ -104,7 +111,7 @@ def read_log(path: str | Path) -> RunLog:
             at_end = counted.pos >= size
             if not at_end:
                 raise LogError(
-                    f"{path}: corrupt MCAP near byte {boundary} of {size} "
+                    f"{path}: corrupt MCAP near byte {counted.boundary} of {size} "
                     f"({type(exc).__name__}: {str(exc)[:80] or 'no detail'})"
                 ) from None
             if not out.messages and not channels:
@@ -113,5 +120,8 @@ def read_log(path: str | Path) -> RunLog:
                     "channel or message (the writer was killed at once?)"
                 ) from None
             out.truncated = True
-            out.truncation = "no summary section" if boundary == size else "ends mid-record"
+            if summary_started:
+                out.truncation = "summary section cut short"
+            else:
+                out.truncation = "no summary section" if counted.clean_end else "ends mid-record"
     return out
