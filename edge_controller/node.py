@@ -226,8 +226,10 @@ class EdgeNode:
             if self._stop.is_set():
                 raise EdgeError(f"stopped while waiting for {what}")
             if time.monotonic_ns() > deadline:
+                problem = self.ep.signing_problem()  # a key mismatch looks like silence
                 raise EdgeError(
                     f"no {what} from system {self.cfg.target_system} within {timeout_s} s"
+                    + (f": signing mismatch: {problem}" if problem else "")
                 )
             self._pump(0.05)
 
@@ -268,7 +270,9 @@ class EdgeNode:
                     if ack.result == MavResult.ACCEPTED:
                         return
                     raise EdgeError(f"{what} refused by the vehicle: {MavResult(ack.result).name}")
-        raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries")
+        problem = self.ep.signing_problem()  # e.g. the vehicle refuses our unsigned commands
+        hint = f": signing mismatch: {problem}" if problem else ""
+        raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries{hint}")
 
     # ---- the flight ----------------------------------------------------------------------
     def _link_counters(self) -> dict:
@@ -276,6 +280,8 @@ class EdgeNode:
         out = {
             "link_sent": getattr(link, "sent", None),
             "link_send_errors": getattr(link, "send_errors", None),
+            "foreign_datagrams": self.ep.foreign_datagrams,
+            "peer_switches": self.ep.peer_switches,
         }
         counters = getattr(link, "counters", None)
         if counters is not None:

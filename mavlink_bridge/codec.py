@@ -212,6 +212,7 @@ class MavCodec:
         sig = self._mav.signing
         streams_before = dict(sig.stream_timestamps) if self.signing else None
         badsig_before, reject_before = sig.badsig_count, sig.reject_count
+        signed_before = sig.sig_count
         try:
             parsed = self._mav.parse_buffer(data) or []
         except Exception as exc:  # pymavlink may still raise on pathological input
@@ -221,6 +222,8 @@ class MavCodec:
         if self.signing is not None and sig.badsig_count > badsig_before:
             # pymavlink stored the forged frame's timestamp before rejecting it: undo that.
             sig.stream_timestamps = streams_before
+        elif self.signing is None:
+            self.stats.signed_unverified += sig.sig_count - signed_before
         out: list[Inbound] = []
         for mav_msg in parsed:
             if mav_msg.get_type() == "BAD_DATA":

@@ -318,6 +318,8 @@ class FaultyLink:
         self.faults = faults
         self.clock_ns = clock_ns
         self.is_stream = inner.is_stream
+        # The inner link's peer lock (udpin): faults sit between it and the endpoint that judges.
+        self.peer_lock = getattr(inner, "peer_lock", None)
         self.counters = LinkCounters()
         self._up = _Direction(faults.uplink, faults.seed, 1, self.counters.uplink)
         self._down = _Direction(faults.downlink, faults.seed, 2, self.counters.downlink)
@@ -330,7 +332,8 @@ class FaultyLink:
         # Heap tie-breaks: equal due times keep the order they were admitted.
         self._up_seq = itertools.count()
         self._down_seq = itertools.count()
-        self._held: list[tuple[int, int, bytes]] = []  # uplink, touched only by recv's caller
+        # Uplink, touched only by recv's caller: (due, tie-break, bytes, source).
+        self._held: list[tuple[int, int, bytes, object]] = []
         self._queue: list[tuple[int, int, bytes]] = []  # downlink, shared with the thread
         self._cond = threading.Condition()
         self._closed = False
@@ -428,12 +431,12 @@ class FaultyLink:
                 wait_ns = min(wait_ns, self._held[0][0] - now)
             for dg in self.inner.recv(max(0, wait_ns) / _NS_PER_S):
                 for due, copy in self._up.admit(dg.data, dg.t_rx_ns, self._blacked_out(dg.t_rx_ns)):
-                    heapq.heappush(self._held, (due, next(self._up_seq), copy))
+                    heapq.heappush(self._held, (due, next(self._up_seq), copy, dg.source))
             now = self.clock_ns()
             out = []
             while self._held and self._held[0][0] <= now:
-                due, _, data = heapq.heappop(self._held)
-                out.append(Datagram(data, due))
+                due, _, data, source = heapq.heappop(self._held)
+                out.append(Datagram(data, due, source))
             if out or now >= deadline:
                 self.counters.uplink.delivered += len(out)
                 return out
@@ -445,7 +448,8 @@ class FaultyLink:
             for dg in self.inner.recv(timeout_s):
                 copies = self._up.admit(dg.data, dg.t_rx_ns, self._blacked_out(dg.t_rx_ns))
                 out.extend(
-                    dg if copy is dg.data else Datagram(copy, dg.t_rx_ns) for _, copy in copies
+                    dg if copy is dg.data else Datagram(copy, dg.t_rx_ns, dg.source)
+                    for _, copy in copies
                 )
             remaining = deadline - self.clock_ns()
             if out or remaining <= 0:

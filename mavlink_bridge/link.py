@@ -1,11 +1,12 @@
 """Byte transports behind one small interface: connect/send/recv(timeout)/close.
 
-Connection strings follow pymavlink's: `udpin:HOST:PORT` (listen; replies go to the last peer
-heard), `udpout:HOST:PORT` (send to HOST:PORT, receive the replies), `udp:` (= udpin) and
-`tcp:HOST:PORT` (client). We do not use `mavutil.mavlink_connection` because it cannot report
-when a datagram arrived and it picks the MAVLink version from the environment; here every
-datagram carries the kernel's receive stamp (SO_TIMESTAMPNS) mapped onto CLOCK_MONOTONIC, so
-latency figures do not include the time the receiving loop spent solving.
+Connection strings follow pymavlink's: `udpin:HOST:PORT` (listen on a port bound exclusively;
+replies go to one locked peer, see mavlink_bridge.peer), `udpout:HOST:PORT` (send to
+HOST:PORT, receive the replies), `udp:` (= udpin) and `tcp:HOST:PORT` (client). We do not use
+`mavutil.mavlink_connection` because it cannot report when a datagram arrived and it picks the
+MAVLink version from the environment; here every datagram carries the kernel's receive stamp
+(SO_TIMESTAMPNS) mapped onto CLOCK_MONOTONIC, so latency figures do not include the time the
+receiving loop spent solving.
 
 Sending never raises on the network's account (a peer not up yet, a full buffer): it counts.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import select
 import socket
 import struct
@@ -21,6 +23,8 @@ import threading
 import time
 from dataclasses import dataclass
 from typing import Protocol
+
+from mavlink_bridge.peer import PEER_SILENCE_S, Address, PeerLock, Verdict
 
 # Linux value; Python's socket module does not always export it.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -34,6 +38,8 @@ _MAX_DATAGRAM = 65535
 class Datagram:
     data: bytes
     t_rx_ns: int  # receiver's CLOCK_MONOTONIC, nanoseconds
+    # Who sent it, on a link that locks on to a peer (udpin); None where that does not apply.
+    source: Address | None = None
 
 
 class Link(Protocol):
@@ -93,7 +99,14 @@ class UdpLink:
 
     is_stream = False
 
-    def __init__(self, endpoint: Endpoint, max_batch: int = 256) -> None:
+    def __init__(
+        self,
+        endpoint: Endpoint,
+        max_batch: int = 256,
+        peer: Address | None = None,
+        peer_silence_s: float = PEER_SILENCE_S,
+    ) -> None:
+        """`peer` (udpin only): talk to this address alone, from the start and for good."""
         self.endpoint = endpoint
         self.max_batch = max_batch  # datagrams returned by one recv() at most
         self.kernel_drops = 0  # datagrams the kernel dropped for a full receive buffer
@@ -106,36 +119,49 @@ class UdpLink:
             self._kernel_stamps = True
         except OSError:
             self._kernel_stamps = False
-        self._peer: tuple[str, int] | None = None
+        self._peer: Address | None = None
+        # udpin: who we talk to is decided by the lock (the endpoint adopts candidates).
+        self.peer_lock: PeerLock | None = None
         if endpoint.scheme == "udpin":
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            self.sock.bind((endpoint.host, endpoint.port))
+            configured = _resolve("udpin", *peer) if peer is not None else None
+            self.peer_lock = PeerLock(configured, peer_silence_s)
+            self._bind_exclusive(endpoint)
         else:
-            # Resolved once: sendto with a host name would look it up for every datagram.
-            try:
-                host = socket.gethostbyname(endpoint.host)
-            except OSError as exc:
-                raise ConnectionError(f"udpout:{endpoint.host}:{endpoint.port}: {exc}") from exc
-            self._peer = (host, endpoint.port)
+            if peer is not None:
+                raise ConnectionStringError("a configured peer is for udpin links only")
+            self._peer = _resolve("udpout", endpoint.host, endpoint.port)
             self.sock.bind(("", 0))
         self.sock.setblocking(False)
         self.send_errors = 0
         self.sent = 0
+
+    def _bind_exclusive(self, endpoint: Endpoint) -> None:
+        """No SO_REUSEADDR: a second process on our port (a stale edge, a second vehicle)
+        would otherwise share, or take, the traffic of this run."""
+        try:
+            self.sock.bind((endpoint.host, endpoint.port))
+        except OSError as exc:
+            self.sock.close()
+            where = f"udpin:{endpoint.host}:{endpoint.port}"
+            if exc.errno == errno.EADDRINUSE:
+                raise ConnectionError(f"{where}: port already in use by another process") from None
+            raise ConnectionError(f"{where}: {exc.strerror or exc}") from None
 
     @property
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
     @property
-    def peer(self) -> tuple[str, int] | None:
-        return self._peer
+    def peer(self) -> Address | None:
+        return self.peer_lock.peer if self.peer_lock is not None else self._peer
 
     def send(self, data: bytes) -> bool:
-        if self._peer is None:  # udpin before anyone spoke to us: nobody to send to
+        peer = self.peer
+        if peer is None:  # udpin before anyone spoke to us: nobody to send to
             self.send_errors += 1
             return False
         try:
-            self.sock.sendto(data, self._peer)
+            self.sock.sendto(data, peer)
         except OSError:
             self.send_errors += 1
             return False
@@ -143,23 +169,41 @@ class UdpLink:
         return True
 
     def recv(self, timeout_s: float) -> list[Datagram]:
-        out: list[Datagram] = []
-        if timeout_s > 0:
-            ready, _, _ = select.select([self.sock], [], [], timeout_s)
+        """What arrived, waiting up to `timeout_s` for the first datagram worth returning
+        (foreign ones, dropped here, do not end the wait)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            out = self._read_batch()
+            left = deadline - time.monotonic()
+            if out or left <= 0:
+                return out
+            ready, _, _ = select.select([self.sock], [], [], left)
             if not ready:
                 return out
-        # Bounded: under a flood the caller gets control back to run its own loop (the rest
-        # waits in the socket buffer, and what overflows it is counted in kernel_drops).
-        while len(out) < self.max_batch:
+
+    def _read_batch(self) -> list[Datagram]:
+        out: list[Datagram] = []
+        lock = self.peer_lock
+        # Bounded, foreign datagrams included: under a flood the caller gets control back to
+        # run its own loop (the rest waits in the socket buffer, and what overflows it is
+        # counted in kernel_drops).
+        for _ in range(self.max_batch):
             try:
                 data, anc, _flags, addr = self.sock.recvmsg(_MAX_DATAGRAM, 128)
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError:  # e.g. ICMP port unreachable reported on a later recv
                 continue
-            out.append(Datagram(data, self._ancillary(anc)))
-            if self.endpoint.scheme == "udpin":
-                self._peer = addr
+            t_rx_ns = self._ancillary(anc)
+            if lock is None:
+                out.append(Datagram(data, t_rx_ns))
+                continue
+            verdict = lock.classify(addr, t_rx_ns)
+            if verdict is Verdict.FOREIGN:
+                continue
+            if verdict is Verdict.CANDIDATE and not lock.proof_required:
+                lock.adopt(addr, t_rx_ns)
+            out.append(Datagram(data, t_rx_ns, addr))
         return out
 
     def _ancillary(self, ancillary: list) -> int:
@@ -266,11 +310,22 @@ class MemoryLink:
         self.peer_link = None
 
 
-def open_link(conn: str, max_batch: int = 256) -> UdpLink | TcpLink:
+def _resolve(scheme: str, host: str, port: int) -> Address:
+    """Resolved once: sendto with a host name would look it up for every datagram."""
+    try:
+        return (socket.gethostbyname(host), port)
+    except OSError as exc:
+        raise ConnectionError(f"{scheme}:{host}:{port}: {exc}") from exc
+
+
+def open_link(conn: str, max_batch: int = 256, peer: Address | None = None) -> UdpLink | TcpLink:
+    """`peer`: for udpin, the one address to talk to (else the first valid sender)."""
     endpoint = parse_connection(conn)
     if endpoint.scheme == "tcp":
         return TcpLink(endpoint)
     try:
-        return UdpLink(endpoint, max_batch)
+        return UdpLink(endpoint, max_batch, peer)
+    except ConnectionError:
+        raise
     except OSError as exc:
         raise ConnectionError(f"{conn}: {exc}") from exc

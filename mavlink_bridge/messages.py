@@ -318,6 +318,8 @@ class DecodeStats:
     datagrams_ok: int = 0  # datagrams that yielded at least one message
     datagrams_bad: int = 0  # datagrams that yielded none (each counted once, under its reason)
     messages: int = 0
+    # Signed frames taken without a check because we have no key (pymavlink accepts them).
+    signed_unverified: int = 0
     bad: dict[str, int] = field(default_factory=dict)
 
     def count_bad(self, reason: str) -> None:

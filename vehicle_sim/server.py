@@ -288,6 +288,9 @@ class VehicleServer:
                 "datagrams_bad": stats.datagrams_bad,
                 "messages": stats.messages,
                 "kernel_drops": getattr(self.ep.link, "kernel_drops", 0),
+                "foreign_datagrams": self.ep.foreign_datagrams,  # not from our peer (udpin)
+                "peer_switches": self.ep.peer_switches,
+                "signed_unverified": stats.signed_unverified,
                 "overruns": self.counters.overruns,
                 "steps": self.counters.steps,
                 "compiled_steps": self.counters.compiled_steps,
