@@ -73,9 +73,7 @@ class MavEndpoint:
         if bad.get("wrong_key"):
             return f"frames arrive signed with another key ({bad['wrong_key']})"
         if ours and bad.get("unsigned"):
-            return (
-                f"the peer sends unsigned frames and we require signing ({bad['unsigned']})"
-            )
+            return f"the peer sends unsigned frames and we require signing ({bad['unsigned']})"
         if not ours and self.stats.signed_unverified:
             return (
                 f"the peer signs its frames and we have no signing key"
