@@ -116,6 +116,7 @@ def _parser() -> argparse.ArgumentParser:
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
+    edge.add_argument("--peer", help="udpin: talk only to this HOST:PORT (default: first sender)")
     _add_edge_args(edge)
     edge.add_argument("--out", help="folder for edge.mcap (default: no log)")
     edge.add_argument("--seed", type=int, help="seed for link faults")
@@ -199,6 +200,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edgempc: {name} error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     return 1
+
+
+def _peer_address(text: str | None) -> tuple[str, int] | None:
+    """--peer HOST:PORT -> (host, port), or a one-line error."""
+    if text is None:
+        return None
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ConfigError(f"--peer {text!r}: expected HOST:PORT, e.g. 192.168.1.20:14580")
+    return host, int(port)
 
 
 def on_off(value: str | None) -> bool | None:
@@ -320,7 +331,7 @@ def _edge(args: argparse.Namespace) -> int:
     )
     mission = load_mission(args.mission)
     faults = link_faults_from_args(args)
-    link = open_link(args.connect)
+    link = open_link(args.connect, peer=_peer_address(args.peer))
     lockstep_delays = None
     if args.lockstep:
         # The vehicle simulates the link; we only expect its mean delays.

@@ -107,6 +107,9 @@ class UdpLink:
         peer_silence_s: float = PEER_SILENCE_S,
     ) -> None:
         """`peer` (udpin only): talk to this address alone, from the start and for good."""
+        if peer is not None and endpoint.scheme != "udpin":
+            where = f"{endpoint.scheme}:{endpoint.host}:{endpoint.port}"
+            raise ConnectionError(f"{where}: a configured peer is for udpin links only")
         self.endpoint = endpoint
         self.max_batch = max_batch  # datagrams returned by one recv() at most
         self.kernel_drops = 0  # datagrams the kernel dropped for a full receive buffer
@@ -127,8 +130,6 @@ class UdpLink:
             self.peer_lock = PeerLock(configured, peer_silence_s)
             self._bind_exclusive(endpoint)
         else:
-            if peer is not None:
-                raise ConnectionStringError("a configured peer is for udpin links only")
             self._peer = _resolve("udpout", endpoint.host, endpoint.port)
             self.sock.bind(("", 0))
         self.sock.setblocking(False)
