@@ -24,6 +24,7 @@ class Pair:
         from edgempc.fly import free_udp_port
 
         port = free_udp_port()
+        self.port = port  # the edge's (udpin)
         out.mkdir(parents=True, exist_ok=True)
         self.out = out
         self.edge = subprocess.Popen(
