@@ -323,6 +323,8 @@ def open_link(conn: str, max_batch: int = 256, peer: Address | None = None) -> U
     """`peer`: for udpin, the one address to talk to (else the first valid sender)."""
     endpoint = parse_connection(conn)
     if endpoint.scheme == "tcp":
+        if peer is not None:
+            raise ConnectionError(f"{conn}: a configured peer is for udpin links only")
         return TcpLink(endpoint)
     try:
         return UdpLink(endpoint, max_batch, peer)

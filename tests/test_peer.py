@@ -216,6 +216,12 @@ def test_a_configured_peer_is_sent_to_before_it_speaks_and_others_are_dropped():
         stranger.close()
 
 
+def test_a_configured_peer_on_anything_but_udpin_is_a_one_line_error():
+    for conn in ("udpout:127.0.0.1:14999", "tcp:127.0.0.1:14999"):
+        with pytest.raises(ConnectionError, match="configured peer is for udpin links only"):
+            open_link(conn, peer=("127.0.0.1", 14580))
+
+
 @pytest.mark.realtime
 def test_a_second_bind_on_the_same_port_fails_in_one_line():
     first = open_link("udpin:127.0.0.1:0")
