@@ -19,21 +19,31 @@ Every message is a JSON object on a JSON-schema channel. `publish_time` is the s
 `log_time` is the wall clock (CLOCK_REALTIME) when the message was handed to the logger, so the
 two processes' files line up on one time axis. Chunks are closed at least every `flush_s`, so a
 process killed mid-flight leaves a file whose complete chunks hold all but the last moments.
+
+A write that fails (a full disk, an I/O error) ends the log, not the flight: the first error is
+kept in `error`, one line says so on stderr, the file is closed where it stands (readable up to
+its last complete chunk: `runlog.reader` reads a file without its footer) and whatever is logged
+afterwards is only counted (`dropped_after_error`). `log()` stays a cheap, non-raising call.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
+import errno
 import json
+import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import orjson
+from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 
 _STOP = object()
+_CHUNK_OPCODE = bytes([Opcode.CHUNK])
 
 
 def _json_default(obj: Any) -> Any:
@@ -42,6 +52,32 @@ def _json_default(obj: Any) -> Any:
     if hasattr(obj, "item"):
         return obj.item()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+class _Stream:
+    """The file as the mcap writer sees it, noting how many messages had been handed to the
+    writer when a chunk last reached the file: the writer writes a chunk (with every message
+    handed so far) in one call that starts with its opcode, so after a failure the messages
+    handed since are the ones lost with the unfinished chunk. Flushed at once (a call a chunk):
+    a buffered file takes the rest of a short write into its buffer, and the error would only
+    come with a later write."""
+
+    def __init__(self, fh, log: McapLog) -> None:
+        self._fh, self._log = fh, log
+        self.handed_on_disk = 0
+
+    def write(self, data: bytes) -> int:
+        n = self._fh.write(data)
+        self._fh.flush()
+        if data[:1] == _CHUNK_OPCODE:
+            self.handed_on_disk = self._log._handed
+        return n
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        self._fh.flush()
 
 
 class McapLog:
@@ -65,16 +101,26 @@ class McapLog:
         self._idle = threading.Event()  # the owner is waiting for input: write now
         self._lock = threading.Lock()  # the writer thread or the owner (write_some) writes
         self._next_flush = time.monotonic() + flush_s
-        self.dropped = 0
+        self.dropped = 0  # messages refused because the queue was full
+        self.error: str | None = None  # the first write error: nothing is written after it
+        self.dropped_after_error = 0  # messages queued or logged after that error
+        self.error_log_s: float | None = None  # how much log (wall-clock s) was written before
+        self._t_open_ns = time.time_ns()  # wall clock, as log_time: "N s of log" counts from it
+        self._last_written_log_ns = self._t_open_ns
         self._flush_s = flush_s
-        self._fh = self.path.open("wb")
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="edgempc")
-        for name, data in (metadata or {}).items():
-            self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._closed = False
+        self._handed = 0  # messages given to the mcap writer (in a chunk, or on the disk)
+        self._fh = self.path.open("wb")  # a folder we cannot create a file in: fail before flying
+        self._stream = _Stream(self._fh, self)
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        try:
+            self._writer.start(profile="", library="edgempc")
+            for name, data in (metadata or {}).items():
+                self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+        except OSError as exc:
+            self._fail(exc)
         self._thread = threading.Thread(
             target=self._run, name=f"mcap:{self.path.name}", daemon=True
         )
@@ -83,7 +129,10 @@ class McapLog:
     def log(
         self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema: dict | None = None
     ) -> None:
-        """Queue one message; never blocks (a full queue drops and counts)."""
+        """Queue one message; never blocks or raises (a full queue or a failed writer counts)."""
+        if self.error is not None:
+            self.dropped_after_error += 1
+            return
         if self._closed:
             return
         if len(self._queue) >= self._max_queue:
@@ -102,9 +151,11 @@ class McapLog:
         """Write one queued message now, on the caller's thread: for an owner with time to
         spare that should not hand the interpreter to the writer thread (a spinning wait).
         True if it wrote one."""
-        if self._closed:  # the writer thread owns the file until it is finished
+        if self._closed or self.error is not None:  # the thread owns the file until finished
             return False
         with self._lock:
+            if self.error is not None:
+                return False
             if time.monotonic() >= self._next_flush:
                 self._flush()  # here too: a spinning owner may never let the thread run
                 return True
@@ -124,16 +175,18 @@ class McapLog:
         self._queue.append(_STOP)
         self._idle.set()
         self._thread.join(timeout_s)
+        if self.error is not None:
+            self._say(f"{self.dropped_after_error} messages were not logged after the error")
 
     # ---- writer thread ------------------------------------------------------------------
     def _run(self) -> None:
         queue = self._queue
-        while True:
+        while self.error is None:
             # Idle owner: write now. Busy for flush_s: write anyway, so the lag stays bounded.
             idle = self._idle.wait(timeout=max(0.0, self._next_flush - time.monotonic()))
             if not idle and time.monotonic() < self._next_flush:
                 continue  # the owner flushed meanwhile (write_some): it keeps up by itself
-            while queue and (not idle or self._idle.is_set()):
+            while queue and (not idle or self._idle.is_set()) and self.error is None:
                 with self._lock:
                     item = queue.popleft() if queue else None
                     if item is _STOP:
@@ -148,14 +201,53 @@ class McapLog:
                 time.sleep(0.005)  # idle and nothing to write: do not spin on the event
 
     def _drain(self) -> None:
-        while self._queue:
+        while self._queue and self.error is None:
             item = self._queue.popleft()
             if item is not _STOP:
                 self._write(item)
-        self._writer.finish()
-        self._fh.close()
+        if self.error is not None:
+            return
+        try:
+            self._writer.finish()
+            self._fh.close()
+        except OSError as exc:
+            self._fail(exc)
 
     def _write(self, item: tuple) -> None:
+        """One message into the file; the first failure ends the log (see the module doc)."""
+        if self.error is not None:
+            self.dropped_after_error += 1
+            return
+        try:
+            self._write_one(item)
+        except OSError as exc:
+            self._fail(exc)  # this message is counted there, with its unfinished chunk
+
+    def _fail(self, exc: OSError) -> None:
+        """Record the first write error, close the file where it stands, count what is lost.
+        Runs on whichever thread wrote (under the lock, or in the constructor)."""
+        if self.error is not None:
+            return
+        full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+        self.error = "disk full" if full else f"write error ({exc.strerror or exc})"
+        self.error_log_s = (self._last_written_log_ns - self._t_open_ns) / 1e9
+        with contextlib.suppress(OSError):
+            self._fh.close()  # flushes what it can; the raw file is closed even if that fails
+        # Lost: the unfinished chunk's messages and what is queued; later ones count in log().
+        lost = self._handed - self._stream.handed_on_disk
+        lost += sum(1 for item in self._queue if item is not _STOP)
+        self._queue.clear()
+        self.dropped_after_error += lost
+        self._say(
+            f"{self.error} after {self.error_log_s:.1f} s of log, logging stopped, flight continues"
+        )
+
+    def _say(self, text: str) -> None:
+        # stderr may itself be on the full disk: a line we cannot print must not stop anything.
+        with contextlib.suppress(Exception):
+            print(f"{self.path.name}: {text}", file=sys.stderr, flush=True)
+
+    def _write_one(self, item: tuple) -> None:
         topic, payload, publish_ns, log_ns, schema = item
         if topic == "__metadata__":
             self._writer.add_metadata(schema, payload)
@@ -173,10 +265,20 @@ class McapLog:
             self._seq[topic] = 0
         self._seq[topic] += 1
         data = orjson.dumps(payload, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
+        self._handed += 1
         self._writer.add_message(channel, log_ns, data, max(0, publish_ns), self._seq[topic])
+        self._last_written_log_ns = log_ns
 
     def _flush(self) -> None:
         self._next_flush = time.monotonic() + self._flush_s
+        if self.error is not None:
+            return
+        try:
+            self._finalize()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _finalize(self) -> None:
         # The mcap writer closes a chunk only when it is full; closing it on a timer bounds what
         # a SIGKILL can lose. There is no public call for this, hence the private one.
         finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
@@ -189,6 +291,8 @@ class NullLog:
     """Stands in for McapLog when logging is off."""
 
     dropped = 0
+    error = None
+    dropped_after_error = 0
 
     def set_idle(self, idle: bool) -> None:
         pass

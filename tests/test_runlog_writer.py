@@ -3,12 +3,15 @@ writing in its own spin), the lag bounded when the owner never waits, a full que
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
+import pytest
 
 from runlog.reader import read_log
 from runlog.writer import McapLog
+from tests.full_disk import small_tmpfs
 
 
 def _log_many(log: McapLog, n: int) -> None:
@@ -69,3 +72,54 @@ def test_a_full_queue_drops_and_counts(tmp_path):
     assert log.dropped == 50
     log.close()
     assert _indices(tmp_path / "full.mcap") == list(range(100))
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("owner", ["thread", "write_some"])
+def test_a_full_disk_ends_the_log_not_its_owner(tmp_path, capsys, monkeypatch, owner):
+    """On a 256 kB tmpfs: the first write error is kept and said once, the writer's thread does
+    not die of it, the file reads back up to the cut (a prefix of what was logged), and log()
+    neither raises nor blocks afterwards. "write_some": the owner writes on its own thread, as
+    the lockstep vehicle does (where the error used to crash the flight)."""
+    crashed: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: crashed.append(args.exc_value))
+    rng = np.random.default_rng(0)
+    with small_tmpfs(tmp_path / "full", "256k") as full:
+        log = McapLog(full / "x.mcap", flush_s=0.05, chunk_size=16 * 1024)
+        slowest_s, i = 0.0, 0
+        deadline = time.monotonic() + 20.0
+        while log.error is None and time.monotonic() < deadline:
+            # Random bytes do not compress: the disk fills after some 300 messages.
+            payload = {"i": i, "noise": rng.bytes(1024).hex()}
+            t = time.perf_counter()
+            log.log("/t", payload, publish_time_ns=i)
+            slowest_s = max(slowest_s, time.perf_counter() - t)
+            if owner == "write_some":
+                while log.write_some():
+                    pass
+            else:
+                time.sleep(0.001)  # the owner's work; the writer thread writes meanwhile
+            i += 1
+        assert log.error == "disk full"
+        logged_before = i
+        for j in range(100):
+            t = time.perf_counter()
+            log.log("/t", {"i": logged_before + j}, publish_time_ns=0)
+            slowest_s = max(slowest_s, time.perf_counter() - t)
+        assert not log.write_some()
+        assert log.dropped_after_error >= 100
+        t = time.perf_counter()
+        log.close()
+        assert time.perf_counter() - t < 1.0
+        # No queue of its own to wait on: a call costs microseconds; 20 ms allows a loaded CI.
+        assert slowest_s < 0.02, slowest_s
+        assert not crashed, crashed
+        err = capsys.readouterr().err
+        assert "x.mcap: disk full after" in err
+        assert err.count("logging stopped, flight continues") == 1
+        got = read_log(full / "x.mcap")
+        seen = [m["i"] for m in got.topic("/t")]
+        assert got.truncated
+        assert seen and seen == list(range(len(seen)))
+        # Every message is either in the file or counted as lost.
+        assert len(seen) + log.dropped_after_error == logged_before + 100
