@@ -131,7 +131,7 @@ class LockstepVehicle(VehicleServer):
         self._log_clock("boot")
         self._history.append((0.0, self.state.copy()))
         next_hb = time.monotonic()
-        while not self._stop.is_set():
+        while not self.done():
             if not self.armed:
                 next_hb = self._preflight(next_hb)
                 continue
@@ -325,6 +325,10 @@ class LockstepVehicle(VehicleServer):
 
     def _wait_answer(self, stamp_ms: int, t_k: float) -> Inbound | None:
         """The edge's command for this state; other messages are handled as they come."""
+        if self.edge_gone.is_set():
+            # Nobody will answer: sim time runs on at once, so the failsafe lands in seconds.
+            self.unanswered += 1
+            return None
         deadline = time.monotonic() + self.answer_timeout_s
         while not self._stop.is_set() and (left := deadline - time.monotonic()) > 0:
             for inbound in self.ep.poll(min(left, 0.05), spin_s=LOCKSTEP_SPIN_S):

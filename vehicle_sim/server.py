@@ -17,6 +17,7 @@ import dataclasses
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -195,6 +196,9 @@ class VehicleServer:
         self.step_index = 0
         self._boot_ns = time.monotonic_ns()
         self._stop = threading.Event()
+        # Told (SIGUSR1: `edgempc fly` saw the edge process end) that no edge will answer: the
+        # failsafe flies on, and the loop ends once the vehicle is disarmed on the ground.
+        self.edge_gone = threading.Event()
         self._busy_ns = 0
         self._loop_ns = 0
 
@@ -209,6 +213,10 @@ class VehicleServer:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def done(self) -> bool:
+        """The loop should end: stopped, or disarmed with the edge gone."""
+        return self._stop.is_set() or (self.edge_gone.is_set() and not self.armed)
 
     def _log_clock(self, event: str) -> None:
         """Where the vehicle clock sits on this host's CLOCK_MONOTONIC (changes only on a slip),
@@ -231,7 +239,7 @@ class VehicleServer:
         self._next_hb_ns = self._boot_ns + self._hb_period_ns
         self._log_clock("boot")
         self._send_heartbeat()
-        while not self._stop.is_set():
+        while not self.done():
             now = self._heartbeat_if_due()
             wait_s = (min(next_tick_ns, self._next_hb_ns) - now) / 1e9
             busy_start = time.monotonic_ns()
@@ -855,4 +863,13 @@ def serve(server: VehicleServer, max_sim_s: float | None = None) -> None:
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGUSR1, lambda _signum, _frame: server.edge_gone.set())
     server.run(max_sim_s=max_sim_s)
+    if server.edge_gone.is_set() and not server.armed and not server._stop.is_set():
+        # `edgempc fly` waits for this line's process to end; the line says why it did.
+        print(
+            f"vehicle: disarmed at t={server.t_sim_s:.3f} s (vehicle clock) with the edge gone: "
+            "exiting",
+            file=sys.stderr,
+            flush=True,
+        )
