@@ -17,7 +17,9 @@ from mavlink_bridge.signing import SigningError
 from runlog.reader import LogError
 
 EXIT_CONFIG = 2
-EXIT_FLIGHT = 3
+EXIT_FLIGHT = 3  # the mission was not completed (the edge says why)
+EXIT_OUTPUT = 4  # flown, but a log or a report file could not be written (e.g. disk full)
+EXIT_PROCESS = 5  # `fly`: a child process (the vehicle or the edge) died; the message names it
 
 
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
@@ -187,9 +189,13 @@ def main(argv: list[str] | None = None) -> int:
             case "edge":
                 return _edge(args)
             case "report":
-                from edgempc.report import write_report
+                from edgempc.report import ReportWriteError, write_report
 
-                summary = write_report(Path(args.run))
+                try:
+                    summary = write_report(Path(args.run))
+                except ReportWriteError as exc:
+                    print(f"edgempc report: {exc}", file=sys.stderr)
+                    return EXIT_OUTPUT
                 print(json.dumps(summary, indent=2))
                 return 0
     except (ConfigError, ConnectionError, BusError, LogError, SigningError) as exc:

@@ -3,13 +3,21 @@
 Tracking error is measured on the vehicle's clock: the true position from vehicle.mcap against
 the mission reference rebuilt from edge.mcap (mission settings and its start time t0_vehicle_s),
 during the trajectory phase only.
+
+Every output is written to a temporary file and renamed into place, so a full disk leaves no
+half-written figure behind; what could not be written is removed (a stale one from an earlier
+report of the same folder would be mistaken for this one's) and named in a ReportWriteError,
+raised after everything else has been written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +28,31 @@ from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
+
+
+class ReportWriteError(OSError):
+    """Some of the report's files could not be written; the message, one line, names them."""
+
+    def __init__(
+        self, summary: dict[str, Any], run_dir: Path, written: list[str], failed: dict[str, str]
+    ) -> None:
+        self.summary, self.run_dir, self.written, self.failed = summary, run_dir, written, failed
+        reasons = "; ".join(sorted(set(failed.values())))
+        super().__init__(f"could not write {', '.join(failed)} in {run_dir}: {reasons}")
+
+
+def _write_atomic(path: Path, write: Callable[[Path], object]) -> None:
+    """write(tmp) then rename onto path: readers see the whole file or none."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+        raise
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -219,23 +252,41 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     return summary, series
 
 
-def _plots(run_dir: Path, series: dict) -> list[str]:
+def _plots(run_dir: Path, series: dict, write: Callable[..., bool]) -> list[str]:
     import matplotlib.pyplot as plt
 
     from edgempc import figures  # matplotlib: only when drawing (processes import this module)
 
     names = []
     for name, fig in figures.build(series).items():
-        fig.savefig(run_dir / name, dpi=110)
+        if write(name, lambda tmp, fig=fig: fig.savefig(tmp, dpi=110, format="png")):
+            names.append(name)
         plt.close(fig)
-        names.append(name)
     return names
 
 
 def write_report(run_dir: Path) -> dict[str, Any]:
+    """summary.json, latency.csv, the figures and report.md; the summary. Raises
+    ReportWriteError (after writing what it can) when some of them could not be written."""
     summary, series = summarise(run_dir)
-    figures = _plots(run_dir, series)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    written: list[str] = []
+    failed: dict[str, str] = {}
+
+    def write(name: str, fn: Callable[[Path], object]) -> bool:
+        try:
+            _write_atomic(run_dir / name, fn)
+        except OSError as exc:
+            failed[name] = exc.strerror or str(exc)
+            return False
+        written.append(name)
+        return True
+
+    text = json.dumps(summary, indent=2, allow_nan=True) + "\n"
+    write("summary.json", lambda tmp: tmp.write_text(text))
+    if "latency_ms" in summary:
+        csv = latency.csv_table(summary["latency_ms"])
+        write("latency.csv", lambda tmp: tmp.write_text(csv))
+    figures = _plots(run_dir, series, write)
     t, s = summary["tracking"], summary["solve_ms"]
     lines = [
         f"# Run {run_dir.name}",
@@ -278,7 +329,6 @@ def write_report(run_dir: Path) -> dict[str, Any]:
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
-        (run_dir / "latency.csv").write_text(latency.csv_table(summary["latency_ms"]))
     fs = summary["failsafe"]
     if fs["transitions"]:
         lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
@@ -290,5 +340,13 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         refused = ", ".join(f"{k} {v}" for k, v in sorted(summary["refused"].items()))
         lines += [f"Refused by the vehicle: {refused}", ""]
     lines += [f"![{f}]({f})" for f in figures]
-    (run_dir / "report.md").write_text("\n".join(lines) + "\n")
+    if failed:
+        lines += [
+            "",
+            f"Not written: {', '.join(failed)} ({'; '.join(sorted(set(failed.values())))}).",
+        ]
+    report = "\n".join(lines) + "\n"
+    write("report.md", lambda tmp: tmp.write_text(report))
+    if failed:
+        raise ReportWriteError(summary, run_dir, written, failed)
     return summary
