@@ -51,6 +51,9 @@ from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from runlog.writer import McapLog, NullLog
 
 log = logging.getLogger("edgempc.edge")
+# Telemetry silent this long (CLOCK_MONOTONIC, ns) is said on stderr: far beyond a lossy link's
+# gaps at 50 Hz, short of any vehicle_lost_s.
+_QUIET_NOTICE_NS = 1_000_000_000
 
 
 class EdgeError(RuntimeError):
@@ -118,6 +121,7 @@ class EdgeNode:
         self.heartbeat_rx_ns = 0
         self._armed_ns: int | None = None  # when our arm command was accepted
         self._out_of_offboard_ns = 0  # since when the vehicle's heartbeat shows another mode
+        self._quiet_said = False  # "no telemetry" said, and not yet "back"
         self._last_step_ns = 0  # how long the previous control step took, all of it
         self.acks: list[CommandAck] = []
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
@@ -466,6 +470,7 @@ class EdgeNode:
             else:
                 self._out_of_offboard_ns = 0
             quiet_ns = now - self.pos.t_rx_ns
+            self._say_quiet(quiet_ns)
             if quiet_ns > self.cfg.vehicle_lost_s * 1e9:
                 self.result.reason = f"no state from the vehicle for {self.cfg.vehicle_lost_s} s"
                 return False
@@ -479,6 +484,19 @@ class EdgeNode:
             if done is not None:
                 return done
         return False
+
+    def _say_quiet(self, quiet_ns: int) -> None:
+        """Say when the vehicle's telemetry stops (a link outage or the vehicle gone: the same
+        silence here) and when it is back, rather than wait vehicle_lost_s without a word."""
+        if quiet_ns > _QUIET_NOTICE_NS and not self._quiet_said:
+            self._quiet_said = True
+            self.progress(
+                f"edge: no telemetry from the vehicle for {quiet_ns / 1e9:.1f} s (link down or "
+                f"vehicle gone); giving up after {self.cfg.vehicle_lost_s:g} s (vehicle_lost_s)"
+            )
+        elif quiet_ns < self.period_ns and self._quiet_said:
+            self._quiet_said = False
+            self.progress("edge: telemetry from the vehicle is back")
 
     def _lockstep_loop(self) -> bool:
         """Lockstep: one step per state the vehicle sends; the vehicle waits for our answer

@@ -23,7 +23,11 @@ class ControllerConfig:
     heartbeat_timeout_s: float = 20.0  # give up if the vehicle is not heard within this
     state_timeout_s: float = 0.3  # a state older than this is not flown on (the vehicle holds)
     timesync_rate_hz: float = 2.0  # TIMESYNC requests during flight
-    vehicle_lost_s: float = 60.0  # no state for this long: the edge gives the flight up
+    # No state for this long, once flying: the edge gives the flight up. Long: a link blackout
+    # looks the same as a dead vehicle from here, and the vehicle's failsafe hands back after
+    # one (or lands, and the edge sees it disarmed when the link returns). `edgempc fly` does
+    # not wait for it: it sees a dead vehicle process at once. Silence is said after 1 s.
+    vehicle_lost_s: float = 60.0
     # PX4 offboard: setpoints stream this long before OFFBOARD is requested (PX4 wants them
     # first), and out of OFFBOARD this long (a pilot took over, or an autopilot failsafe that
     # does not hand back) the edge stops. Longer than our vehicle's own hold, which hands back.

@@ -162,6 +162,7 @@ def fly(args: argparse.Namespace) -> int:
 class _Flight:
     code: int  # the flight's exit code, before the logs and the report are looked at
     vehicle_tee: _VehicleStderr
+    edge_rc: int | None = None
 
 
 def _failsafe_landing_bound_s(fs_cfg, vcfg, mission_cfg) -> float:
@@ -327,7 +328,7 @@ def _fly_children(
         code = 130
     if tee.is_alive():
         tee.join(5.0)  # the pipe closes with the process: then all it said is in
-    return _Flight(code, tee)
+    return _Flight(code, tee, edge.returncode)
 
 
 def _after_the_edge(
@@ -348,6 +349,7 @@ def _after_the_edge(
             f"the edge process exited with {_rc_text(edge_rc)} at t={t_s:.1f} s; the vehicle is "
             f"left to its failsafe (hold, land, disarm: waiting up to {landing_bound_s:.0f} s)"
         )
+    seen = len(tee.failsafe)  # the transitions from here on are the failsafe's answer
     with contextlib.suppress(ProcessLookupError):
         vehicle.send_signal(signal.SIGUSR1)
     if _wait_any({"vehicle": vehicle}, landing_bound_s) is None:
@@ -362,7 +364,7 @@ def _after_the_edge(
         say(f"the vehicle process exited with {_rc_text(vehicle.returncode)} after the edge")
         return EXIT_PROCESS
     if died:
-        chain = ", ".join(tee.failsafe) or "no failsafe transition seen"
+        chain = ", ".join(tee.failsafe[seen:]) or "no failsafe transition seen"
         say(f"the vehicle's failsafe landed and disarmed it ({chain}); it exited at t={t_v:.1f} s")
         return EXIT_PROCESS
     return edge_rc
@@ -393,8 +395,11 @@ def _report(run_dir: Path, flight: _Flight) -> int:
     cut: list[str] = []
     if summary is not None:
         t = summary.get("tracking", {})
+        completed = str(summary["completed"])
+        if not summary["completed"] and flight.edge_rc == 0 and summary["logs_truncated"]["edge"]:
+            completed = "True (the edge's exit code; its log was cut before its result)"
         print(
-            f"edgempc fly: {summary['mission']} completed={summary['completed']} "
+            f"edgempc fly: {summary['mission']} completed={completed} "
             f"rms={t.get('rms_m', float('nan')):.3f} m max={t.get('max_m', float('nan')):.3f} m "
             f"solve p50={summary['solve_ms']['p50']:.2f} ms "
             f"p99={summary['solve_ms']['p99']:.2f} ms",

@@ -215,8 +215,10 @@ class VehicleServer:
         self._stop.set()
 
     def done(self) -> bool:
-        """The loop should end: stopped, or disarmed with the edge gone."""
-        return self._stop.is_set() or (self.edge_gone.is_set() and not self.armed)
+        """The loop should end: stopped, or disarmed with the edge gone (the failsafe too, so
+        the log ends with its LANDED->DISARMED after an onboard landing)."""
+        gone = self.edge_gone.is_set() and not self.armed and self.fs.mode is Mode.DISARMED
+        return self._stop.is_set() or gone
 
     def _log_clock(self, event: str) -> None:
         """Where the vehicle clock sits on this host's CLOCK_MONOTONIC (changes only on a slip),
