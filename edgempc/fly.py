@@ -290,7 +290,7 @@ def _fly_children(
     by itself once disarmed; after a mission the edge disarmed it already, after an edge that
     died its failsafe holds, lands and disarms it first. The vehicle ends first: it died; the
     edge is stopped at once. Nothing here waits on a fixed time: on the processes' exits."""
-    from edgempc.cli import EXIT_FLIGHT, EXIT_PROCESS
+    from edgempc.cli import EXIT_PROCESS
 
     def say(text: str) -> None:
         print(f"edgempc fly: {text}", file=sys.stderr, flush=True)
@@ -319,8 +319,6 @@ def _fly_children(
             code = EXIT_PROCESS
         else:
             code = _after_the_edge(edge.returncode, t_start, vehicle, tee, landing_bound_s, say)
-            if code not in (0, EXIT_FLIGHT, EXIT_PROCESS):
-                code = EXIT_FLIGHT
     except KeyboardInterrupt:
         _stop(edge)
         if vehicle is not None:
