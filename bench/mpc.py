@@ -35,13 +35,12 @@ from edge_controller.missions import Mission, load_mission
 from edge_controller.model import NX, ModelParams, rk4_step_numpy
 from edge_controller.mpc import Mpc, MpcSettings
 from edgempc.settings_io import controller_config
+from geometry.rotation import euler_to_quat, quat_to_euler
 from mavlink_bridge.frames import (
-    euler_to_quat,
     model_input_to_attitude_target,
     model_to_ned_euler,
     model_to_ned_vec,
     ned_state_to_model,
-    quat_to_euler,
 )
 from vehicle_sim.dynamics import POS, QUAT, VEL, AttitudeCmd, hover_state, step
 from vehicle_sim.params import VehicleParams

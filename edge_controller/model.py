@@ -23,7 +23,7 @@ import casadi
 import numpy as np
 
 from configs.loader import check_finite, check_range
-from mavlink_bridge.frames import GRAVITY_MPS2
+from geometry.rotation import GRAVITY_MPS2
 
 NX = 8  # number of states
 NU = 3  # number of inputs

@@ -28,6 +28,7 @@ from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.settings import ControllerConfig
+from geometry import rotation
 from mavlink_bridge import frames
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
 from mavlink_bridge.messages import (
@@ -665,7 +666,7 @@ class EdgeNode:
         )
         self.log.log(
             "/edge/pose",
-            pose_in_frame(t_state_s, "model", x0[:3], frames.euler_to_quat(x0[6], x0[7], 0.0)),
+            pose_in_frame(t_state_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)),
             publish_time_ns=pos_in.t_rx_ns,
             schema=POSE_IN_FRAME,
         )
@@ -703,7 +704,7 @@ class EdgeNode:
         does, for the sender it knows) accepts the request all the same."""
         if self.lockstep_delays_s is not None:
             return  # in lockstep nothing streams on the wall clock
-        level_q = tuple(frames.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
+        level_q = tuple(rotation.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
         end = time.monotonic_ns() + int(self.cfg.offboard_prestream_s * 1e9)
         while time.monotonic_ns() < end and not self._stop.is_set():
             self.ep.send(
@@ -733,7 +734,7 @@ class EdgeNode:
         in the air). In lockstep the settling is counted in the vehicle's states, not on our
         clock, so that a run stays repeatable to the end."""
         settle_s = 0.3
-        level_q = tuple(frames.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
+        level_q = tuple(rotation.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
 
         def idle(stamp_ms: int) -> None:
             self.ep.send(

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRAVITY_MPS2 = 9.80665
+from geometry.rotation import GRAVITY_MPS2, body_z_axis
+
 # A hold point this far inside the fence: holding on its edge would trap the vehicle there.
 HOLD_MARGIN_M = 0.5
 
@@ -58,12 +59,10 @@ class Geofence:
         """Whether flying this attitude command from here leaves the fence within lookahead_s."""
         if lookahead_s <= 0.0:
             return False
-        w, x, y, z = q_ned
-        # Body z (down) in NED is the third column of the rotation; thrust pushes along -z.
+        # Thrust pushes along body -z (FRD: up); gravity along NED +z.
+        bx, by, bz = body_z_axis(q_ned)
         acc_mps2 = thrust_norm / hover_thrust * GRAVITY_MPS2
-        ax = -acc_mps2 * 2.0 * (x * z + w * y)
-        ay = -acc_mps2 * 2.0 * (y * z - w * x)
-        az = -acc_mps2 * (1.0 - 2.0 * (x * x + y * y)) + GRAVITY_MPS2
+        ax, ay, az = -acc_mps2 * bx, -acc_mps2 * by, GRAVITY_MPS2 - acc_mps2 * bz
         for k in range(1, samples + 1):
             t = lookahead_s * k / samples
             h = 0.5 * t * t

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from configs.loader import check_finite
-from mavlink_bridge.frames import GRAVITY_MPS2, euler_to_quat
+from geometry.rotation import GRAVITY_MPS2, euler_to_quat
 
 
 @dataclass(frozen=True)

@@ -16,16 +16,15 @@ Thrust: the vehicle's thrust is taken as linear in the normalised command (as PX
 hover-thrust estimate), so T = g * thrust_norm / hover_thrust, where hover_thrust is the normalised
 command that holds the vehicle level at rest.
 
-Pure numpy; must not import pymavlink or any transport.
+Pure numpy; must not import pymavlink or any transport. Generic rotation maths (quaternions,
+Euler angles, gravity) lives in geometry/rotation.py.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-GRAVITY_MPS2 = 9.80665
+from geometry.rotation import GRAVITY_MPS2, euler_to_quat, quat_to_euler
 
 # NED <-> NWU: the same matrix both ways (it is its own inverse).
 _C = np.array([1.0, -1.0, -1.0])
@@ -51,33 +50,6 @@ def ned_to_model_euler(
 def model_to_ned_euler(roll_m: float, pitch_m: float, yaw_m: float) -> tuple[float, float, float]:
     """Inverse of ned_to_model_euler (the map is an involution)."""
     return roll_m, -pitch_m, -yaw_m
-
-
-def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """ZYX (yaw, then pitch, then roll) Euler angles in radians -> unit quaternion (w, x, y, z)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
-
-
-def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
-    """Unit quaternion (w, x, y, z) -> ZYX Euler angles (roll, pitch, yaw) in radians.
-
-    Pitch is clamped at +-pi/2 so a quaternion slightly off unit norm cannot produce a NaN.
-    """
-    w, x, y, z = (float(c) for c in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 def thrust_norm_to_accel(thrust_norm: float, hover_thrust: float, g: float = GRAVITY_MPS2) -> float:

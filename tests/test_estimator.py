@@ -20,6 +20,7 @@ from configs.loader import ConfigError, from_dict
 from edge_controller.estimator import DelayedStateEstimator, EstimatorConfig
 from edge_controller.model import ModelParams, f_numpy, rk4_step_numpy
 from edge_controller.propagation import Propagator
+from geometry import rotation
 from mavlink_bridge import frames
 from vehicle_sim import dynamics
 from vehicle_sim.params import VehicleParams
@@ -68,7 +69,7 @@ class Scenario:
             )
 
             def model_state(s: np.ndarray) -> np.ndarray:
-                roll, pitch, _ = frames.quat_to_euler(s[dynamics.QUAT])
+                roll, pitch, _ = rotation.quat_to_euler(s[dynamics.QUAT])
                 return frames.ned_state_to_model(s[dynamics.POS], s[dynamics.VEL], roll, pitch)
 
             states = [model_state(s)]

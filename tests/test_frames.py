@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from geometry import rotation
 from mavlink_bridge import frames
 
 angle = st.floats(-1.2, 1.2)
@@ -25,15 +26,15 @@ def test_one_metre_up_is_minus_one_down():
 def test_euler_known_values():
     # Nose up 0.2 rad in NED (pitch +) is pitch -0.2 in the z-up model; roll keeps its sign.
     assert frames.ned_to_model_euler(0.1, 0.2, 0.3) == (0.1, -0.2, -0.3)
-    q = frames.euler_to_quat(0.0, 0.0, math.pi / 2)
+    q = rotation.euler_to_quat(0.0, 0.0, math.pi / 2)
     np.testing.assert_allclose(q, [math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)])
-    q = frames.euler_to_quat(0.5, 0.0, 0.0)
+    q = rotation.euler_to_quat(0.5, 0.0, 0.0)
     np.testing.assert_allclose(q, [math.cos(0.25), math.sin(0.25), 0, 0])
 
 
 def test_model_tilt_accelerates_the_same_way_as_the_wire_quaternion():
     """Pitch forward in the model must push the vehicle north on the wire, roll right east."""
-    g = frames.GRAVITY_MPS2
+    g = rotation.GRAVITY_MPS2
 
     def accel_ned(q):  # thrust along body -z (FRD), magnitude g
         w, x, y, z = q
@@ -50,17 +51,17 @@ def test_model_tilt_accelerates_the_same_way_as_the_wire_quaternion():
 
 
 def test_thrust_mapping_pinned():
-    assert frames.thrust_norm_to_accel(0.5, 0.5) == pytest.approx(frames.GRAVITY_MPS2)
-    assert frames.accel_to_thrust_norm(frames.GRAVITY_MPS2, 0.4) == pytest.approx(0.4)
-    assert frames.accel_to_thrust_norm(2 * frames.GRAVITY_MPS2, 0.5) == pytest.approx(1.0)
+    assert frames.thrust_norm_to_accel(0.5, 0.5) == pytest.approx(rotation.GRAVITY_MPS2)
+    assert frames.accel_to_thrust_norm(rotation.GRAVITY_MPS2, 0.4) == pytest.approx(0.4)
+    assert frames.accel_to_thrust_norm(2 * rotation.GRAVITY_MPS2, 0.5) == pytest.approx(1.0)
     assert frames.accel_to_thrust_norm(100.0, 0.5) == 1.0  # clipped to the wire's range
     assert frames.accel_to_thrust_norm(-3.0, 0.5) == 0.0
-    assert frames.max_accel_mps2(0.5) == pytest.approx(2 * frames.GRAVITY_MPS2)
+    assert frames.max_accel_mps2(0.5) == pytest.approx(2 * rotation.GRAVITY_MPS2)
 
 
 @given(angle, angle, st.floats(-3.0, 3.0))
 def test_euler_quaternion_round_trip(roll, pitch, yaw):
-    r, p, y = frames.quat_to_euler(frames.euler_to_quat(roll, pitch, yaw))
+    r, p, y = rotation.quat_to_euler(rotation.euler_to_quat(roll, pitch, yaw))
     assert (r, p, y) == pytest.approx((roll, pitch, yaw), abs=1e-9)
 
 
@@ -73,4 +74,4 @@ def test_input_round_trip(t, roll, pitch):
 
 def test_quat_to_euler_never_nan_off_unit():
     q = np.array([0.8, 0.0, 0.8, 0.0])  # not unit: asin argument > 1 without the clamp
-    assert all(math.isfinite(a) for a in frames.quat_to_euler(q))
+    assert all(math.isfinite(a) for a in rotation.quat_to_euler(q))

@@ -14,7 +14,7 @@ from failsafe.hold_controller import (
     land_command,
     thrust_norm_for_accel,
 )
-from mavlink_bridge.frames import GRAVITY_MPS2, quat_to_euler
+from geometry.rotation import GRAVITY_MPS2, quat_to_euler
 from vehicle_sim.dynamics import POS, PZ, QUAT, VEL, VZ, hover_state, step_detailed
 from vehicle_sim.params import VehicleParams
 

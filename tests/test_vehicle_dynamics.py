@@ -11,7 +11,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import least_squares
 
-from mavlink_bridge.frames import GRAVITY_MPS2, euler_to_quat, quat_to_euler
+from geometry.rotation import GRAVITY_MPS2, euler_to_quat, quat_to_euler
 from vehicle_sim.disturbances import SensorNoise, SensorNoiseConfig, WindConfig, WindModel
 from vehicle_sim.dynamics import (
     OMEGA,

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from failsafe.monitor import Mode, edge_steady
-from mavlink_bridge import frames
+from geometry import rotation
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S
 from mavlink_bridge.faults import LinkFaults, SimulatedLink
 from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAttitudeTarget
@@ -118,7 +118,7 @@ class LockstepVehicle(VehicleServer):
         p, v, q = state[dynamics.POS], state[dynamics.VEL], state[dynamics.QUAT]
         if noisy:  # pre-flight repeats on the wall clock must not consume the noise stream
             p, v, q = self.noise.apply(p, v, q)
-        roll, pitch, yaw = frames.quat_to_euler(q)
+        roll, pitch, yaw = rotation.quat_to_euler(q)
         # One datagram: the edge reads the period's state in one go.
         self.ep.send_many(
             (

@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass
 
 from configs.loader import check_finite, check_range
-from mavlink_bridge.frames import GRAVITY_MPS2
+from geometry.rotation import GRAVITY_MPS2
 
 # Lowest physics rate accepted: the fastest pole of the truth model (the rate loop, 1/tau_rate)
 # must stay well inside RK4's stability region, and 200 Hz keeps dt/tau_rate <= 0.25 by default.

@@ -27,7 +27,7 @@ import numpy as np
 from failsafe.hold_controller import hold_command, land_command
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
 from failsafe.senders import SenderPolicy, listed
-from mavlink_bridge import frames
+from geometry import rotation
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import (
     MAV_AUTOPILOT_PX4,
@@ -376,7 +376,7 @@ class VehicleServer:
             )
             if msg_id == MSG_ID_LOCAL_POSITION_NED:
                 return LocalPositionNed(t_ms, tuple(p), tuple(v))
-            roll, pitch, yaw = frames.quat_to_euler(q)
+            roll, pitch, yaw = rotation.quat_to_euler(q)
             return Attitude(t_ms, roll, pitch, yaw, tuple(self.state[dynamics.OMEGA]))
         if msg_id == MSG_ID_ATTITUDE_TARGET:
             return AttitudeTarget(t_ms, tuple(self.applied_q), self.applied_thrust)
@@ -400,7 +400,7 @@ class VehicleServer:
     def _log_truth_of(self, snapshot: tuple) -> None:
         """The true state (and its pose for Foxglove) into the vehicle log, on sim time."""
         t_s, s, thrust_cmd, landed, mode = snapshot
-        roll, pitch, yaw = frames.quat_to_euler(s[dynamics.QUAT])
+        roll, pitch, yaw = rotation.quat_to_euler(s[dynamics.QUAT])
         t_ns = int(round(t_s * 1e9))
         self.log.log(
             "/vehicle/truth",
@@ -436,7 +436,7 @@ class VehicleServer:
             self.ep.send(LocalPositionNed(t_ms, tuple(p), tuple(v)))
             self._log_state_sent(t_ms, t_send_ns)
             if self._rate_due(k, self.stream_rate_hz(MSG_ID_ATTITUDE)):
-                roll, pitch, yaw = frames.quat_to_euler(q)
+                roll, pitch, yaw = rotation.quat_to_euler(q)
                 w = self.state[dynamics.OMEGA]
                 self.ep.send(Attitude(t_ms, roll, pitch, yaw, tuple(w)))
             self.counters.telemetry_sent += 1
@@ -547,7 +547,7 @@ class VehicleServer:
         self.ep.send(StatusText(severity, text[:50]))
 
     def _yaw(self) -> float:
-        return frames.quat_to_euler(self.state[dynamics.QUAT])[2]
+        return rotation.quat_to_euler(self.state[dynamics.QUAT])[2]
 
     def _inside_fence(self, p_ned: np.ndarray) -> np.ndarray:
         """The nearest point inside the geofence (a hold outside it would be a trap)."""
@@ -577,7 +577,7 @@ class VehicleServer:
             return self._hold_q, self._hold_thrust
         if mode is Mode.LAND:
             return self._land()
-        return tuple(frames.euler_to_quat(0.0, 0.0, self._yaw())), 0.0
+        return tuple(rotation.euler_to_quat(0.0, 0.0, self._yaw())), 0.0
 
     def _hold(self, target_ned: np.ndarray) -> tuple[tuple[float, ...], float]:
         s = self.state
