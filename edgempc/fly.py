@@ -361,9 +361,16 @@ def _after_the_edge(
             f"left to its failsafe (hold, land, disarm: waiting up to {landing_bound_s:.0f} s)"
         )
     seen = len(tee.failsafe)  # the transitions from here on are the failsafe's answer
+    # Worth waiting for: an edge that died, or a failsafe that holds or lands the vehicle. An
+    # edge that ended on purpose left it disarmed (it exits at once) or to a ground station.
+    last = tee.failsafe[-1].split("->")[-1] if tee.failsafe else ""
+    wait_s = landing_bound_s if died or last in ("HOLD", "LAND", "LANDED") else 2.0
     with contextlib.suppress(ProcessLookupError):
         vehicle.send_signal(signal.SIGUSR1)
-    if _wait_any({"vehicle": vehicle}, landing_bound_s) is None:
+    if _wait_any({"vehicle": vehicle}, wait_s) is None and not died and wait_s < landing_bound_s:
+        _stop(vehicle)  # flying under a ground station's command: the simulation ends here
+        return edge_rc
+    if vehicle.returncode is None:
         say(
             f"the vehicle did not land and disarm within {landing_bound_s:.0f} s of the edge's "
             "end: stopping it"

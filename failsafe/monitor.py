@@ -16,9 +16,10 @@ second copy of the numbers.
            edge's over handback_s)
     HOLD -held for hold_timeout_s-> LAND -touchdown-> LANDED -> disarmed by the vehicle
 
-The hold timer belongs to an episode, not to one HOLD: a HOLD that follows an EDGE stint
-shorter than hold_timeout_s goes on counting from where the last one stopped, so a vehicle that
-flaps between HOLD and EDGE still lands once it has held for hold_timeout_s in all.
+The hold timer does not restart on a flap: a HOLD that begins within flap_window_s of the last
+hand-back goes on counting from where that HOLD stopped, so a vehicle that flaps between HOLD
+and EDGE still lands once it has held for hold_timeout_s in all. An EDGE stint longer than that
+(the edge kept the vehicle once it had it) starts the count afresh.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ class FailsafeConfig:
     geofence_max_alt_m: float = 15.0  # height above home; above it -> HOLD
     # HOLD -> EDGE only if the edge's command, flown from here for this long, stays inside.
     fence_lookahead_s: float = 1.0
+    # A HOLD this soon after a hand-back is the same HOLD again: its timer counts on.
+    flap_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         check_range("link_timeout_s", self.link_timeout_s, 0.02, 10.0, "s")
@@ -69,6 +72,7 @@ class FailsafeConfig:
         check_range("geofence_radius_m", self.geofence_radius_m, 1.0, 10_000.0, "m")
         check_range("geofence_max_alt_m", self.geofence_max_alt_m, 0.5, 10_000.0, "m")
         check_range("fence_lookahead_s", self.fence_lookahead_s, 0.0, 10.0, "s")
+        check_range("flap_window_s", self.flap_window_s, 0.0, 600.0, "s")
 
     @property
     def geofence(self) -> Geofence:
@@ -81,7 +85,7 @@ class FailsafeState:
     since_s: float = 0.0  # vehicle time the current mode began
     last_cmd_s: float | None = None  # vehicle time of the last valid edge command
     stream_start_s: float | None = None  # start of the current unbroken valid command stream
-    held_s: float = 0.0  # time held in the earlier HOLDs of this episode (see the module doc)
+    held_s: float = 0.0  # time held in the HOLDs this one flapped on from (see the module doc)
     last_invalid_s: float | None = None  # in HOLD: the last step an edge command was refused
 
 
@@ -131,7 +135,7 @@ def evaluate(
             if cause is not None:
                 if inp.landed:
                     return go(Mode.IDLE, f"{cause}, on the ground")
-                if inp.t_s - s.since_s >= cfg.hold_timeout_s:  # flew long enough: a new episode
+                if inp.t_s - s.since_s >= cfg.flap_window_s:  # not a flap: a fresh hold timer
                     s = replace(s, held_s=0.0)
                 return go(Mode.HOLD, cause)
         case Mode.HOLD:

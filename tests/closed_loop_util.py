@@ -17,6 +17,16 @@ def write_mission(path: Path, **keys) -> str:
     return str(path)
 
 
+def wait_for_line(path: Path, pattern: str, timeout_s: float = 60.0) -> None:
+    """Until a line of the (growing) file matches: an event in a child's log, not a sleep."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if path.exists() and re.search(pattern, path.read_text(errors="replace")):
+            return
+        time.sleep(0.02)
+    raise TimeoutError(f"{path.name}: no line matching {pattern!r} within {timeout_s} s")
+
+
 class Pair:
     """An edge and a vehicle process on a free UDP port, both logging into `out`."""
 

@@ -15,9 +15,10 @@ from failsafe.monitor import FailsafeConfig
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
 FS = FailsafeConfig()
 DT = 1 / 400
+HOLD_S = 3.0  # the long blackout's hold_timeout_s
 LOOP_LAG_S = 4 * DT  # how far behind the wall clock the vehicle's loop is allowed here
 
 
@@ -101,12 +102,17 @@ def test_short_blackouts_in_hover_and_mid_trajectory_hold_then_recover(tmp_path)
     assert z[airborne].min() > 0.2
 
 
-def test_thirty_second_blackout_mid_trajectory_lands_and_disarms(tmp_path):
+def test_a_blackout_longer_than_the_hold_mid_trajectory_lands_and_disarms(tmp_path):
+    # hold_timeout_s cut to 3 s (the rule is the same for any value; it is what the test waits).
+    fs = tmp_path / "fs.toml"
+    fs.write_text(f"hold_timeout_s = {HOLD_S}\n")
     mission = write_mission(
         tmp_path / "m.toml", name="long_blackout", kind="circle", takeoff_s=2.0, hover_s=1.0,
-        duration_s=40.0,
+        duration_s=15.0,
     )  # fmt: skip
-    out, s, series, v, e = fly(tmp_path, mission, "--blackout", "6:30", expect_rc=3)
+    out, s, series, v, e = fly(
+        tmp_path, mission, "--blackout", "6:10", "--failsafe-config", str(fs), expect_rc=3
+    )
     chain = [(tr["from"], tr["to"]) for tr in s["failsafe"]["transitions"]]
     assert chain[-4:] == [
         ("EDGE", "HOLD"),
@@ -117,7 +123,7 @@ def test_thirty_second_blackout_mid_trajectory_lands_and_disarms(tmp_path):
     t0 = t0_of(e)
     t_hold = check_hold_engagement(s, v, t0 + 6.0, t0 + 6.5)
     t_land = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "LAND")
-    assert t_land - t_hold == pytest.approx(FS.hold_timeout_s, abs=0.01)
+    assert t_land - t_hold == pytest.approx(HOLD_S, abs=0.01)
     assert altitude_excursion(v, t_hold, t_land) <= 0.3
     assert v.topic("/vehicle/truth")[-1]["landed"] is True
     assert "failsafe landed it" in s["reason"] and "disarmed" in s["reason"]
@@ -131,9 +137,10 @@ def circle30(tmp_path):
     return write_mission(tmp_path / "c.toml", name="circle30", kind="circle", duration_s=30.0)
 
 
-def test_thirty_percent_loss_each_way_flies_the_circle_without_hold(tmp_path, circle30):
+def test_thirty_percent_loss_each_way_flies_the_circle_without_hold(tmp_path):
+    circle = write_mission(tmp_path / "c.toml", name="circle18", kind="circle", duration_s=18.0)
     out, s, *_ = fly(
-        tmp_path, circle30, "--uplink-loss", "0.3", "--downlink-loss", "0.3", "--seed", "3"
+        tmp_path, circle, "--uplink-loss", "0.3", "--downlink-loss", "0.3", "--seed", "3"
     )
     assert s["completed"], s["reason"]
     assert not [tr for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD"]

@@ -207,7 +207,7 @@ def test_no_hand_back_while_the_command_would_leave_the_fence_then_land():
 def test_the_hold_timer_runs_on_across_flaps():
     """Blackouts of 0.8 s every 1.8 s: each HOLD hands back, but the holds add up to a landing
     after hold_timeout_s of holding in all, not never."""
-    cfg = FailsafeConfig(hold_timeout_s=2.0)
+    cfg = FailsafeConfig(hold_timeout_s=2.0)  # EDGE stints of ~0.75 s: within flap_window_s
     s = in_edge(t=1.0)
     t, modes = 1.0, []
     for _ in range(10):
@@ -223,12 +223,12 @@ def test_the_hold_timer_runs_on_across_flaps():
     assert 3 <= n_holds <= 6, modes  # each HOLD held ~0.55 s + recover_s: about 2 s in 3-4
 
 
-def test_a_long_edge_stint_starts_a_new_hold_episode():
-    cfg = FailsafeConfig(hold_timeout_s=2.0)
+def test_an_edge_stint_longer_than_the_flap_window_starts_a_fresh_hold_timer():
+    cfg = FailsafeConfig(hold_timeout_s=2.0, flap_window_s=2.0)
     s = hold_at(5.0)
     s, trs = stream(s, 6.5, 7.05, cfg)  # held 1.5 s, then the hand-back
     assert s.mode is Mode.EDGE
-    s, _ = stream(s, 7.06, 9.5, cfg)  # ~2.5 s in EDGE >= hold_timeout_s
+    s, _ = stream(s, 7.06, 9.5, cfg)  # ~2.5 s in EDGE >= flap_window_s
     s, tr = run(s, cfg, t_s=9.5 + cfg.link_timeout_s + DT)
     assert s.mode is Mode.HOLD and s.held_s == 0.0
     s, tr = run(s, cfg, t_s=9.5 + cfg.link_timeout_s + 1.5)

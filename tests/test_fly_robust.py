@@ -126,7 +126,8 @@ def test_a_full_disk_cuts_the_logs_not_the_flight(tmp_path, mission, lockstep):
             timeout=120,
         )
         assert rep.returncode == EXIT_OUTPUT, rep.stderr[-3000:]
-        lines = rep.stderr.strip().splitlines()
+        # One line on what could not be written, beside the reader's notes of the cut logs.
+        lines = [x for x in rep.stderr.strip().splitlines() if "is truncated" not in x]
         assert len(lines) == 1 and "could not write summary.json" in lines[0], rep.stderr
         assert "Traceback" not in rep.stderr
         assert not (out / "summary.json").exists()

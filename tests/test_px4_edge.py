@@ -5,16 +5,15 @@ import json
 import re
 import subprocess
 import sys
-import time
 
 import pytest
 
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import MAV_CMD_DO_SET_MODE, CommandLong
 from runlog.reader import read_log
-from tests.closed_loop_util import write_mission
+from tests.closed_loop_util import wait_for_line, write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
 
 
 def test_ground_station_takes_over_and_the_edge_stops_cleanly(tmp_path):
@@ -22,18 +21,22 @@ def test_ground_station_takes_over_and_the_edge_stops_cleanly(tmp_path):
     ctrl = tmp_path / "c.toml"
     ctrl.write_text("offboard_wait_s = 1.0\n")
     out = tmp_path / "run"
-    fly = subprocess.Popen(
-        [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission,
-         "--controller-config", str(ctrl)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    time.sleep(9.0)  # airborne, on the trajectory
-    port = int(re.search(r"local UDP port (\d+)", (out / "vehicle.log").read_text()).group(1))
-    gcs = MavEndpoint.connect(f"udpout:127.0.0.1:{port}", 254, 190)
-    loiter = (1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0)  # custom mode AUTO.LOITER
-    gcs.send(CommandLong(MAV_CMD_DO_SET_MODE, loiter))
-    _, err = fly.communicate(timeout=60)
-    gcs.close()
+    log = tmp_path / "fly.log"
+    with log.open("w") as stderr:
+        fly = subprocess.Popen(
+            [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission,
+             "--controller-config", str(ctrl)],
+            stdout=subprocess.DEVNULL, stderr=stderr, text=True,
+        )  # fmt: skip
+        wait_for_line(log, r"edge: t=.* trajectory")  # airborne, on the trajectory
+        port = int(re.search(r"local UDP port (\d+)", (out / "vehicle.log").read_text()).group(1))
+        # QGroundControl's ids, which the vehicle takes commands from (configs/vehicle.toml).
+        gcs = MavEndpoint.connect(f"udpout:127.0.0.1:{port}", 255, 190)
+        loiter = (1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0)  # custom mode AUTO.LOITER
+        gcs.send(CommandLong(MAV_CMD_DO_SET_MODE, loiter))
+        fly.wait(timeout=60)
+        gcs.close()
+    err = log.read_text()
     assert fly.returncode == 3, err[-2000:]
     assert "edge: vehicle in OFFBOARD" in err
     s = json.loads((out / "summary.json").read_text())

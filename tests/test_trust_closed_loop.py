@@ -6,10 +6,6 @@ wall-clock timing), so the pair costs the time of the longer one.
 
 from __future__ import annotations
 
-import re
-import time
-from pathlib import Path
-
 import pytest
 
 from edgempc.report import write_report
@@ -17,20 +13,11 @@ from mavlink_bridge import messages as mm
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import ARM_DISARM_FORCE_MAGIC, CommandLong, ParamSet
 from runlog.reader import read_log
-from tests.closed_loop_util import Pair, write_mission
+from tests.closed_loop_util import Pair, wait_for_line, write_mission
 from vehicle_sim import px4
 
 pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
 STRANGER = (42, 1)
-
-
-def wait_for_line(path: Path, pattern: str, timeout_s: float = 60.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if path.exists() and re.search(pattern, path.read_text()):
-            return
-        time.sleep(0.02)
-    raise TimeoutError(f"{path.name}: no line matching {pattern!r} within {timeout_s} s")
 
 
 @pytest.fixture(scope="module")

@@ -95,6 +95,7 @@ PARAMS: tuple[Param, ...] = (
     Param("GF_MAX_HOR_DIST", REAL, *_fs("geofence_radius_m"), "geofence radius, m"),
     Param("GF_MAX_VER_DIST", REAL, *_fs("geofence_max_alt_m"), "geofence height, m"),
     Param("FS_FENCE_LOOK_S", REAL, *_fs("fence_lookahead_s"), "hand-back fence look-ahead, s"),
+    Param("FS_FLAP_WIN_S", REAL, *_fs("flap_window_s"), "re-HOLD within: timer runs on, s"),
     Param("MIS_TAKEOFF_ALT", REAL, *_veh("takeoff_alt_m"), "default take-off height, m"),
     Param("MPC_TKO_SPEED", REAL, *_veh("takeoff_speed_mps"), "take-off climb rate, m/s"),
     Param("MPC_LAND_SPEED", REAL, *_hold("land_speed_mps"), "onboard land speed, m/s"),

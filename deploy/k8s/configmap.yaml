@@ -78,8 +78,8 @@ data:
     att_std_rad = 0.0
   failsafe.toml: |
     # Onboard failsafe (failsafe/monitor.py). EDGE -> HOLD after link_timeout_s without a valid
-    # command; HOLD -> LAND after hold_timeout_s held in all (a HOLD that follows a short EDGE stint
-    # counts on); HOLD -> EDGE after recover_s of valid commands since the HOLD began, and only if
+    # command; HOLD -> LAND after hold_timeout_s held (a HOLD within flap_window_s of the last
+    # hand-back counts on from it); HOLD -> EDGE after recover_s of valid commands since the HOLD began, and only if
     # the edge's command would not leave the geofence within fence_lookahead_s.
     link_timeout_s = 0.25
     hold_timeout_s = 10.0
