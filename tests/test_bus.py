@@ -27,6 +27,8 @@ from edgempc.record import Recorder, main_record
 from edgempc.watch import Watcher, main_watch, render
 from runlog.reader import read_log
 
+pytestmark = pytest.mark.realtime
+
 VID = "uav1"
 
 

@@ -16,7 +16,7 @@ from edgempc.replay import edge_log, resolve
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = pytest.mark.realtime
 PY = [sys.executable, "-m", "edgempc.cli"]
 
 

@@ -11,6 +11,8 @@ import pytest
 
 from runlog.writer import McapLog
 
+pytestmark = pytest.mark.realtime
+
 PY = [sys.executable, "-m", "edgempc.cli"]
 # The tests run in a scratch folder (short, relative names in the messages): the package from here.
 ENV = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}

@@ -8,7 +8,7 @@ import pytest
 
 from runlog.reader import read_log
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = pytest.mark.realtime
 
 
 def fly(tmp_path, *args, timeout=180):

@@ -168,6 +168,7 @@ def test_signing_key_is_mounted_owner_only_and_pods_run_as_non_root():
         assert pod["securityContext"]["fsGroup"] == pod["securityContext"]["runAsUser"]
 
 
+@pytest.mark.realtime
 def test_the_init_copy_gives_a_key_file_load_key_accepts(tmp_path):
     """What the init container does, run here: a group-readable copy (as kubelet makes it with
     fsGroup) is refused; `install -m 0400` of it is accepted."""
@@ -231,6 +232,7 @@ def test_dockerfile_structure(path):
 
 
 @pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+@pytest.mark.realtime
 def test_dockerfile_passes_hadolint(path):
     exe = _hadolint()
     if exe is None:
@@ -239,6 +241,7 @@ def test_dockerfile_passes_hadolint(path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+@pytest.mark.realtime
 def test_dockerfiles_copy_every_package_the_project_installs():
     with (ROOT / "pyproject.toml").open("rb") as fh:
         packages = tomllib.load(fh)["tool"]["setuptools"]["packages"]
@@ -251,6 +254,7 @@ def test_dockerfiles_copy_every_package_the_project_installs():
             assert f"!{pkg}/" in ignore, f"{path.name}.dockerignore excludes {pkg}"
 
 
+@pytest.mark.realtime
 def test_vehicle_entrypoint_resolves_once_and_passes_the_args(tmp_path):
     """Run the entrypoint with a stand-in `edgempc` on PATH: it resolves EDGE_HOST to an IP."""
     fake = tmp_path / "edgempc"
@@ -281,7 +285,7 @@ def test_readme_says_what_was_run_here():
     assert text.startswith("#")
 
 
-@pytest.mark.closed_loop
+@pytest.mark.realtime
 def test_the_pods_command_lines_fly_here(tmp_path):
     """edge-vehicle-1 and vehicle-sim-1 without containers: the ConfigMap's files, the init
     container's key copy, the containers' args (paths and port remapped, a short mission), the

@@ -19,6 +19,7 @@ def _pair() -> tuple[MavEndpoint, MavEndpoint]:
     return MavEndpoint(a, 1, 1), MavEndpoint(b, 255, 190)
 
 
+@pytest.mark.realtime
 def test_a_spinning_poll_gets_what_arrives_while_it_spins_and_works_in_between():
     rx, tx = _pair()
     work = []

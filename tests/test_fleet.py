@@ -61,6 +61,7 @@ def test_per_vehicle_configs_load_with_their_ids(tmp_path):
         assert ctrl.mpc == controller_config().mpc and ctrl.rate_hz == controller_config().rate_hz
 
 
+@pytest.mark.realtime
 def test_free_udp_ports_are_distinct():
     ports = free_udp_ports(8)
     assert len(set(ports)) == 8
@@ -94,7 +95,7 @@ def test_fly_flags_reach_the_fleets_edges_and_vehicles(tmp_path):
     assert veh == ["--failsafe-config", "f.toml", "--signing-key", str(key)]
 
 
-@pytest.mark.closed_loop
+@pytest.mark.realtime
 def test_two_vehicle_fleet_flies_with_distinct_sysids(tmp_path):
     mission = tmp_path / "short.toml"
     mission.write_text(SHORT)

@@ -24,7 +24,7 @@ from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 from tests.full_disk import small_tmpfs
 
-pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
+pytestmark = pytest.mark.realtime
 HOLD_TIMEOUT_S = 1.0  # a short onboard hold, so that a dead edge's landing takes seconds
 
 

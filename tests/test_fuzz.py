@@ -14,7 +14,7 @@ from mavlink_bridge.messages import SetAttitudeTarget
 from runlog.reader import read_log
 from tests.closed_loop_util import Pair, write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = pytest.mark.realtime
 N_DATAGRAMS = 100_000
 
 

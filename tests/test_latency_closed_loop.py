@@ -15,7 +15,7 @@ from edgempc import figures
 from edgempc.report import summarise
 from runlog.reader import read_log
 
-pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
+pytestmark = pytest.mark.realtime
 
 SHORT = """name = "short"
 kind = "circle"

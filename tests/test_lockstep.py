@@ -10,7 +10,7 @@ import pytest
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = pytest.mark.realtime
 PY = [sys.executable, "-m", "edgempc.cli"]
 HARD = ["--uplink-delay-ms", "20", "--uplink-jitter-ms", "5", "--downlink-delay-ms", "30"]
 HARD += ["--uplink-loss", "0.1", "--sensor-noise", "on", "--seed", "11"]

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.realtime
+
 try:
     from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync

@@ -13,7 +13,7 @@ from mavlink_bridge.messages import MAV_CMD_DO_SET_MODE, CommandLong
 from runlog.reader import read_log
 from tests.closed_loop_util import wait_for_line, write_mission
 
-pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
+pytestmark = pytest.mark.realtime
 
 
 def test_ground_station_takes_over_and_the_edge_stops_cleanly(tmp_path):

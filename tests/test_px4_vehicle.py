@@ -33,6 +33,8 @@ from vehicle_sim.params_protocol import PARAMS, Settings
 from vehicle_sim.server import VehicleServer
 from vehicle_sim.settings import VehicleConfig
 
+pytestmark = pytest.mark.realtime
+
 NAN = float("nan")
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 

@@ -12,7 +12,7 @@ from edgempc.settings_io import controller_config
 from runlog.reader import LogError, read_log
 from tests.closed_loop_util import write_mission
 
-pytestmark = pytest.mark.closed_loop
+pytestmark = pytest.mark.realtime
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,7 @@ def test_an_owner_that_never_waits_loses_nothing(tmp_path):
     assert _indices(tmp_path / "busy.mcap") == list(range(2000))
 
 
+@pytest.mark.realtime
 def test_the_lag_is_bounded_when_the_owner_never_waits(tmp_path):
     """The owner never calls set_idle(True): the thread still writes and closes a chunk every
     flush_s, so a reader of the unfinished file (as after a SIGKILL) sees the messages."""
@@ -41,6 +42,7 @@ def test_the_lag_is_bounded_when_the_owner_never_waits(tmp_path):
     assert seen == list(range(300))
 
 
+@pytest.mark.realtime
 def test_an_idle_owner_has_its_queue_written_while_it_waits(tmp_path):
     log = McapLog(tmp_path / "idle.mcap", flush_s=10.0)
     _log_many(log, 500)

@@ -102,6 +102,7 @@ def drain(ep, seconds):
     return out
 
 
+@pytest.mark.realtime
 def test_over_udp_only_signed_commands_are_flown(signed_vehicle):
     server, gcs = signed_vehicle
     drain(gcs, 0.3)  # the vehicle's telemetry (signed) reaches us; it now knows our address

@@ -16,7 +16,7 @@ from runlog.reader import read_log
 from tests.closed_loop_util import Pair, wait_for_line, write_mission
 from vehicle_sim import px4
 
-pytestmark = [pytest.mark.closed_loop, pytest.mark.realtime]
+pytestmark = pytest.mark.realtime
 STRANGER = (42, 1)
 
 

@@ -25,6 +25,8 @@ from mavlink_bridge.messages import (
 from vehicle_sim.server import MODE_NUMBER, VehicleServer
 from vehicle_sim.settings import VehicleConfig
 
+pytestmark = pytest.mark.realtime
+
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 
 
