@@ -12,7 +12,7 @@ import pytest
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.messages import SetAttitudeTarget
 from runlog.reader import read_log
-from tests.closed_loop_util import Pair, write_mission
+from tests.closed_loop_util import Pair, wait_for_line, write_mission
 
 pytestmark = pytest.mark.realtime
 N_DATAGRAMS = 100_000
@@ -58,7 +58,7 @@ def test_flood_of_hostile_datagrams_while_hovering(tmp_path):
     )
     pair = Pair(tmp_path / "run", mission)
     port = pair.vehicle_port()
-    time.sleep(6.0)  # warm-up and take-off: now hovering at 1 m
+    wait_for_line(tmp_path / "run" / "edge.log", r"edge: t=.* hover")  # at 1 m, hovering
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.monotonic()
     sent = 0
