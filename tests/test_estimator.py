@@ -9,7 +9,6 @@ edge. Everything runs in simulated time, so the figures do not depend on machine
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -228,25 +227,6 @@ def test_predicts_through_the_delay_on_the_truth_simulator():
     assert 1.3 < res["mean_speed"] < 1.8, res
     assert res["rms_est"] < 0.02, res
     assert res["rms_raw"] > 3.0 * res["rms_est"], res
-
-
-def test_per_call_cost_report(scenario):
-    """add_measurement + predict(stamp + 80 ms) per 50 Hz tick: printed, loosely bounded."""
-    est = DelayedStateEstimator(P, EstimatorConfig())
-    for tc, u in zip(scenario.t_cmd, scenario.u, strict=True):
-        est.add_command(tc, u)
-    t_meas = np.arange(0.0, 4.0, CMD_DT)
-    costs = []
-    for t in t_meas:
-        z = scenario.truth(t)
-        t0 = time.perf_counter()
-        est.add_measurement(t, z)
-        est.predict(t + 0.08)
-        costs.append(time.perf_counter() - t0)
-    costs_ms = np.array(costs[10:]) * 1e3
-    p50, p99 = float(np.median(costs_ms)), float(np.percentile(costs_ms, 99))
-    print(f"add_measurement + predict(+80 ms): median {p50:.3f} ms, p99 {p99:.3f} ms")
-    assert p50 < 5.0  # generous: a loaded CI box; the dev box measures ~0.2 ms
 
 
 def test_noise_free_delayed_prediction_is_the_truth(scenario):

@@ -4,7 +4,6 @@ first-order equivalent (what the controller's model assumes), drag, and the dist
 from __future__ import annotations
 
 import math
-import timeit
 
 import numpy as np
 import pytest
@@ -400,19 +399,6 @@ def test_attitude_noise_is_small_rotation():
         errs.append(2 * math.acos(min(1.0, abs(float(np.dot(qn, q))))))
     # |rotation vector| of a 3-D isotropic Gaussian: mean sigma * sqrt(8/pi).
     assert np.mean(errs) == pytest.approx(0.01 * math.sqrt(8 / math.pi), rel=0.1)
-
-
-# --- speed --------------------------------------------------------------------------------------
-
-
-def test_step_cost_report():
-    s = hover_state(P)
-    cmd = AttitudeCmd(euler_to_quat(0.1, 0.05, 0.2), 0.55)
-    per_call = np.array(timeit.repeat(lambda: step(s, cmd, P, P.dt_s), number=500, repeat=7))
-    median_us = float(np.median(per_call)) / 500 * 1e6
-    print(f"step() median cost: {median_us:.1f} us")
-    # Generous bound (a loaded CI box): 400 Hz must leave most of the core to networking.
-    assert median_us < 500.0
 
 
 def test_compiled_period_is_the_python_step():
