@@ -135,7 +135,7 @@ def run_closed_loop(
     mpc.warmup()
     period = settings.period_s
     steps = round(seconds / period)
-    offsets = settings.dt_pred_s * np.arange(1, settings.horizon + 1)
+    offsets = settings.reference_offsets_s()
     x0 = np.zeros(NX)
     x0[0:3] = mission.hover_m
     plant.reset(x0)

@@ -110,6 +110,10 @@ class MpcSettings:
         """The control period used for shifting, s."""
         return self.dt_pred_s if self.control_period_s is None else self.control_period_s
 
+    def reference_offsets_s(self) -> np.ndarray:
+        """Times of the reference rows x_1..x_N after the state x0 stands for, s (one per stage)."""
+        return self.dt_pred_s * np.arange(1, self.horizon + 1)
+
 
 def _check_weights(name: str, values, n: int) -> None:
     arr = np.asarray(values, dtype=float)

@@ -60,7 +60,7 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
     mpc = Mpc(cfg.model, dataclasses.replace(cfg.mpc, deadline_s=None))
     same = cfg == logged_cfg
     mpc.warmup()
-    offsets = cfg.mpc.dt_pred_s * np.arange(1, cfg.mpc.horizon + 1)
+    offsets = cfg.mpc.reference_offsets_s()
     logged, new, fallbacks = [], [], 0
     for c in log.topic("/edge/command"):
         t_state_s = c["time_boot_ms"] / 1000.0

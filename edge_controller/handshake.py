@@ -1,0 +1,187 @@
+"""The PX4 handshake around a flight: wait for the vehicle, sync clocks, arm, request OFFBOARD
+(after a pre-stream of idle setpoints), and at the end settle on the ground and disarm.
+
+Deadlines are on the injected clock (`clock()`: CLOCK_MONOTONIC ns by default); waiting itself
+is the inbox's poll on the endpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+
+from edge_controller.clock_sync import ClockSync
+from edge_controller.measurement import VehicleInbox
+from edge_controller.settings import ControllerConfig
+from geometry import rotation
+from mavlink_bridge.endpoint import MavEndpoint
+from mavlink_bridge.messages import (
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_MAIN_MODE_OFFBOARD,
+    CommandLong,
+    MavResult,
+    SetAttitudeTarget,
+)
+
+# In lockstep the motors idle on the ground this long in vehicle time (else on our clock), s.
+SETTLE_S = 0.3
+
+
+class EdgeError(RuntimeError):
+    """The edge cannot fly: no vehicle, no clock sync, arming refused... (message says which)."""
+
+
+class Handshake:
+    def __init__(
+        self,
+        cfg: ControllerConfig,
+        ep: MavEndpoint,
+        inbox: VehicleInbox,
+        sync: ClockSync,
+        stop: threading.Event,
+        lockstep: bool,
+        progress: Callable[[str], None],
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.cfg, self.ep, self.inbox, self.sync, self.progress = cfg, ep, inbox, sync, progress
+        self.stop, self.lockstep, self.clock = stop, lockstep, clock
+        self.period_ns = int(round(1e9 / cfg.rate_hz))
+        self.armed_ns: int | None = None  # when our arm command was accepted
+
+    def connect(self) -> None:
+        """Heard, clock-synced and with a full state: ready to arm."""
+        inbox = self.inbox
+        self.wait_for(
+            "HEARTBEAT", lambda: inbox.heartbeat is not None, self.cfg.heartbeat_timeout_s
+        )
+        self.sync_clock()
+        self.wait_for(
+            "LOCAL_POSITION_NED and ATTITUDE",
+            lambda: inbox.pos is not None and inbox.att is not None,
+            3.0,
+        )
+
+    def arm_and_offboard(self) -> None:
+        self.command(
+            MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming", armed_after=True
+        )
+        self.armed_ns = self.clock()
+        self.request_offboard()
+
+    def wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
+        deadline = self.clock() + int(timeout_s * 1e9)
+        while not ready():
+            if self.stop.is_set():
+                raise EdgeError(f"stopped while waiting for {what}")
+            if self.clock() > deadline:
+                problem = self.ep.signing_problem()  # a key mismatch looks like silence
+                raise EdgeError(
+                    f"no {what} from system {self.cfg.target_system} within {timeout_s} s"
+                    + (f": signing mismatch: {problem}" if problem else "")
+                )
+            self.inbox.pump(0.05)
+
+    def sync_clock(self) -> None:
+        for _ in range(10):
+            self.ep.send(self.sync.request(self.clock()))
+            self.inbox.pump_until(self.clock() + 20_000_000, self.stop.is_set)
+        self.wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)
+
+    def command(
+        self,
+        command: int,
+        params: tuple[float, ...],
+        what: str,
+        tries: int = 5,
+        armed_after: bool | None = None,
+    ) -> None:
+        """COMMAND_LONG until its ACK. With `armed_after`, a HEARTBEAT sent after the first try
+        that shows that armed state counts as done too: on a lossy link every ACK can be lost
+        while the command itself got through (30 % loss each way: 3 % of 5-try arm/disarms)."""
+        inbox = self.inbox
+        msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
+        t_first_ns = self.clock()
+        for attempt in range(tries):
+            inbox.acks.clear()
+            self.ep.send(dataclasses.replace(msg, confirmation=attempt))
+            deadline = self.clock() + 500_000_000
+            while self.clock() < deadline and not self.stop.is_set():
+                inbox.pump(0.05)
+                if (
+                    armed_after is not None
+                    and inbox.heartbeat_rx_ns > t_first_ns
+                    and inbox.heartbeat.armed == armed_after
+                ):
+                    return
+                for ack in inbox.acks:
+                    if ack.command != command:
+                        continue
+                    if ack.result == MavResult.ACCEPTED:
+                        return
+                    raise EdgeError(f"{what} refused by the vehicle: {MavResult(ack.result).name}")
+        problem = self.ep.signing_problem()  # e.g. the vehicle refuses our unsigned commands
+        hint = f": signing mismatch: {problem}" if problem else ""
+        raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries{hint}")
+
+    def _idle(self, stamp_ms: int) -> None:
+        """Motors to idle, level, at our heading."""
+        level_q = tuple(rotation.euler_to_quat(0.0, 0.0, self.cfg.yaw_ned_rad))
+        self.ep.send(
+            SetAttitudeTarget(
+                stamp_ms,
+                level_q,
+                0.0,
+                target_system=self.cfg.target_system,
+                target_component=self.cfg.target_component,
+            )
+        )
+
+    def request_offboard(self) -> None:
+        """The PX4 offboard handshake: stream idle setpoints first, then ask for OFFBOARD with
+        DO_SET_MODE and wait for its ACK. A vehicle that flies edge commands without it (ours
+        does, for the sender it knows) accepts the request all the same."""
+        if self.lockstep:
+            return  # in lockstep nothing streams on the wall clock
+        end = self.clock() + int(self.cfg.offboard_prestream_s * 1e9)
+        while self.clock() < end and not self.stop.is_set():
+            self._idle(self.inbox.pos.msg.time_boot_ms)
+            self.inbox.pump_until(self.clock() + self.period_ns, self.stop.is_set)
+        params = (
+            float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(PX4_MAIN_MODE_OFFBOARD),
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+        self.command(MAV_CMD_DO_SET_MODE, params, "OFFBOARD mode")
+        self.progress("edge: vehicle in OFFBOARD")
+
+    def settle_and_disarm(self) -> None:
+        """Motors to idle on the ground for SETTLE_S, then disarm (the vehicle refuses a disarm
+        in the air). In lockstep the settling is counted in the vehicle's states, not on our
+        clock, so that a run stays repeatable to the end."""
+        inbox = self.inbox
+        if self.lockstep:
+            first = last = inbox.pos.msg.time_boot_ms
+            self._idle(last)
+            end = self.clock() + 10_000_000_000
+            while last < first + SETTLE_S * 1000 and self.clock() < end and not self.stop.is_set():
+                inbox.pump(0.05)
+                stamp = inbox.pos.msg.time_boot_ms
+                if stamp != last and inbox.att.msg.time_boot_ms == stamp:
+                    last = stamp
+                    self._idle(stamp)
+        else:
+            end = self.clock() + int(SETTLE_S * 1e9)
+            while self.clock() < end and not self.stop.is_set():
+                self._idle(inbox.pos.msg.time_boot_ms if inbox.pos else 0)
+                inbox.pump_until(self.clock() + self.period_ns, self.stop.is_set)
+        self.command(
+            MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming", armed_after=False
+        )

@@ -1,0 +1,268 @@
+"""When the edge steps: thin loops around `ControlStep` on an injected clock.
+
+`StepRunner.run_step` is one step's whole round (bus, step, send, commit, records), the same
+for every scheduler; a scheduler only decides when to call it and with which times:
+- `RealtimeScheduler`: one step per control period on our clock, on the latest measurement;
+- `LockstepScheduler`: one step per state the vehicle sends, the vehicle waiting for our answer,
+  and the next step's work that needs no state prepared while the vehicle computes.
+A state-triggered scheduler is the realtime one's checks with the lockstep one's trigger.
+Clocks: `clock()` and `*_ns` are CLOCK_MONOTONIC ns; `t_*_vehicle_s` the vehicle's clock.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from edge_controller.clock_sync import ClockSync
+from edge_controller.handshake import Handshake
+from edge_controller.measurement import Measurement, VehicleInbox
+from edge_controller.missions import Mission, MissionConfig
+from edge_controller.settings import ControllerConfig
+from edge_controller.step import ControlStep, plan_switch
+from edge_controller.telemetry import Telemetry
+from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
+from mavlink_bridge.messages import PX4_MAIN_MODE_OFFBOARD, SetAttitudeTarget, px4_main_mode
+
+# Telemetry silent this long (CLOCK_MONOTONIC, ns) is said on stderr: far beyond a lossy link's
+# gaps at 50 Hz, short of any vehicle_lost_s.
+QUIET_NOTICE_NS = 1_000_000_000
+
+
+@dataclass
+class Flight:
+    """The mission being flown and its origin on the vehicle clock (a bus switch moves both)."""
+
+    mission: Mission
+    t0_vehicle_s: float
+
+
+class StepRunner:
+    """One control step's round trip, shared by the schedulers."""
+
+    def __init__(
+        self,
+        cfg: ControllerConfig,
+        ep: MavEndpoint,
+        inbox: VehicleInbox,
+        control: ControlStep,
+        telemetry: Telemetry,
+        result,
+        progress: Callable[[str], None],
+        clock: Callable[[], int],
+    ) -> None:
+        self.cfg, self.ep, self.inbox, self.control = cfg, ep, inbox, control
+        self.telemetry, self.result, self.progress, self.clock = telemetry, result, progress, clock
+        self.flight: Flight | None = None  # set at take-off
+        self.idle_tasks: list[Callable[[], object]] = []  # done by the endpoint while it spins
+        self._last_step_ns = 0  # how long the previous control step took, all of it
+
+    def run_step(
+        self,
+        m: Measurement,
+        t_x0_vehicle_s: float,
+        d_down_s: float,
+        send_time_vehicle: Callable[[int], float],
+    ) -> bool | None:
+        """Step on `m` for a command acting at `t_x0_vehicle_s`; `send_time_vehicle(t_send_ns)`
+        maps our send time onto the vehicle clock. True when landed, False to give up."""
+        t_step_ns = self.clock()
+        self.idle_tasks.clear()  # preparation for this step that did not get done: not needed
+        self._bus_tick(m)
+        flight, cfg = self.flight, self.cfg
+        now = self.clock()
+        out = self.control.step(m, t_x0_vehicle_s, flight.mission, flight.t0_vehicle_s)
+        if out.phase_event is not None:
+            ev = out.phase_event
+            self.progress(f"edge: t={ev['t_mission_s']:6.1f} s  {ev['phase']}")
+            self.telemetry.log("/edge/mission", ev, now)
+        if out.decision == "landed":
+            return True
+        if out.decision == "give_up":
+            return False
+        msg = SetAttitudeTarget(
+            time_boot_ms=out.time_boot_ms,
+            q_ned=tuple(out.q_ned),
+            thrust_norm=out.thrust_norm,
+            target_system=cfg.target_system,
+            target_component=cfg.target_component,
+        )
+        # Stamped before the send call: once the datagram is out this thread may wait for
+        # the GIL, and the vehicle's kernel stamp would then precede ours.
+        t_send = self.clock()
+        self.ep.send(msg)
+        self.result.commands_sent += 1
+        self.telemetry.flush_states()
+        t_apply = send_time_vehicle(t_send) + d_down_s
+        self.control.committed(
+            out, t_send, t_apply, self.ep.codec.last_seq, self._last_step_ns / 1e6
+        )
+        self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
+        self._last_step_ns = self.clock() - t_step_ns
+        return None
+
+    def _bus_tick(self, m: Measurement) -> None:
+        telemetry = self.telemetry
+        if telemetry.bus is None:
+            return
+        new = telemetry.poll_mission()
+        if new is not None:
+            self._switch_mission(new, m)
+        hb = self.inbox.heartbeat
+        status = {
+            "phase": self.control.phase,
+            "mission": self.flight.mission.config.name,
+            "commands_sent": self.result.commands_sent,
+            "armed": bool(hb and hb.armed),
+            "custom_mode": hb.custom_mode if hb else None,
+            "mpc_misses": self.control.mpc.misses,
+        }
+        telemetry.bus_tick(self.clock(), status, hb)
+
+    def _switch_mission(self, cfg: MissionConfig, m: Measurement) -> None:
+        flight = self.flight
+        switch = plan_switch(cfg, m, flight.mission, flight.t0_vehicle_s)
+        if switch.mission is None:
+            self.progress(f"edge: bus mission {cfg.name!r} ignored during take-off or landing")
+            self.telemetry.log("/edge/mission", switch.event, self.clock())
+            return
+        flight.mission, flight.t0_vehicle_s = switch.mission, switch.t0_vehicle_s
+        self.progress(f"edge: flying mission {cfg.name!r} from the bus")
+        self.telemetry.record("/edge/mission", switch.event, self.clock())
+
+
+class RealtimeScheduler:
+    """Real time: one step per control period on our clock, on the latest measurement."""
+
+    def __init__(
+        self,
+        runner: StepRunner,
+        handshake: Handshake,
+        sync: ClockSync,
+        stop: threading.Event,
+    ) -> None:
+        self.runner, self.handshake, self.sync, self.stop = runner, handshake, sync, stop
+        self.cfg, self.clock = runner.cfg, runner.clock
+        self.period_ns = int(round(1e9 / self.cfg.rate_hz))
+        self._out_of_offboard_ns = 0  # since when the vehicle's heartbeat shows another mode
+        self._quiet_said = False  # "no telemetry" said, and not yet "back"
+
+    def expected_delays_s(self) -> tuple[float, float]:
+        """(d2, d_down) the next command should expect: recent solve times, half the round trip."""
+        kept = self.sync.kept()
+        d_down = min(s.rtt_ns for s in kept) / 2e9 if kept else 0.0
+        return self.runner.control.expected_d2_s(), d_down
+
+    def run(self) -> bool:
+        cfg, runner, inbox, result = self.cfg, self.runner, self.runner.inbox, self.runner.result
+        next_tick = self.clock()
+        next_sync = next_tick
+        while not self.stop.is_set():
+            inbox.pump_until(next_tick, self.stop.is_set)
+            now = self.clock()
+            if now - next_tick > self.period_ns:  # we fell behind: skip, do not burst
+                result.overruns += 1
+                next_tick = now
+            next_tick += self.period_ns
+            if now >= next_sync:
+                runner.ep.send(self.sync.request(now))
+                next_sync = now + int(1e9 / cfg.timesync_rate_hz)
+            armed_ns, hb = self.handshake.armed_ns, inbox.heartbeat
+            hb_after_arm = armed_ns is not None and inbox.heartbeat_rx_ns > armed_ns
+            if hb_after_arm and not hb.armed:
+                # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
+                result.reason = "the vehicle disarmed (its failsafe or a ground station)"
+                return False
+            if hb_after_arm and px4_main_mode(hb.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
+                self._out_of_offboard_ns = self._out_of_offboard_ns or now
+                if now - self._out_of_offboard_ns > cfg.offboard_wait_s * 1e9:
+                    result.reason = f"the vehicle left OFFBOARD for {cfg.offboard_wait_s} s"
+                    return False
+            else:
+                self._out_of_offboard_ns = 0
+            quiet_ns = now - inbox.pos.t_rx_ns
+            self._say_quiet(quiet_ns)
+            if quiet_ns > cfg.vehicle_lost_s * 1e9:
+                result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
+                return False
+            if quiet_ns > cfg.state_timeout_s * 1e9:
+                # Flying on an old state would be worse than not flying: the vehicle holds.
+                result.stale_skips += 1
+                continue
+            if inbox.measurement is None:  # positions, but no attitude of the same stamp yet
+                continue
+            d2_s, d_down_s = self.expected_delays_s()
+            t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+            done = runner.run_step(inbox.measurement, t_x0, d_down_s, self.sync.to_vehicle_s)
+            if done is not None:
+                return done
+        return False
+
+    def _say_quiet(self, quiet_ns: int) -> None:
+        """Say when the vehicle's telemetry stops (a link outage or the vehicle gone: the same
+        silence here) and when it is back, rather than wait vehicle_lost_s without a word."""
+        if quiet_ns > QUIET_NOTICE_NS and not self._quiet_said:
+            self._quiet_said = True
+            self.runner.progress(
+                f"edge: no telemetry from the vehicle for {quiet_ns / 1e9:.1f} s (link down or "
+                f"vehicle gone); giving up after {self.cfg.vehicle_lost_s:g} s (vehicle_lost_s)"
+            )
+        elif quiet_ns < self.period_ns and self._quiet_said:
+            self._quiet_said = False
+            self.runner.progress("edge: telemetry from the vehicle is back")
+
+
+class LockstepScheduler:
+    """Lockstep: one step per state the vehicle sends; the vehicle waits for our answer before
+    it advances, and simulates the link's delays in its own time. The delays we expect are the
+    link model's (configured), not measured ones."""
+
+    def __init__(
+        self, runner: StepRunner, delays_s: tuple[float, float, float], stop: threading.Event
+    ) -> None:
+        self.runner, self.delays_s, self.stop = runner, delays_s, stop
+
+    def run(self) -> bool:
+        runner, inbox, cfg = self.runner, self.runner.inbox, self.runner.cfg
+        d1_s, d2_s, d_down_s = self.delays_s
+        last_stamp = prev_stamp = None
+        lost_ns = int(cfg.vehicle_lost_s * 1e9)
+        deadline = runner.clock() + lost_ns
+        while not self.stop.is_set():
+            inbox.pump(0.05, spin_s=LOCKSTEP_SPIN_S)
+            m = inbox.current()
+            # Stamp 0 is the vehicle's pre-flight telemetry: lockstep states start after it.
+            if m is None or m.time_boot_ms in (last_stamp, 0):
+                if runner.clock() > deadline:
+                    runner.result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
+                    return False
+                continue
+            stamp = last_stamp = m.time_boot_ms
+            deadline = runner.clock() + lost_ns
+            t_state_s = m.t_vehicle_s
+            t_x0 = t_state_s + d1_s + d2_s + d_down_s
+            t_send_v = t_state_s + d1_s + d2_s  # when the vehicle's model says we answered
+            done = runner.run_step(m, t_x0, d_down_s, lambda _t, t=t_send_v: t)
+            if done is not None:
+                return done
+            if prev_stamp is not None:
+                # The next state most likely comes one period on (the link model's d1 may
+                # jitter: then what is prepared is not used, nothing else changes).
+                self.prepare((2 * stamp - prev_stamp) / 1000.0)
+            prev_stamp = stamp
+        return False
+
+    def prepare(self, t_state_next_s: float) -> None:
+        """The next step's work that needs no state, done while the vehicle runs its period:
+        the reference and the MPC's linearisation now, the estimator's prior and gain while we
+        wait, if the state is not there first (then fusing computes them). Each is used only if
+        the next step asks for exactly what was prepared: results do not change."""
+        d1_s, d2_s, d_down_s = self.delays_s
+        runner = self.runner
+        flight = runner.flight
+        t_ref = t_state_next_s + d1_s + d2_s + d_down_s - flight.t0_vehicle_s
+        runner.control.prepare(flight.mission, t_ref)
+        if runner.cfg.estimator.enabled:
+            estimator = runner.control.estimator
+            runner.idle_tasks[:] = [lambda: estimator.prepare(t_state_next_s)]
