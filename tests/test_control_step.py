@@ -4,7 +4,9 @@ the loop through the truth model in sim time (no socket, no wall clock)."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -227,3 +229,24 @@ def test_a_whole_mission_through_the_step_alone():
     assert errors.max() < 0.04, errors.max()
     assert np.sqrt(np.mean(errors**2)) < 0.01
     assert control.mpc.failures == 0
+
+
+def _imports(path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+def test_the_step_reads_no_clock_and_the_edge_no_truth_model():
+    root = Path(__file__).resolve().parents[1]
+    step_imports = _imports(root / "edge_controller" / "step.py")
+    assert not step_imports & {"time", "socket", "threading", "mavlink_bridge.endpoint"}
+    for path in (root / "edge_controller").glob("*.py"):
+        assert not any(n.split(".")[0] == "vehicle_sim" for n in _imports(path)), path
+    for path in (root / "vehicle_sim").rglob("*.py"):
+        assert not any(n.split(".")[0] == "edge_controller" for n in _imports(path)), path
