@@ -110,14 +110,17 @@ class StepRunner:
         if new is not None:
             self._switch_mission(new, m)
         hb = self.inbox.heartbeat
-        status = {
-            "phase": self.control.phase,
-            "mission": self.flight.mission.config.name,
-            "commands_sent": self.result.commands_sent,
-            "armed": bool(hb and hb.armed),
-            "custom_mode": hb.custom_mode if hb else None,
-            "mpc_misses": self.control.mpc.misses,
-        }
+
+        def status() -> dict:  # built only when it is due (every 200 ms), not every step
+            return {
+                "phase": self.control.phase,
+                "mission": self.flight.mission.config.name,
+                "commands_sent": self.result.commands_sent,
+                "armed": bool(hb and hb.armed),
+                "custom_mode": hb.custom_mode if hb else None,
+                "mpc_misses": self.control.mpc.misses,
+            }
+
         telemetry.bus_tick(self.clock(), status, hb)
 
     def _switch_mission(self, cfg: MissionConfig, m: Measurement) -> None:

@@ -8,6 +8,8 @@ All `*_ns` stamps are this process's CLOCK_MONOTONIC.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from mavlink_bridge.messages import Heartbeat, Inbound
 from runlog.schemas import POSE_IN_FRAME
 from runlog.writer import McapLog, NullLog
@@ -91,7 +93,9 @@ class Telemetry:
                 t_send_ns,
             )
 
-    def bus_tick(self, now_ns: int, status: dict, heartbeat: Heartbeat | None) -> None:
+    def bus_tick(
+        self, now_ns: int, status: Callable[[], dict], heartbeat: Heartbeat | None
+    ) -> None:
         """Now and then: the run's settings (for a recorder that joins late), our status, and
         the vehicle's armed state and mode whenever they change."""
         bus = self.bus
@@ -105,7 +109,7 @@ class Telemetry:
                 bus.publish("mission_event", self.start_event, now_ns)
         if now_ns >= self._next_status_ns:
             self._next_status_ns = now_ns + 200_000_000
-            bus.set_status(status | {"bus": bus.stats()})
+            bus.set_status(status() | {"bus": bus.stats()})
         if heartbeat is not None:
             key = (heartbeat.armed, heartbeat.custom_mode, heartbeat.system_status)
             if key != self._last_hb_key:
