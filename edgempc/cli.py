@@ -350,7 +350,7 @@ def _vehicle(args: argparse.Namespace) -> int:
     from mavlink_bridge.link import open_link
     from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
-    from vehicle_sim.server import VehicleServer, serve
+    from vehicle_sim.realtime import VehicleServer, serve
 
     cfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
     fs_cfg = failsafe_config(args.failsafe_config)

@@ -30,7 +30,7 @@ from mavlink_bridge.messages import (
 )
 from vehicle_sim import params_protocol, px4
 from vehicle_sim.params_protocol import PARAMS, Settings
-from vehicle_sim.server import VehicleServer
+from vehicle_sim.realtime import VehicleServer
 from vehicle_sim.settings import VehicleConfig
 
 NAN = float("nan")
@@ -151,7 +151,7 @@ def test_mode_changes_show_in_the_next_heartbeat_takeoff_loiter_land(vehicle):
     states = {s.landed_state for s in of(got, ExtendedSysState)}
     assert mm.MAV_LANDED_STATE_TAKEOFF in states
     assert of(got, Heartbeat)[-1].custom_mode == px4.AUTO_LOITER
-    assert -server.state[2] == pytest.approx(1.0, abs=0.12)
+    assert -server.core.state[2] == pytest.approx(1.0, abs=0.12)
     vz = [-p.vel_ned_mps[2] for p in of(got, LocalPositionNed)]
     assert max(vz) <= VehicleConfig().takeoff_speed_mps * 1.2, "climb rate bounded"
     # A GCS asks for AUTO.LAND by DO_SET_MODE: lands on board, then disarms (as PX4).
@@ -160,7 +160,7 @@ def test_mode_changes_show_in_the_next_heartbeat_takeoff_loiter_land(vehicle):
     assert next_heartbeat(gcs, 0.2, got).custom_mode == px4.AUTO_LAND
     got = collect(gcs, 8.0, until=lambda m: isinstance(m, Heartbeat) and not m.armed)
     assert mm.MAV_LANDED_STATE_LANDING in {s.landed_state for s in of(got, ExtendedSysState)}
-    assert not server.armed and server.landed
+    assert not server.core.armed and server.core.landed
     assert any("Landed" in t.text for t in of(got, StatusText))
 
 
@@ -228,12 +228,13 @@ def test_parameters_list_read_set_and_refused_set(vehicle):
     assert pv.value == pytest.approx(0.25) and pv.param_type == mm.MAV_PARAM_TYPE_REAL32
     gcs.send(ParamSet("FS_LINK_TO_S", 0.5, mm.MAV_PARAM_TYPE_REAL32))
     pv = of(collect(gcs, 0.5, until=lambda m: isinstance(m, ParamValue)), ParamValue)[0]
-    assert pv.value == pytest.approx(0.5) and server.fs_cfg.link_timeout_s == pytest.approx(0.5)
+    assert pv.value == pytest.approx(0.5)
+    assert server.core.fs_cfg.link_timeout_s == pytest.approx(0.5)
     gcs.send(ParamSet("FS_LINK_TO_S", 50.0, mm.MAV_PARAM_TYPE_REAL32))  # out of range
     got = collect(gcs, 0.5)
     assert of(got, ParamValue)[0].value == pytest.approx(0.5), "refused: old value kept"
     assert any("FS_LINK_TO_S" in t.text and "must be in" in t.text for t in of(got, StatusText))
-    assert server.fs_cfg.link_timeout_s == pytest.approx(0.5)
+    assert server.core.fs_cfg.link_timeout_s == pytest.approx(0.5)
 
 
 def test_params_protocol_pure():
@@ -271,8 +272,8 @@ def test_offboard_needs_streaming_setpoints_and_the_stamp_rule(vehicle):
         for _ in range(10):
             client.send(own_clock)
             collect(gcs, 0.02)
-        assert server.counters.refused.get("not_offboard", 0) >= 5
-        assert server.fs.mode is Mode.IDLE and server.applied_thrust == 0.0
+        assert server.core.counters.refused.get("not_offboard", 0) >= 5
+        assert server.core.fs.mode is Mode.IDLE and server.core.applied_thrust == 0.0
         client.send(own_clock)
         ack, got = command(gcs, mm.MAV_CMD_DO_SET_MODE, 129.0, 6.0, 0.0)
         assert ack.result == MavResult.ACCEPTED
@@ -280,17 +281,18 @@ def test_offboard_needs_streaming_setpoints_and_the_stamp_rule(vehicle):
             client.send(own_clock)
             got += collect(gcs, 0.02)
         assert [h.custom_mode for h in of(got, Heartbeat)] == [px4.OFFBOARD]
-        assert server.fs.mode is Mode.EDGE and server.applied_thrust == pytest.approx(0.55)
-        assert "stale" not in server.counters.refused
+        assert server.core.fs.mode is Mode.EDGE
+        assert server.core.applied_thrust == pytest.approx(0.55)
+        assert "stale" not in server.core.counters.refused
         # The edge (vehicle-clock sender) with an old stamp is refused as stale.
-        gcs.send(SetAttitudeTarget(max(0, int(server.t_sim_s * 1000) - 1000), LEVEL, 0.5))
+        gcs.send(SetAttitudeTarget(max(0, int(server.core.t_sim_s * 1000) - 1000), LEVEL, 0.5))
         got = collect(gcs, 0.1)
-        assert server.counters.refused.get("stale", 0) == 1
+        assert server.core.counters.refused.get("stale", 0) == 1
         # The client's setpoints stop: the failsafe holds (AUTO.LOITER), as PX4 on offboard loss.
         got = collect(
             gcs, 1.0, until=lambda m: isinstance(m, Heartbeat) and m.custom_mode != px4.OFFBOARD
         )
         assert of(got, Heartbeat)[-1].custom_mode == px4.AUTO_LOITER
-        assert server.fs.mode is Mode.HOLD
+        assert server.core.fs.mode is Mode.HOLD
     finally:
         client.close()

@@ -19,7 +19,7 @@ from mavlink_bridge.messages import (
     SetAttitudeTarget,
 )
 from mavlink_bridge.signing import SigningError, SigningKey, load_key, write_key
-from vehicle_sim.server import VehicleServer
+from vehicle_sim.realtime import VehicleServer
 from vehicle_sim.settings import VehicleConfig
 
 KEY = bytes(range(32))
@@ -109,12 +109,12 @@ def test_over_udp_only_signed_commands_are_flown(signed_vehicle):
     # An unsigned arm from the same ids: refused before it reaches the command handler.
     raw = MavEndpoint(gcs.link, 255, 191)
     raw.send(arm)
-    assert not any(isinstance(m.msg, CommandAck) for m in drain(gcs, 0.3)) and not server.armed
+    assert not any(isinstance(m.msg, CommandAck) for m in drain(gcs, 0.3)) and not server.core.armed
     gcs.send(arm)
-    assert any(isinstance(m.msg, CommandAck) for m in drain(gcs, 0.5)) and server.armed
+    assert any(isinstance(m.msg, CommandAck) for m in drain(gcs, 0.5)) and server.core.armed
 
     def stamped(thrust):
-        return SetAttitudeTarget(int(server.t_sim_s * 1000), (1.0, 0.0, 0.0, 0.0), thrust)
+        return SetAttitudeTarget(int(server.core.t_sim_s * 1000), (1.0, 0.0, 0.0, 0.0), thrust)
 
     wrong = MavEndpoint(gcs.link, 255, 191, SigningKey(OTHER))
     captured = []
@@ -123,14 +123,14 @@ def test_over_udp_only_signed_commands_are_flown(signed_vehicle):
         captured.append(frame)
         gcs.link.send(frame)
         drain(gcs, 0.01)
-    applied = server.counters.commands_applied
+    applied = server.core.counters.commands_applied
     for frame in captured:  # replay the captured signed packets ...
         gcs.link.send(frame)
     for _ in range(20):  # ... and try unsigned and wrong-key ones with another thrust
         raw.send(stamped(0.45))
         wrong.send(stamped(0.45))
     got = drain(gcs, 0.3)
-    assert server.counters.commands_applied == applied
+    assert server.core.counters.commands_applied == applied
     bad = server.ep.stats.bad
     assert bad.get("replayed") == 20 and bad.get("unsigned") == 21 and bad.get("wrong_key") == 20
     echoes = [m.msg for m in got if isinstance(m.msg, AttitudeTarget)]

@@ -6,11 +6,18 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
+from failsafe.commands import attitude_refusal
 from mavlink_bridge.messages import ATTITUDE_THRUST_MASK, SetAttitudeTarget
-from vehicle_sim.server import check_attitude_command
+from vehicle_sim.inbound import attitude_command
 from vehicle_sim.settings import VehicleConfig
 
 CFG = VehicleConfig()
+
+
+def check_attitude_command(msg, cfg):
+    return attitude_refusal(attitude_command(msg), cfg.system_id, cfg.component_id)
+
+
 anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=32)
 
 

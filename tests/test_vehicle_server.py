@@ -22,8 +22,9 @@ from mavlink_bridge.messages import (
     StatusText,
     Timesync,
 )
-from vehicle_sim.server import MODE_NUMBER, VehicleServer
+from vehicle_sim.realtime import VehicleServer
 from vehicle_sim.settings import VehicleConfig
+from vehicle_sim.telemetry import MODE_NUMBER, rate_due, rates_due
 
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 
@@ -105,15 +106,15 @@ def test_arm_unsupported_and_disarm_rules(vehicle):
     assert (
         command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (1.0,) + (0.0,) * 6).result == MavResult.ACCEPTED
     )
-    assert server.armed
+    assert server.core.armed
     assert command(gcs, 31000, (0.0,) * 7).result == MavResult.UNSUPPORTED
     assert command(gcs, MAV_CMD_COMPONENT_ARM_DISARM, (0.0,) * 7).result == MavResult.ACCEPTED
-    assert not server.armed
+    assert not server.core.armed
 
 
 def fresh(server, cmd):
     """The command stamped with the vehicle's clock now, as the edge does."""
-    return dataclasses.replace(cmd, time_boot_ms=int(server.t_sim_s * 1000))
+    return dataclasses.replace(cmd, time_boot_ms=int(server.core.t_sim_s * 1000))
 
 
 def echo_after(gcs, cmd, seconds=0.3, server=None):
@@ -153,11 +154,11 @@ def test_type_mask_and_bad_numbers_are_refused_whole(vehicle):
     ]
     for msg, reason in bad:
         echo_after(gcs, good, 0.1, server)
-        before = server.counters.refused.get(reason, 0)
+        before = server.core.counters.refused.get(reason, 0)
         echo = echo_after(gcs, msg, 0.1, server)
         # Nothing of a refused command is applied: neither its thrust nor its attitude.
         assert echo.thrust_norm == pytest.approx(0.3) and echo.q_ned == pytest.approx(LEVEL)
-        assert server.counters.refused.get(reason, 0) > before, reason
+        assert server.core.counters.refused.get(reason, 0) > before, reason
 
 
 def test_link_loss_makes_the_vehicle_hold_its_altitude(start_vehicle):
@@ -168,8 +169,8 @@ def test_link_loss_makes_the_vehicle_hold_its_altitude(start_vehicle):
     while time.monotonic() < end:
         gcs.send(fresh(server, SetAttitudeTarget(0, LEVEL, 0.53)))
         collect(gcs, 0.02)
-    t_last_cmd = server.t_sim_s
-    z0 = server.state[2]
+    t_last_cmd = server.core.t_sim_s
+    z0 = server.core.state[2]
     assert z0 < -0.3, "should be airborne"
     msgs = collect(gcs, 2.5)
     texts = [m.msg.text for m in msgs if isinstance(m.msg, StatusText)]
@@ -179,21 +180,15 @@ def test_link_loss_makes_the_vehicle_hold_its_altitude(start_vehicle):
     heights = [-m.msg.pos_ned_m[2] for m in msgs if isinstance(m.msg, LocalPositionNed)]
     # Held, not fallen: the climb's momentum is braked within 0.5 m and it never drops.
     assert min(heights) > -z0 - 0.3 and max(heights) < -z0 + 0.5
-    assert server.fs.since_s - t_last_cmd <= FailsafeConfig().link_timeout_s + 0.05
+    assert server.core.fs.since_s - t_last_cmd <= FailsafeConfig().link_timeout_s + 0.05
 
 
 @pytest.mark.parametrize("rate_hz", [0.0, -1.0, 1.0, 3.0, 7.0, 50.0, 100.0, 133.0, 400.0])
 def test_rates_due_on_an_array_is_rate_due_on_each_tick(rate_hz):
-    """Lockstep asks which ticks of a period `_emit` has work on in one go (`_rates_due`);
-    it must be `_rate_due` tick by tick, rates that do not divide the physics rate included."""
-    gcs = MavEndpoint.connect("udpin:127.0.0.1:0", 255, 191)
-    ep = MavEndpoint.connect(f"udpout:127.0.0.1:{gcs.link.local_port}", 1, 1)
-    try:
-        server = VehicleServer(VehicleConfig(), FailsafeConfig(), ep)
-        ks = np.arange(1, 20_001)
-        want = [server._rate_due(int(k), rate_hz) for k in ks]
-        assert server._rates_due(ks.astype(float), rate_hz).tolist() == want
-        assert any(want) == (rate_hz > 0)
-    finally:
-        ep.close()
-        gcs.close()
+    """Lockstep asks which ticks of a period the core emits on in one go (`rates_due`); it
+    must be `rate_due` tick by tick, rates that do not divide the physics rate included."""
+    physics_hz = VehicleConfig().params.physics_rate_hz
+    ks = np.arange(1, 20_001)
+    want = [rate_due(int(k), rate_hz, physics_hz) for k in ks]
+    assert rates_due(ks.astype(float), rate_hz, physics_hz).tolist() == want
+    assert any(want) == (rate_hz > 0)

@@ -1,5 +1,5 @@
 """The vehicle against strangers and a misbehaving edge, stepped in sim time with no socket or
-clock: every message still goes through the real MAVLink codec, the server's handlers and its
+clock: every message still goes through the real MAVLink codec, the core's handlers and its
 physics, and the "edge" is a position controller flying toward a target (failsafe's own hold
 law, a stand-in for the MPC that behaves like one near a target it cannot reach)."""
 
@@ -12,8 +12,6 @@ from failsafe.hold_controller import hold_command
 from failsafe.monitor import FailsafeConfig, Mode
 from mavlink_bridge import messages as mm
 from mavlink_bridge.codec import MavCodec
-from mavlink_bridge.endpoint import MavEndpoint
-from mavlink_bridge.link import MemoryLink
 from mavlink_bridge.messages import (
     ARM_DISARM_FORCE_MAGIC,
     CommandAck,
@@ -24,14 +22,14 @@ from mavlink_bridge.messages import (
     SetAttitudeTarget,
 )
 from vehicle_sim import dynamics, px4
-from vehicle_sim.server import VehicleServer
+from vehicle_sim.core import StepOutput, VehicleCore
 from vehicle_sim.settings import VehicleConfig
 
 EDGE, GCS, STRANGER = (255, 191), (245, 190), (42, 1)
 
 
 class RecordingLog:
-    """What the vehicle logs, by topic (stands in for the MCAP writer)."""
+    """What the vehicle logs, by topic (stands in for the runner's MCAP writer)."""
 
     def __init__(self) -> None:
         self.topics: dict[str, list[dict]] = {}
@@ -39,40 +37,37 @@ class RecordingLog:
     def log(self, topic, payload, publish_time_ns, schema=None) -> None:
         self.topics.setdefault(topic, []).append(dict(payload))
 
-    def set_idle(self, idle: bool) -> None:
-        pass
-
-    def write_some(self) -> bool:
-        return False
-
-    def close(self, timeout_s: float = 10.0) -> None:
-        pass
-
 
 class Core:
-    """A VehicleServer stepped by hand: `send` delivers a message from a sender through the
-    codec at the current sim time, `step` runs physics steps."""
+    """The vehicle core stepped by hand, as a runner steps it: `send` delivers a message from
+    a sender through the codec at the current sim time, `step` runs physics steps, and what the
+    vehicle sends goes back through the codec to `replies`."""
 
     def __init__(self, fs_cfg: FailsafeConfig | None = None) -> None:
-        ours, theirs = MemoryLink.pair()
         self.log = RecordingLog()
-        self.v = VehicleServer(VehicleConfig(), fs_cfg or FailsafeConfig(), MavEndpoint(ours, 1, 1),
-                               self.log)  # fmt: skip
-        self.rx = MavEndpoint(theirs, 255, 191)  # what the vehicle sends, as the edge hears it
+        self.v = VehicleCore(VehicleConfig(), fs_cfg or FailsafeConfig(), log_sink=self.log)
+        self.vehicle_codec = MavCodec(1, 1)
+        self.edge_codec = MavCodec(*EDGE)  # what the vehicle sends, as the edge hears it
         self.codecs = {s: MavCodec(*s) for s in (EDGE, GCS, STRANGER)}
+        self.sent: list = []
+
+    def _out(self, out: StepOutput) -> None:
+        for msg in out.messages:
+            wire = self.vehicle_codec.encode(msg)
+            self.sent.extend(m.msg for m in self.edge_codec.decode_datagram(wire, 0))
 
     def send(self, sender, msg) -> None:
         v = self.v
-        t_rx_ns = v._boot_ns + int(round(v.t_sim_s * 1e9))
-        for inbound in v.ep.codec.decode_datagram(self.codecs[sender].encode(msg), t_rx_ns):
-            v._handle(inbound)
+        for inbound in self.vehicle_codec.decode_datagram(self.codecs[sender].encode(msg), 0):
+            self._out(v.handle(v.t_sim_s, inbound))
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
-            self.v._tick()
+            self._out(self.v.step())
 
     def replies(self, cls):
-        return [m.msg for m in self.rx.poll(0.0) if isinstance(m.msg, cls)]
+        got, self.sent = self.sent, []
+        return [m for m in got if isinstance(m, cls)]
 
     def edge_command(self, target_ned) -> SetAttitudeTarget:
         """The edge's command toward target_ned, stamped with the state it was computed from."""

@@ -14,15 +14,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from mavlink_bridge import messages as mm
 from mavlink_bridge.messages import ARM_DISARM_FORCE_MAGIC, MavResult, Message
 from vehicle_sim import px4
 from vehicle_sim.px4 import Requested
-
-if TYPE_CHECKING:
-    from vehicle_sim.server import VehicleServer
 
 
 @dataclass
@@ -58,6 +55,25 @@ NAMES = {
 }
 
 
+class CommandTarget(Protocol):
+    """What a command can do to the vehicle (vehicle_sim/core.py's VehicleCore is one): the
+    dispatch below needs nothing else of it, so it imports nothing of the core's."""
+
+    armed: bool
+    landed: bool
+
+    def arm_disarm(self, arm: bool, force: bool, sender: tuple[int, int]) -> Outcome: ...
+    def request(self, req: Requested, cause: str) -> Outcome: ...
+    def takeoff(self, height_m: float | None) -> Outcome: ...
+    def land(self) -> Outcome: ...
+    def offboard(self) -> Outcome: ...
+    def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome: ...
+    def autopilot_version(self) -> Message: ...
+    def home_position(self) -> Message: ...
+    def heartbeat(self) -> Message: ...
+    def stream_message(self, msg_id: int) -> Message | None: ...
+
+
 def is_read_only(command: int) -> bool:
     return command in READ_ONLY
 
@@ -67,7 +83,7 @@ def command_name(command: int) -> str:
 
 
 def handle(
-    v: VehicleServer, command: int, params: tuple[float, ...], sender: tuple[int, int]
+    v: CommandTarget, command: int, params: tuple[float, ...], sender: tuple[int, int]
 ) -> Outcome:
     """Carry out one command on the vehicle `v` (params: the seven float parameters) for
     `sender` (system id, component id), which the sender policy has already let through."""
@@ -97,7 +113,7 @@ def handle(
     return Outcome(MavResult.UNSUPPORTED)
 
 
-def _request_message(v: VehicleServer, msg_id: float) -> Outcome:
+def _request_message(v: CommandTarget, msg_id: float) -> Outcome:
     if math.isnan(msg_id):
         return denied("request: no message id")
     match int(msg_id):
@@ -114,7 +130,7 @@ def _request_message(v: VehicleServer, msg_id: float) -> Outcome:
             return accepted(msg)
 
 
-def _set_mode(v: VehicleServer, params: tuple[float, ...]) -> Outcome:
+def _set_mode(v: CommandTarget, params: tuple[float, ...]) -> Outcome:
     mode = px4.parse_set_mode(params)
     if mode is None:
         return denied("set mode: not a PX4 custom mode")

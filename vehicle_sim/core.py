@@ -1,0 +1,437 @@
+"""One simulated vehicle with no clock and no socket: truth physics, the onboard failsafe, PX4
+modes, command validation, the parameter protocol and what telemetry is due.
+
+A runner (vehicle_sim/realtime.py on the wall clock, vehicle_sim/lockstep.py in lockstep) owns
+time and the link. It hands each decoded message in with its arrival time already on the
+vehicle clock (`handle`), advances the physics one step at a time (`step`), and sends what
+either returns. Records go to the injected log sink; the runner owns the writer.
+
+Clocks: the vehicle clock is sim time, `t_sim_s = step_index * dt_s` (MAVLink `time_boot_ms`
+is sim time). A command handled at t is used from the next physics step on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
+from failsafe.senders import SenderPolicy
+from geometry import rotation
+from mavlink_bridge.messages import (
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_EXTENDED_SYS_STATE,
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_SYS_STATUS,
+    Attitude,
+    AttitudeTarget,
+    AutopilotVersion,
+    ExtendedSysState,
+    Heartbeat,
+    HomePosition,
+    Inbound,
+    LocalPositionNed,
+    Message,
+    StatusText,
+    SysStatus,
+)
+from vehicle_sim import dynamics, modes, px4, telemetry
+from vehicle_sim.commands import Outcome
+from vehicle_sim.disturbances import SensorNoise, WindModel
+from vehicle_sim.inbound import InboundHandlers
+from vehicle_sim.modes import Cmd, OnboardModes
+from vehicle_sim.px4 import Requested
+from vehicle_sim.settings import VehicleConfig
+
+log = logging.getLogger("edgempc.vehicle")
+
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_INFO = 6
+
+
+class LogSink(Protocol):
+    def log(
+        self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema: Any = None
+    ) -> None: ...
+
+
+class _NoLog:
+    def log(self, topic: str, payload: dict, publish_time_ns: int, schema: Any = None) -> None:
+        pass
+
+
+@dataclass
+class VehicleCounters:
+    commands_applied: int = 0
+    refused: dict[str, int] = field(default_factory=dict)
+    telemetry_sent: int = 0
+    steps: int = 0
+    overruns: int = 0  # real time: ticks where the loop fell behind by more than max_catchup_s
+    compiled_steps: int = 0  # lockstep: physics steps integrated by the compiled period
+
+    def refuse(self, reason: str) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+
+
+@dataclass(frozen=True)
+class Emission:
+    """What goes out on the physics ticks it falls due on, besides the truth log."""
+
+    streams: bool = True  # telemetry streams (real time; lockstep sends one state per period)
+    heartbeat: bool = False  # HEARTBEAT on sim time (lockstep; real time beats on the wall)
+
+
+@dataclass
+class StepOutput:
+    """What one step (or one handled message) produced, for the runner to send or log."""
+
+    messages: list[Message]  # to send, in order: replies, STATUSTEXT, HEARTBEAT, telemetry
+    transitions: list[Transition]  # failsafe transitions taken
+    applied: Cmd | None = None  # the command flown on the step (None: no physics step)
+    state_stamp_ms: int | None = None  # a LOCAL_POSITION_NED of this stamp is in `messages`
+    counters_due: bool = False  # the runner logs /vehicle/counters (it has the link's numbers)
+
+
+class VehicleCore(InboundHandlers):
+    """The vehicle's truth state, failsafe state and onboard modes, stepped by a runner."""
+
+    def __init__(
+        self,
+        cfg: VehicleConfig,
+        fs_cfg: FailsafeConfig,
+        *,
+        signing: bool = False,
+        log_sink: LogSink | None = None,
+        emission: Emission = Emission(),
+    ) -> None:
+        self.cfg = cfg
+        self.fs_cfg = fs_cfg
+        self.log = log_sink or _NoLog()
+        self.emission = emission
+        self.p = cfg.params
+        self.dt_s = 1.0 / self.p.physics_rate_hz
+        # One generator per random source, so switching one off cannot shift another's stream.
+        wind_rng, noise_rng = np.random.default_rng(cfg.seed).spawn(2)
+        self.wind = WindModel(cfg.wind, wind_rng)
+        self.noise = SensorNoise(cfg.noise, noise_rng)
+        self.state = dynamics.make_state()
+        self.landed = True
+        self.armed = False
+        self.fs = FailsafeState()
+        self.counters = VehicleCounters()
+        self.cmd_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # last valid edge command
+        self.cmd_thrust = 0.0
+        self.cmd_state_stamp_ms = 0
+        self.cmd_arrived = False  # a command was taken since the last failsafe decision
+        self.applied_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+        self.applied_thrust = 0.0
+        self.home_ned = np.zeros(3)  # where the vehicle was armed: the geofence's centre
+        self.senders = SenderPolicy(cfg.command_senders, signing=signing)
+        self.invalid_streak = 0  # commands from the edge refused in a row
+        self.modes = OnboardModes()
+        # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
+        # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
+        self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
+        self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
+        self.hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
+        self.step_index = 0
+        # Wall time the runner spent stepping (SYS_STATUS load): the runner's measurement.
+        self.busy_ns = 0
+        self._out: list[Message] = []
+        self._transitions: list[Transition] = []
+
+    # ---- the runner's interface ------------------------------------------------------------
+    @property
+    def t_sim_s(self) -> float:
+        return self.step_index * self.dt_s
+
+    @property
+    def requested(self) -> Requested:
+        return self.modes.requested
+
+    def handle(self, t_rx_s: float, inbound: Inbound) -> StepOutput:
+        """One decoded message that arrived at `t_rx_s` (vehicle clock); never raises on
+        what a sender can put in a valid frame."""
+        self.handle_inbound(t_rx_s, inbound)
+        return self.take_output()
+
+    def step(
+        self, inbound: Iterable[tuple[float, Inbound]] = (), wind: np.ndarray | None = None
+    ) -> StepOutput:
+        """Handle `inbound` ((t_rx_s, message) pairs, vehicle clock), then one physics step
+        from t_sim_s with `wind` (NED m/s; None: the wind model's next draw), then what is
+        due on the new tick."""
+        for t_rx_s, msg in inbound:
+            self.handle_inbound(t_rx_s, msg)
+        applied = self.decide()
+        self.integrate(wind)
+        self.end_step()
+        out = self.emit(self.step_index)
+        out.applied = applied
+        return out
+
+    def take_output(self) -> StepOutput:
+        out = StepOutput(self._out, self._transitions)
+        self._out, self._transitions = [], []
+        return out
+
+    # ---- the phases of a step (lockstep takes them one by one) ------------------------------
+    def decide(self) -> Cmd:
+        """The onboard decisions of one physics step at t_sim_s: failsafe, onboard modes, the
+        command to fly (also kept as applied_q / applied_thrust)."""
+        self._update_failsafe(self.t_sim_s)
+        modes.update_requested(self)
+        if self._heartbeat_key() != self.hb_key:
+            self._out.append(self.beat())  # a mode change shows at once, not up to 1 s later
+        q_cmd, thrust = modes.command_for_mode(self)
+        self.applied_q, self.applied_thrust = tuple(q_cmd), float(thrust)
+        return self.applied_q, self.applied_thrust
+
+    def integrate(self, wind: np.ndarray | None = None) -> None:
+        """One physics step of the applied command, with the ground contact rules."""
+        if wind is None:
+            wind = self.wind.step(self.dt_s)
+        cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
+        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
+        if np.all(np.isfinite(new_state)):
+            self.state, self.landed = new_state, landed
+        else:  # never expected (inputs are validated); a NaN must not enter the truth state
+            log.error("non-finite truth state at t=%.3f s; step discarded", self.t_sim_s)
+
+    def end_step(self) -> None:
+        self.step_index += 1
+        self.counters.steps += 1
+
+    def stand(self, state: np.ndarray, k: int) -> None:
+        """The state after tick k as integrated elsewhere (lockstep's compiled period, which
+        decided nothing on those steps): the clock and the step counters move on to it."""
+        n = k - self.step_index
+        self.state, self.step_index = state, k
+        self.counters.steps += n
+        self.counters.compiled_steps += n
+
+    def emission_rates_hz(self) -> list[float]:
+        """The rates of what `emit` sends or logs on ticks (streams, heartbeat, truth, counters)."""
+        rates = [self.cfg.truth_log_rate_hz, 1.0]
+        if self.emission.heartbeat:
+            rates.insert(1, self.cfg.heartbeat_rate_hz)
+        if self.emission.streams:
+            rates += [self.stream_rate_hz(m) for m in telemetry.STREAMS]
+        return rates
+
+    def emits_due(self, k_first: int, n: int) -> list[bool]:
+        """For ticks k_first .. k_first + n - 1: whether `emit` has anything due on it."""
+        ks = np.arange(k_first, k_first + n, dtype=float)
+        due = np.zeros(n, dtype=bool)
+        for rate_hz in self.emission_rates_hz():
+            due |= telemetry.rates_due(ks, rate_hz, self.p.physics_rate_hz)
+        return due.tolist()
+
+    def emit(self, k: int) -> StepOutput:
+        """What falls due on tick k (the state is the one after step k): telemetry, truth."""
+        due = self.rate_due
+        stamp = None
+        if self.emission.streams:
+            stamp = self._streams_due(k)
+        if due(k, self.cfg.truth_log_rate_hz):
+            self.log_truth(self.truth_snapshot())
+        if self.emission.heartbeat and due(k, self.cfg.heartbeat_rate_hz):
+            self._out.append(self.beat())
+        out = self.take_output()
+        out.state_stamp_ms, out.counters_due = stamp, due(k, 1.0)
+        return out
+
+    def rate_due(self, k: int, rate_hz: float) -> bool:
+        return telemetry.rate_due(k, rate_hz, self.p.physics_rate_hz)
+
+    def _streams_due(self, k: int) -> int | None:
+        due, rate = self.rate_due, self.stream_rate_hz
+        stamp = None
+        if due(k, rate(MSG_ID_LOCAL_POSITION_NED)):
+            # Position and attitude of one tick share one noise draw when both are due.
+            s = self.state
+            p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+            stamp = int(round(self.t_sim_s * 1000))
+            self._out.append(LocalPositionNed(stamp, tuple(p), tuple(v)))
+            if due(k, rate(MSG_ID_ATTITUDE)):
+                roll, pitch, yaw = rotation.quat_to_euler(q)
+                self._out.append(Attitude(stamp, roll, pitch, yaw, tuple(s[dynamics.OMEGA])))
+            self.counters.telemetry_sent += 1
+        elif due(k, rate(MSG_ID_ATTITUDE)):
+            self._out.append(self.stream_message(MSG_ID_ATTITUDE))
+        for msg_id in (MSG_ID_ATTITUDE_TARGET, MSG_ID_SYS_STATUS, MSG_ID_EXTENDED_SYS_STATE):
+            if due(k, rate(msg_id)):
+                self._out.append(self.stream_message(msg_id))
+        return stamp
+
+    # ---- records ---------------------------------------------------------------------------
+    def truth_snapshot(self) -> telemetry.TruthSnapshot:
+        """What a truth record holds, taken now (it may be logged later)."""
+        return self.t_sim_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value
+
+    def log_truth(self, snapshot: telemetry.TruthSnapshot) -> None:
+        for topic, payload, t_ns, schema in telemetry.truth_records(snapshot):
+            self.log.log(topic, payload, publish_time_ns=t_ns, schema=schema)
+
+    def counters_record(self, link: dict[str, Any]) -> dict[str, Any]:
+        """/vehicle/counters: ours and the link's (`link`: its bad frames by reason under
+        "bad", its other counts by name, from the runner, which owns the endpoint)."""
+        refused = dict(link.get("bad", {}))
+        for reason, n in self.counters.refused.items():
+            refused[reason] = refused.get(reason, 0) + n
+        c = self.counters
+        return {
+            "t_vehicle_s": self.t_sim_s,
+            "refused": refused,
+            "commands_applied": c.commands_applied,
+            **{k: v for k, v in link.items() if k != "bad"},
+            "overruns": c.overruns,
+            "steps": c.steps,
+            "compiled_steps": c.compiled_steps,
+        }
+
+    def log_counters(self, link: dict[str, Any]) -> None:
+        self.log.log(
+            "/vehicle/counters",
+            self.counters_record(link),
+            publish_time_ns=int(self.t_sim_s * 1e9),
+        )
+
+    # ---- what the vehicle says it is -------------------------------------------------------
+    def stream_rate_hz(self, msg_id: int) -> float:
+        return telemetry.stream_rate_hz(self.cfg, self.stream_rate_override, msg_id)
+
+    def stream_message(self, msg_id: int) -> Message | None:
+        """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
+        t_ms = int(round(self.t_sim_s * 1000))
+        s = self.state
+        if msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
+            p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+            if msg_id == MSG_ID_LOCAL_POSITION_NED:
+                return LocalPositionNed(t_ms, tuple(p), tuple(v))
+            roll, pitch, yaw = rotation.quat_to_euler(q)
+            return Attitude(t_ms, roll, pitch, yaw, tuple(s[dynamics.OMEGA]))
+        if msg_id == MSG_ID_ATTITUDE_TARGET:
+            return AttitudeTarget(t_ms, tuple(self.applied_q), self.applied_thrust)
+        if msg_id == MSG_ID_SYS_STATUS:
+            load = int(1000 * self.busy_ns / max(1, int(self.t_sim_s * 1e9)))
+            return SysStatus(
+                load_permille=min(1000, load),
+                errors_comm=sum(self.counters.refused.values()) % 65536,
+            )
+        if msg_id == MSG_ID_EXTENDED_SYS_STATE:
+            return ExtendedSysState(px4.landed_state(self.flight_mode(), self.armed, self.landed))
+        return None
+
+    def flight_mode(self) -> int:
+        """PX4 custom_mode of what is flown now."""
+        return px4.flight_mode(self.fs.mode, self.modes.requested)
+
+    def _heartbeat_key(self) -> tuple[int, int, int]:
+        return telemetry.heartbeat_key(self.fs.mode, self.modes.requested, self.armed)
+
+    def heartbeat(self) -> Heartbeat:
+        return telemetry.heartbeat(self._heartbeat_key())
+
+    def beat(self) -> Heartbeat:
+        """The HEARTBEAT to send now, remembered so that a change shows at once."""
+        self.hb_key = self._heartbeat_key()
+        return self.heartbeat()
+
+    def autopilot_version(self) -> AutopilotVersion:
+        return telemetry.autopilot_version(self.cfg.system_id)
+
+    def home_position(self) -> HomePosition:
+        return telemetry.home_position(self.home_ned, self.t_sim_s)
+
+    def status(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
+        log.info("t=%.3f s %s", self.t_sim_s, text)
+        self._out.append(StatusText(severity, text[:50]))
+
+    # ---- the failsafe ----------------------------------------------------------------------
+    def _outside_geofence(self) -> bool:
+        return self.fs_cfg.geofence.outside(self.state[dynamics.POS] - self.home_ned)
+
+    def _cmd_leaves_fence(self) -> bool:
+        """In HOLD: whether the edge's latest command would take the vehicle out of the fence
+        (then it is not handed control back, however well its commands stream)."""
+        return self.fs_cfg.geofence.predicts_exit(
+            self.state[dynamics.POS] - self.home_ned,
+            self.state[dynamics.VEL],
+            self.cmd_q,
+            self.cmd_thrust,
+            self.cfg.hold.hover_thrust,
+            self.fs_cfg.fence_lookahead_s,
+        )
+
+    def _update_failsafe(self, t: float) -> None:
+        holding = self.armed and self.fs.mode is Mode.HOLD
+        inputs = Inputs(
+            t_s=t,
+            armed=self.armed,
+            landed=self.landed,
+            cmd_arrived=self.cmd_arrived,
+            invalid_streak=self.invalid_streak,
+            outside_geofence=self.armed and self._outside_geofence(),
+            cmd_leaves_fence=holding and self._cmd_leaves_fence(),
+        )
+        self.cmd_arrived = False
+        self.fs, transition = evaluate(self.fs, inputs, self.fs_cfg)
+        if transition is not None:
+            self._on_transition(transition)
+
+    def update_failsafe(self) -> StepOutput:
+        """A failsafe decision without a physics step (lockstep, while time stands still)."""
+        self._update_failsafe(self.t_sim_s)
+        return self.take_output()
+
+    def park_failsafe(self, mode: Mode, cause: str) -> None:
+        """Put the failsafe in `mode` by command (a ground station's), with a transition."""
+        old, t = self.fs.mode, self.t_sim_s
+        self.fs = dataclasses.replace(self.fs, mode=mode, since_s=t)
+        self._on_transition(Transition(old, mode, t, cause))
+
+    def _on_transition(self, tr: Transition) -> None:
+        m = self.modes
+        if tr.new is Mode.HOLD:
+            m.hold_pos_ned = modes.inside_fence(self, self.state[dynamics.POS].copy())
+        if tr.old is Mode.HOLD and tr.new is Mode.EDGE:
+            m.handback_start_s = tr.t_s
+        if tr.new is Mode.LANDED:
+            self.armed = False
+        if tr.old is Mode.EDGE and m.requested is Requested.OFFBOARD:
+            m.requested = Requested.NONE  # like PX4: after an offboard loss, re-select it
+        text = f"{tr.old.value}->{tr.new.value}: {tr.cause}"
+        log.warning("t=%.3f s failsafe %s", tr.t_s, text)
+        self.log.log(
+            "/vehicle/failsafe",
+            {"t_vehicle_s": tr.t_s, "from": tr.old.value, "to": tr.new.value, "cause": tr.cause},
+            publish_time_ns=int(tr.t_s * 1e9),
+        )
+        severity = MAV_SEVERITY_WARNING if tr.new in (Mode.HOLD, Mode.LAND) else MAV_SEVERITY_INFO
+        self._out.append(StatusText(severity, text[:50]))
+        self._transitions.append(tr)
+
+    # ---- onboard modes and stream rates (vehicle_sim/commands.py's CommandTarget) ----------
+    def request(self, req: Requested, cause: str) -> Outcome:
+        return modes.request(self, req, cause)
+
+    def takeoff(self, height_m: float | None) -> Outcome:
+        return modes.takeoff(self, height_m)
+
+    def land(self) -> Outcome:
+        return modes.land(self)
+
+    def offboard(self) -> Outcome:
+        return modes.offboard(self)
+
+    def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
+        return telemetry.set_message_interval(
+            self.stream_rate_override, msg_id, interval_us, self.p.physics_rate_hz
+        )

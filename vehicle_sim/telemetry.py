@@ -1,0 +1,157 @@
+"""What the vehicle says about itself: its telemetry streams and their rates, HEARTBEAT, the
+autopilot's identity, home, and the truth records of the vehicle log. Pure functions of what
+they are given; no I/O. Tick numbers count physics steps; times are the vehicle clock.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from failsafe.monitor import Mode
+from geometry import rotation
+from mavlink_bridge.messages import (
+    MAV_AUTOPILOT_PX4,
+    MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+    MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+    MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+    MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
+    MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
+    MAV_STATE_ACTIVE,
+    MAV_STATE_CRITICAL,
+    MAV_STATE_STANDBY,
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_EXTENDED_SYS_STATE,
+    MSG_ID_HEARTBEAT,
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_SYS_STATUS,
+    AutopilotVersion,
+    Heartbeat,
+    HomePosition,
+)
+from runlog.schemas import POSE_IN_FRAME, pose_in_frame
+from vehicle_sim import dynamics, px4
+from vehicle_sim.commands import Outcome, accepted, denied
+from vehicle_sim.px4 import Requested
+from vehicle_sim.settings import VehicleConfig
+
+# HEARTBEAT custom_mode (PX4's) of each failsafe mode when no onboard mode is requested.
+MODE_NUMBER = px4.FAILSAFE_MODE
+# Streams SET_MESSAGE_INTERVAL can change (HEARTBEAT stays at heartbeat_rate_hz: the link's
+# liveness signal is not the client's to tune).
+STREAMS = (
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_SYS_STATUS,
+    MSG_ID_EXTENDED_SYS_STATE,
+)
+CAPABILITIES = (
+    MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # edgempc 0.1.0, release (PX4 layout)
+
+# What a truth record holds, taken when it falls due (it may be logged later):
+# (t_vehicle_s, state, thrust command, landed, failsafe mode name).
+TruthSnapshot = tuple[float, np.ndarray, float, bool, str]
+
+
+def rate_due(k: int, rate_hz: float, physics_rate_hz: float) -> bool:
+    """True on the physics ticks where a stream of `rate_hz` falls due (tick k)."""
+    if rate_hz <= 0.0:  # a stream switched off by SET_MESSAGE_INTERVAL -1
+        return False
+    per = physics_rate_hz / rate_hz
+    return int(k / per) != int((k - 1) / per)
+
+
+def rates_due(ks: np.ndarray, rate_hz: float, physics_rate_hz: float) -> np.ndarray:
+    """`rate_due` on an array of ticks (k >= 1), the same divisions element by element."""
+    if rate_hz <= 0.0:
+        return np.zeros(ks.shape, dtype=bool)
+    per = physics_rate_hz / rate_hz
+    return np.floor(ks / per) != np.floor((ks - 1) / per)
+
+
+def stream_rate_hz(cfg: VehicleConfig, override: dict[int, float], msg_id: int) -> float:
+    """The rate a stream goes out at: SET_MESSAGE_INTERVAL's, else the configured one."""
+    if msg_id in override:
+        return override[msg_id]
+    if msg_id == MSG_ID_SYS_STATUS:
+        return cfg.sys_status_rate_hz
+    if msg_id == MSG_ID_EXTENDED_SYS_STATE:
+        return cfg.extended_sys_state_rate_hz
+    return cfg.telemetry_rate_hz
+
+
+def set_message_interval(
+    override: dict[int, float], msg_id: float, interval_us: float, physics_rate_hz: float
+) -> Outcome:
+    """SET_MESSAGE_INTERVAL into `override`: -1 disables, 0 restores the default, else the
+    period in us (at most the physics rate: telemetry goes out on physics ticks)."""
+    if math.isnan(msg_id) or math.isnan(interval_us):
+        return denied("interval: NaN")
+    mid = int(msg_id)
+    if mid == MSG_ID_HEARTBEAT:
+        return denied("HEARTBEAT rate is fixed")
+    if mid not in STREAMS:
+        return denied(f"interval: message {mid} is not a stream")
+    if interval_us == 0:
+        override.pop(mid, None)
+    elif interval_us == -1:
+        override[mid] = 0.0
+    elif interval_us > 0 and 1e6 / interval_us <= physics_rate_hz:
+        override[mid] = 1e6 / interval_us
+    else:
+        return denied(f"interval: {interval_us:.0f} us (> {physics_rate_hz:.0f} Hz)")
+    return accepted()
+
+
+def heartbeat_key(fs_mode: Mode, requested: Requested, armed: bool) -> tuple[int, int, int]:
+    """(base_mode, custom_mode, system_status): what a HEARTBEAT says."""
+    mode = px4.flight_mode(fs_mode, requested)
+    status = MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY
+    if fs_mode in (Mode.HOLD, Mode.LAND):
+        status = MAV_STATE_CRITICAL
+    return px4.base_mode(mode, armed), mode, status
+
+
+def heartbeat(key: tuple[int, int, int]) -> Heartbeat:
+    base, mode, status = key
+    return Heartbeat(
+        autopilot=MAV_AUTOPILOT_PX4, base_mode=base, custom_mode=mode, system_status=status
+    )
+
+
+def autopilot_version(system_id: int) -> AutopilotVersion:
+    return AutopilotVersion(CAPABILITIES, FLIGHT_SW_VERSION, uid=0x4544_4745_0000_0000 | system_id)
+
+
+def home_position(home_ned: np.ndarray, t_s: float) -> HomePosition:
+    return HomePosition(tuple(home_ned), time_usec=int(t_s * 1e6))
+
+
+def truth_records(snapshot: TruthSnapshot) -> list[tuple[str, dict, int, object]]:
+    """The true state (and its pose for Foxglove) as (topic, payload, publish ns, schema)."""
+    t_s, s, thrust_cmd, landed, mode = snapshot
+    roll, pitch, yaw = rotation.quat_to_euler(s[dynamics.QUAT])
+    t_ns = int(round(t_s * 1e9))
+    truth = {
+        "t_vehicle_s": t_s,
+        "pos_ned_m": s[dynamics.POS],
+        "vel_ned_mps": s[dynamics.VEL],
+        "q_ned": s[dynamics.QUAT],
+        "rpy_ned_rad": [roll, pitch, yaw],
+        "omega_frd_radps": s[dynamics.OMEGA],
+        "thrust_norm": float(s[dynamics.THRUST]),
+        "thrust_cmd_norm": thrust_cmd,
+        "landed": landed,
+        "mode": mode,
+    }
+    pose = pose_in_frame(t_s, "ned", s[dynamics.POS], s[dynamics.QUAT])
+    return [("/vehicle/truth", truth, t_ns, None), ("/vehicle/pose", pose, t_ns, POSE_IN_FRAME)]
