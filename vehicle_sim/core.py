@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -66,19 +66,6 @@ class _NoLog:
         pass
 
 
-@dataclass
-class VehicleCounters:
-    commands_applied: int = 0
-    refused: dict[str, int] = field(default_factory=dict)
-    telemetry_sent: int = 0
-    steps: int = 0
-    overruns: int = 0  # real time: ticks where the loop fell behind by more than max_catchup_s
-    compiled_steps: int = 0  # lockstep: physics steps integrated by the compiled period
-
-    def refuse(self, reason: str) -> None:
-        self.refused[reason] = self.refused.get(reason, 0) + 1
-
-
 @dataclass(frozen=True)
 class Emission:
     """What goes out on the physics ticks it falls due on, besides the truth log."""
@@ -124,7 +111,7 @@ class VehicleCore(InboundHandlers):
         self.landed = True
         self.armed = False
         self.fs = FailsafeState()
-        self.counters = VehicleCounters()
+        self.counters = telemetry.VehicleCounters()
         self.cmd_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # last valid edge command
         self.cmd_thrust = 0.0
         self.cmd_state_stamp_ms = 0
@@ -279,27 +266,10 @@ class VehicleCore(InboundHandlers):
         for topic, payload, t_ns, schema in telemetry.truth_records(snapshot):
             self.log.log(topic, payload, publish_time_ns=t_ns, schema=schema)
 
-    def counters_record(self, link: dict[str, Any]) -> dict[str, Any]:
-        """/vehicle/counters: ours and the link's (`link`: its bad frames by reason under
-        "bad", its other counts by name, from the runner, which owns the endpoint)."""
-        refused = dict(link.get("bad", {}))
-        for reason, n in self.counters.refused.items():
-            refused[reason] = refused.get(reason, 0) + n
-        c = self.counters
-        return {
-            "t_vehicle_s": self.t_sim_s,
-            "refused": refused,
-            "commands_applied": c.commands_applied,
-            **{k: v for k, v in link.items() if k != "bad"},
-            "overruns": c.overruns,
-            "steps": c.steps,
-            "compiled_steps": c.compiled_steps,
-        }
-
     def log_counters(self, link: dict[str, Any]) -> None:
         self.log.log(
             "/vehicle/counters",
-            self.counters_record(link),
+            telemetry.counters_record(self.t_sim_s, self.counters, link),
             publish_time_ns=int(self.t_sim_s * 1e9),
         )
 

@@ -28,7 +28,7 @@ from vehicle_sim.settings import VehicleConfig
 
 
 def link_counts(ep: MavEndpoint) -> dict[str, Any]:
-    """The endpoint's counters for /vehicle/counters (see VehicleCore.counters_record)."""
+    """The endpoint's counters for /vehicle/counters (see telemetry.counters_record)."""
     stats = ep.stats
     return {
         "bad": dict(stats.bad),

@@ -6,6 +6,8 @@ they are given; no I/O. Tick numbers count physics steps; times are the vehicle 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +58,37 @@ CAPABILITIES = (
     | MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # edgempc 0.1.0, release (PX4 layout)
+
+
+@dataclass
+class VehicleCounters:
+    commands_applied: int = 0
+    refused: dict[str, int] = field(default_factory=dict)
+    telemetry_sent: int = 0
+    steps: int = 0
+    overruns: int = 0  # real time: ticks where the loop fell behind by more than max_catchup_s
+    compiled_steps: int = 0  # lockstep: physics steps integrated by the compiled period
+
+    def refuse(self, reason: str) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+
+
+def counters_record(t_s: float, c: VehicleCounters, link: dict[str, Any]) -> dict[str, Any]:
+    """/vehicle/counters at vehicle time t_s: ours and the link's (`link`: its bad frames by
+    reason under "bad", its other counts by name, from the runner, which owns the endpoint)."""
+    refused = dict(link.get("bad", {}))
+    for reason, n in c.refused.items():
+        refused[reason] = refused.get(reason, 0) + n
+    return {
+        "t_vehicle_s": t_s,
+        "refused": refused,
+        "commands_applied": c.commands_applied,
+        **{k: v for k, v in link.items() if k != "bad"},
+        "overruns": c.overruns,
+        "steps": c.steps,
+        "compiled_steps": c.compiled_steps,
+    }
+
 
 # What a truth record holds, taken when it falls due (it may be logged later):
 # (t_vehicle_s, state, thrust command, landed, failsafe mode name).
