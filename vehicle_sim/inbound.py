@@ -10,17 +10,20 @@ every time is the vehicle clock: `t_rx_s` is the arrival time the runner put on 
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import numpy as np
 
 from failsafe import commands as command_rules
-from failsafe.monitor import Mode
-from failsafe.senders import listed
+from failsafe.monitor import FailsafeConfig, FailsafeState, Mode
+from failsafe.senders import SenderPolicy, listed
 from mavlink_bridge.messages import (
     CommandAck,
     CommandInt,
     CommandLong,
     Inbound,
     MavResult,
+    Message,
     ParamRequestList,
     ParamRequestRead,
     ParamSet,
@@ -30,13 +33,8 @@ from mavlink_bridge.messages import (
 from vehicle_sim import commands, dynamics, modes, params_protocol
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.px4 import Requested
-
-if TYPE_CHECKING:
-    from vehicle_sim.core import VehicleCore
-
-    _Base = VehicleCore
-else:
-    _Base = object
+from vehicle_sim.settings import VehicleConfig
+from vehicle_sim.telemetry import VehicleCounters
 
 log = logging.getLogger("edgempc.vehicle")
 MAV_SEVERITY_WARNING = 4
@@ -54,7 +52,29 @@ def attitude_command(msg: SetAttitudeTarget) -> command_rules.AttitudeCommand:
     )
 
 
-class InboundHandlers(_Base):
+class InboundHandlers:
+    """The handlers of VehicleCore. They use the core's state below and its t_sim_s, status,
+    park_failsafe and home_position; nothing here is defined twice."""
+
+    cfg: VehicleConfig
+    fs_cfg: FailsafeConfig
+    senders: SenderPolicy
+    counters: VehicleCounters
+    log: Any  # the core's log sink
+    _out: list[Message]
+    state: np.ndarray
+    armed: bool
+    landed: bool
+    home_ned: np.ndarray
+    fs: FailsafeState
+    modes: modes.OnboardModes
+    invalid_streak: int
+    pending_cmd: tuple[tuple[float, ...], float, float] | None
+    cmd_q: tuple[float, ...]
+    cmd_thrust: float
+    cmd_state_stamp_ms: int
+    cmd_arrived: bool
+
     def handle_inbound(self, t_rx_s: float, inbound: Inbound) -> None:
         msg = inbound.msg
         match msg:
