@@ -16,7 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from configs.loader import dump_toml, to_dict
+from configs.loader import to_dict
+from configs.toml_writer import dump_toml
 from edgempc.runs import fly_cell
 from edgempc.settings_io import failsafe_config
 from failsafe.monitor import FailsafeConfig

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import json
 import math
 import tomllib
 import types
@@ -164,38 +163,3 @@ def to_dict(obj: Any) -> Any:
     if hasattr(obj, "tolist"):
         return obj.tolist()
     return obj
-
-
-def dump_toml(data: dict[str, Any]) -> str:
-    """Plain data (as `to_dict` gives) as TOML that `from_dict` reads back to the same settings.
-
-    Handles what our settings hold: tables of numbers, strings, booleans and (nested) lists.
-    None means "the default" and is left out, as TOML has no null.
-    """
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int | float):
-            if isinstance(v, float) and not math.isfinite(v):
-                return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)  # JSON's string escapes are valid in a TOML basic string
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-    lines: list[str] = []
-
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in d.items() if v is not None and not isinstance(v, dict)}
-        if prefix and scalars:
-            lines.append(f"[{prefix}]")
-        lines.extend(f"{k} = {value(v)}" for k, v in scalars.items())
-        for k, v in d.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", data)
-    return "\n".join(lines) + "\n"

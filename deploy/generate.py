@@ -6,8 +6,8 @@ Generated (do not edit by hand; `tests/test_deploy.py` fails when they are out o
 
 - `configmap.yaml`: ConfigMap `edgempc-config`, the repo's configs/*.toml verbatim, plus one
   `vehicle-<i>.toml` (system_id = i) and one `controller-vehicle-<i>.toml` (target_system = i) per
-  vehicle, made by the same rewrite `edgempc fly --vehicles K` uses, and `bus-cluster.toml` (the
-  bus as a client of the in-cluster zenoh router);
+  vehicle, the repo's files with that one key rewritten (comments kept), and `bus-cluster.toml`
+  (the bus as a client of the in-cluster zenoh router);
 - `edge-vehicle-<i>.yaml`: the edge Deployment and its UDP Service for vehicle i;
 - `vehicle-sim-<i>.yaml`: the simulated vehicle i (a Deployment), flying against that Service.
 
@@ -23,7 +23,8 @@ import sys
 from pathlib import Path
 
 from configs.loader import CONFIG_DIR
-from edgempc.fleet import controller_toml, set_toml_keys, vehicle_toml
+from configs.toml_writer import set_toml_keys
+from edgempc.child_argv import command_line
 
 K8S_DIR = Path(__file__).resolve().parent / "k8s"
 NAMESPACE = "edgempc"
@@ -46,6 +47,17 @@ def _q(s: str) -> str:
 
 def _block(items: list[str], indent: str) -> str:
     return "".join(f"{indent}- {_q(i)}\n" for i in items)
+
+
+def vehicle_toml(system_id: int) -> str:
+    """configs/vehicle.toml with `system_id` set."""
+    return set_toml_keys((CONFIG_DIR / "vehicle.toml").read_text(), {"system_id": system_id})
+
+
+def controller_toml(target_system: int) -> str:
+    """configs/controller.toml with `target_system` set."""
+    text = (CONFIG_DIR / "controller.toml").read_text()
+    return set_toml_keys(text, {"target_system": target_system})
 
 
 def bus_cluster_toml() -> str:
@@ -89,36 +101,28 @@ def render_configmap(vehicles: int) -> str:
     return "".join(out)
 
 
-def _edge_cli_flags() -> set[str]:
-    """The flags `edgempc edge` takes now (so the manifests pass only flags that exist)."""
-    from edgempc.cli import _parser
-
-    sub = next(a for a in _parser()._actions if hasattr(a, "choices") and a.choices)
-    return {s for action in sub.choices["edge"]._actions for s in action.option_strings}
-
-
 def edge_args(i: int, mission: str = "circle") -> list[str]:
-    args = ["edge", "--connect", f"udpin:0.0.0.0:{MAVLINK_PORT}", "--mission", mission]
-    args += ["--controller-config", f"/config/controller-vehicle-{i}.toml"]
-    args += ["--link-config", "/config/link.toml", "--signing-key", "/secrets/key"]
-    args += ["--out", "/data/run"]
-    if "--bus-config" in _edge_cli_flags():
-        args += ["--bus-config", "/config/bus-cluster.toml"]
-    return args
+    return command_line(
+        "edge",
+        connect=f"udpin:0.0.0.0:{MAVLINK_PORT}",
+        mission=mission,
+        controller_config=f"/config/controller-vehicle-{i}.toml",
+        link_config="/config/link.toml",
+        signing_key="/secrets/key",
+        out="/data/run",
+        bus_config="/config/bus-cluster.toml",
+    )
 
 
 def vehicle_args(i: int) -> list[str]:
     """After `edgempc vehicle --connect udpout:<edge Service IP>:14540` (the entrypoint's)."""
-    return [
-        "--vehicle-config",
-        f"/config/vehicle-{i}.toml",
-        "--failsafe-config",
-        "/config/failsafe.toml",
-        "--signing-key",
-        "/secrets/key",
-        "--out",
-        "/data/run",
-    ]
+    return command_line(
+        "vehicle",
+        vehicle_config=f"/config/vehicle-{i}.toml",
+        failsafe_config="/config/failsafe.toml",
+        signing_key="/secrets/key",
+        out="/data/run",
+    )[1:]
 
 
 def _pod_security() -> str:

@@ -47,7 +47,7 @@ _HPIPM_INF = 1e4  # HPIPM boxes for "unbounded": 1e8 made HPIPM hit its iteratio
 class MpcSettings:
     """Tuning and solver settings. Weights are diagonals (order as the state/input vectors)."""
 
-    horizon: int = 40  # N, number of prediction steps, 20..100
+    horizon: int = 40  # N, number of prediction steps, in HORIZON_RANGE
     dt_pred_s: float = 0.05  # prediction (Euler) step, s; N=40 looks 2.0 s ahead
     # Stage state weights on [px, py, pz, vx, vy, vz, roll, pitch]: 1/m^2, s^2/m^2, 1/rad^2.
     q_x: tuple[float, ...] = (60.0, 60.0, 80.0, 8.0, 8.0, 10.0, 1.0, 1.0)

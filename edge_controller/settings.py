@@ -9,6 +9,8 @@ from edge_controller.estimator import EstimatorConfig
 from edge_controller.model import ModelParams
 from edge_controller.mpc import MpcSettings
 
+RATE_RANGE_HZ = (20.0, 100.0)  # the control rates the solver is tuned and tested for
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -39,7 +41,7 @@ class ControllerConfig:
     mpc: MpcSettings = field(default_factory=MpcSettings)
 
     def __post_init__(self) -> None:
-        check_range("rate_hz", self.rate_hz, 20.0, 100.0, "Hz")
+        check_range("rate_hz", self.rate_hz, *RATE_RANGE_HZ, "Hz")
         check_range("hover_thrust", self.hover_thrust, 0.1, 0.9)
         check_range("system_id", self.system_id, 1, 255)
         check_range("component_id", self.component_id, 0, 255)

@@ -16,7 +16,7 @@ Keys (`<prefix>` is `key_prefix`, "edgempc" by default):
 
 Encoding of a telemetry sample: one JSON object (UTF-8, encoding "application/json") holding the
 payload's own fields under the same names the edge's MCAP channel uses (topic `command` carries
-what `/edge/command` carries, etc.; numpy arrays become lists, NaN is written as `NaN` as in the
+what `/edge/command` carries, etc.; numpy arrays become lists, NaN is written as null as in the
 run logs), plus these bus fields:
 
 - `seq`: per topic, 1, 2, 3... assigned when `publish` is called, so a gap seen by a subscriber is
@@ -57,6 +57,7 @@ import zenoh
 
 from configs.loader import CONFIG_DIR, ConfigError, check_range, from_dict, load
 from edge_controller.missions import MissionConfig
+from edgempc.json_out import dumps_bytes
 
 BUS_CONFIG_PATH = CONFIG_DIR / "bus.toml"
 TOPICS = ("state", "estimate", "command", "reference", "prediction", "latency", "failsafe")
@@ -233,7 +234,7 @@ def encode(payload: dict[str, Any], **bus_fields: Any) -> bytes:
     """Payload + bus fields as JSON bytes; payload keys that clash get the `payload_` prefix."""
     body = {(f"payload_{k}" if k in RESERVED else k): v for k, v in payload.items()}
     body.update({k: v for k, v in bus_fields.items() if v is not None})
-    return json.dumps(body, default=_json_default, allow_nan=True).encode()
+    return dumps_bytes(body, default=_json_default)
 
 
 def decode_sample(data: bytes | str) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -445,7 +446,7 @@ class EdgeBus:
 
     def _on_mission_query(self, query: zenoh.Query) -> None:
         verdict = self._verdict(query.payload, "query")
-        query.reply(self._mission_q.key_expr, json.dumps(verdict).encode())
+        query.reply(self._mission_q.key_expr, dumps_bytes(verdict))
 
     def _on_status(self, query: zenoh.Query) -> None:
         self.counters.status_queries += 1
@@ -469,7 +470,7 @@ def request(
 ) -> list[dict[str, Any]]:
     """`get` on `key` (optionally with a JSON payload); the JSON replies, errors as
     {"error": text}. An empty list means no queryable answered within `timeout_s`."""
-    body = None if payload is None else json.dumps(payload, default=_json_default).encode()
+    body = None if payload is None else dumps_bytes(payload, default=_json_default)
     out = []
     for reply in session.get(key, payload=body, timeout=timeout_s):
         if reply.ok is not None:

@@ -3,28 +3,30 @@
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import logging
-import math
-import platform
-import signal
 import sys
 import typing
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-from configs.loader import ConfigError, check_range
+from configs.loader import ConfigError
 from edge_controller.missions import check_cut_s
+from edge_controller.mpc import HORIZON_RANGE
+from edge_controller.settings import RATE_RANGE_HZ
 from edgempc.bus import BusError
+from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
+from edgempc.flag_types import PORT, flag, in_range
+from edgempc.run_settings import DEFAULT_MISSION, LOCKSTEP_PHYSICS, LockstepSettings, check_d2_ms
 from mavlink_bridge.signing import SigningError
 from runlog.reader import LogError
 
-EXIT_CONFIG = 2
-EXIT_FLIGHT = 3  # the mission was not completed (the edge says why)
-EXIT_OUTPUT = 4  # flown, but a log or a report file could not be written (e.g. disk full)
-EXIT_PROCESS = 5  # `fly`: a child process (the vehicle or the edge) died; the message names it
+__all__ = ["EXIT_CONFIG", "EXIT_FLIGHT", "EXIT_OUTPUT", "EXIT_PROCESS", "main"]
+
+_LOCKSTEP = LockstepSettings()  # the defaults the help texts name
+
+
+def _span(lo: float, hi: float) -> str:
+    return f"{lo:g}..{hi:g}"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,45 +37,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def flag(kind: type, check: Callable[[Any], object]) -> Callable[[str], Any]:
-    """An argparse type: `kind(text)`, then `check(value)`, whose ValueError (the owner's
-    message, with the range) becomes argparse's one-line usage error."""
-
-    def parse(text: str) -> Any:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not {kind.__name__}: {text!r}") from None
-        try:
-            check(value)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-        return value
-
-    parse.__name__ = kind.__name__  # argparse names the type in its messages
-    return parse
-
-
-def _in(name: str, lo: float, hi: float, unit: str = "") -> Callable[[float], None]:
-    return lambda value: check_range(name, value, lo, hi, unit)
-
-
-def _lockstep_d2_ms(value: float) -> None:
-    # Here only the sign and finiteness: the bound (the control period) is checked where the
-    # rate is known, by vehicle_sim.lockstep.check_d2_s.
-    if not (math.isfinite(value) and value >= 0.0):
-        raise ValueError(f"must be a finite number of ms >= 0, got {value!r}")
-
-
-PORT = flag(int, _in("port", 0, 65535))  # 0 = a free port
+def _add_settings_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--settings",
+        metavar="FILE",
+        help="fly the settings a parent resolved (a run folder's settings.json): every setting "
+        "is in it, so no settings flag goes with it",
+    )
 
 
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--mission", default="circle", help="mission name in configs/missions or a TOML path"
+        "--mission",
+        help=f"mission name in configs/missions or a TOML path (default {DEFAULT_MISSION})",
     )
-    p.add_argument("--horizon", type=int, help="NMPC horizon N (20..100)")
-    p.add_argument("--rate", type=float, help="control rate in Hz (20..100)")
+    p.add_argument("--horizon", type=int, help=f"NMPC horizon N ({_span(*HORIZON_RANGE)})")
+    p.add_argument("--rate", type=float, help=f"control rate in Hz ({_span(*RATE_RANGE_HZ)})")
     p.add_argument("--solver", help="rti_hpipm (default) or opti_ipopt (reference)")
     p.add_argument(
         "--duration",
@@ -99,16 +78,15 @@ def _add_link_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--link-config", help="link fault TOML (default configs/link.toml)")
     p.add_argument(
         "--lockstep-d2-ms",
-        type=flag(float, _lockstep_d2_ms),
-        default=2.0,
-        help="lockstep: the solve time charged, ms (0 to below the control period)",
+        type=flag(float, check_d2_ms),
+        help=f"lockstep: the solve time charged, ms (0 to below the control period; default "
+        f"{_LOCKSTEP.d2_ms:g})",
     )
     p.add_argument(
         "--lockstep-physics",
-        choices=("compiled", "python"),
-        default="compiled",
+        choices=LOCKSTEP_PHYSICS,
         help="lockstep: the truth model's periods compiled (CasADi) or stepped in Python (the "
-        "benchmark's baseline; same dynamics)",
+        f"benchmark's baseline; same dynamics; default {_LOCKSTEP.physics})",
     )
     for side, what in (("uplink", "vehicle -> edge"), ("downlink", "edge -> vehicle")):
         p.add_argument(f"--{side}-delay-ms", type=float, help=f"added {what} delay, ms")
@@ -176,17 +154,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     veh.add_argument(
         "--max-sim-s",
-        type=flag(float, _in("max-sim-s", 0.01, 1e6, "s")),
+        type=flag(float, in_range("max-sim-s", 0.01, 1e6, "s")),
         help="stop after this much sim time",
     )
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")
     veh.add_argument(
         "--lockstep-rate",
-        type=flag(float, _in("lockstep-rate", 1.0, 1000.0, "Hz")),
+        type=flag(float, in_range("lockstep-rate", *RATE_RANGE_HZ, "Hz")),
         help="lockstep at this control rate (Hz); the link model",
     )
     _add_link_args(veh)
+    _add_settings_arg(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
@@ -199,6 +178,7 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
     edge.add_argument("--vehicle-id", help="name on the bus (default vehicle<target_system>)")
+    _add_settings_arg(edge)
 
     from edgempc import record as record_tool
     from edgempc import watch as watch_tool
@@ -260,9 +240,13 @@ def main(argv: list[str] | None = None) -> int:
 
                 return sweep(args)
             case "vehicle":
-                return _vehicle(args)
+                from edgempc.vehicle_cmd import main as vehicle
+
+                return vehicle(args)
             case "edge":
-                return _edge(args)
+                from edgempc.edge_cmd import main as edge
+
+                return edge(args)
             case "report":
                 from edgempc.report import ReportWriteError, write_report
 
@@ -288,191 +272,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edgempc: {name} error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     return 1
-
-
-def _peer_address(text: str | None) -> tuple[str, int] | None:
-    """--peer HOST:PORT -> (host, port), or a one-line error."""
-    if text is None:
-        return None
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
-        raise ConfigError(f"--peer {text!r}: expected HOST:PORT, e.g. 192.168.1.20:14580")
-    return host, int(port)
-
-
-def on_off(value: str | None) -> bool | None:
-    return None if value is None else value == "on"
-
-
-def link_faults_from_args(args: argparse.Namespace):
-    from edgempc.settings_io import link_faults
-
-    def side(name: str) -> dict[str, float | None]:
-        return {
-            "delay_ms": getattr(args, f"{name}_delay_ms"),
-            "jitter_ms": getattr(args, f"{name}_jitter_ms"),
-            "loss": getattr(args, f"{name}_loss"),
-        }
-
-    return link_faults(
-        args.link_config,
-        side("uplink"),
-        side("downlink"),
-        args.blackout,
-        args.seed,
-        args.delay_spike,
-    )
-
-
-def _open_bus(args: argparse.Namespace, target_system: int):
-    """The Zenoh bus if enabled (file or --bus on); a failure to open it is an error, not a hang."""
-    from edgempc.bus import EdgeBus, load_bus_config
-
-    cfg = load_bus_config(getattr(args, "bus_config", None))
-    flag = on_off(getattr(args, "bus", None))
-    if not (cfg.enabled if flag is None else flag):
-        return None
-    return EdgeBus(args.vehicle_id or f"vehicle{target_system}", cfg)
-
-
-def _freeze_heap() -> None:
-    """Move what start-up allocated (modules, solvers: most of the heap) out of the garbage
-    collector's sight. Its full collections walk every tracked object and stopped a control
-    loop for 30-40 ms a few times per run; afterwards they only see what the loop allocates."""
-    gc.collect()
-    gc.freeze()
-
-
-def _vehicle(args: argparse.Namespace) -> int:
-    from edgempc.runs import ensure_dir
-    from edgempc.settings_io import as_metadata, failsafe_config, vehicle_config, versions
-    from mavlink_bridge.endpoint import MavEndpoint
-    from mavlink_bridge.link import open_link
-    from mavlink_bridge.signing import SigningKey, load_key
-    from runlog.writer import McapLog
-    from vehicle_sim.server import VehicleServer, serve
-
-    cfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
-    fs_cfg = failsafe_config(args.failsafe_config)
-    if args.out:
-        ensure_dir(Path(args.out))  # not cleared: under `fly` the edge writes there too
-    key_file = args.signing_key or cfg.signing_key_file
-    signing = None
-    if key_file:
-        # Unsigned is fine for what cannot move the vehicle: heartbeats and clock requests.
-        signing = SigningKey(load_key(key_file), unsigned_allowed=frozenset({0, 111}))
-    link = open_link(args.connect, max_batch=64)
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
-    lockstep = args.lockstep_rate is not None
-    print(
-        f"vehicle: sysid {cfg.system_id} on {args.connect}, local UDP port "
-        f"{getattr(link, 'local_port', '-')}, signing {signing.fingerprint if signing else 'off'}",
-        file=sys.stderr,
-        flush=True,
-    )
-    run_log = None
-    if args.out:
-        run_log = McapLog(
-            Path(args.out) / "vehicle.mcap",
-            metadata={
-                "vehicle_config": as_metadata(cfg),
-                "failsafe_config": as_metadata(fs_cfg),
-                "run": {
-                    "host": platform.node(),
-                    "connect": args.connect,
-                    "seed": str(cfg.seed),
-                    "argv": " ".join(sys.argv),
-                },
-                "versions": versions(),
-            },
-        )
-    if lockstep:
-        from vehicle_sim.lockstep import LockstepError, LockstepVehicle
-
-        try:
-            server = LockstepVehicle(
-                cfg, fs_cfg, ep, run_log,
-                control_rate_hz=args.lockstep_rate,
-                link=link_faults_from_args(args),
-                d2_s=args.lockstep_d2_ms / 1000.0,
-                compiled_physics=args.lockstep_physics == "compiled",
-            )  # fmt: skip
-        except LockstepError as exc:
-            raise ConfigError(str(exc)) from None
-    else:
-        server = VehicleServer(cfg, fs_cfg, ep, run_log)
-    _freeze_heap()
-    serve(server, max_sim_s=args.max_sim_s)
-    ep.close()
-    return 0
-
-
-def _edge(args: argparse.Namespace) -> int:
-    from edge_controller.missions import load_mission
-    from edge_controller.node import EdgeNode
-    from edgempc.runs import ensure_dir
-    from edgempc.settings_io import as_metadata, controller_config, versions
-    from mavlink_bridge.endpoint import MavEndpoint
-    from mavlink_bridge.faults import FaultyLink
-    from mavlink_bridge.link import open_link
-    from mavlink_bridge.signing import SigningKey, load_key
-    from runlog.writer import McapLog
-
-    cfg = controller_config(
-        args.controller_config, args.horizon, args.rate, args.solver, on_off(args.compensation)
-    )
-    mission = load_mission(args.mission)
-    faults = link_faults_from_args(args)
-    if args.out:
-        ensure_dir(Path(args.out))  # not cleared: under `fly` the vehicle writes there too
-    link = open_link(args.connect, peer=_peer_address(args.peer))
-    lockstep_delays = None
-    if args.lockstep:
-        # The vehicle simulates the link; we only expect its mean delays.
-        lockstep_delays = (
-            faults.uplink.delay_ms / 1000.0,
-            args.lockstep_d2_ms / 1000.0,
-            faults.downlink.delay_ms / 1000.0,
-        )
-    elif faults.enabled:
-        link = FaultyLink(link, faults)
-    signing = SigningKey(load_key(args.signing_key)) if args.signing_key else None
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
-    metadata = {
-        "controller_config": as_metadata(cfg),
-        "link_faults": as_metadata(faults),
-        "mission": as_metadata(mission),
-        "run": {
-            "host": platform.node(),
-            "connect": args.connect,
-            "duration_cut_s": str(args.duration),
-            "lockstep": str(bool(args.lockstep)).lower(),
-            "argv": " ".join(sys.argv),
-        },
-        "versions": versions(),
-    }
-    run_log = McapLog(Path(args.out) / "edge.mcap", metadata=metadata) if args.out else None
-    bus = _open_bus(args, cfg.target_system)
-    node = EdgeNode(
-        cfg, mission, ep, run_log,
-        cut_s=args.duration, bus=bus, bus_metadata=metadata, lockstep_delays_s=lockstep_delays,
-    )  # fmt: skip
-
-    def _on_signal(signum: int, _frame: object) -> None:
-        node.stop()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
-    _freeze_heap()
-    try:
-        result = node.run()
-    finally:
-        if bus is not None:
-            bus.close()
-    if run_log is not None:
-        run_log.close()
-    ep.close()
-    return 0 if result.completed else EXIT_FLIGHT
 
 
 if __name__ == "__main__":

@@ -2,12 +2,11 @@
 
 Each pair is exactly what `edgempc fly` starts (an `edgempc edge` and an `edgempc vehicle` child
 process over real UDP on loopback), with its own MAVLink system id: vehicle i (1-based) runs with
-`system_id = i` and its edge with `target_system = i`, written as per-vehicle copies of the
-configs into the vehicle's run folder. Layout of a fleet run:
+`system_id = i` and its edge with `target_system = i`. The settings are resolved once; each pair
+flies its own copy of them (`pair_settings`), written into its run folder. Layout of a fleet run:
 
     OUT/fleet.json                 the K summaries and the fleet's verdict
-    OUT/vehicle_<i>/vehicle.toml   configs/vehicle.toml with system_id = i
-    OUT/vehicle_<i>/controller.toml  configs/controller.toml with target_system = i
+    OUT/vehicle_<i>/settings.json  the run's settings with system_id = target_system = i
     OUT/vehicle_<i>/{vehicle,edge}.mcap, edge.log, vehicle.log, summary.json, report.md, ...
 
 `fly_fleet` is the API; `fly_fleet_from_args` runs it from `edgempc fly`'s arguments, so the
@@ -18,9 +17,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
+import dataclasses
 import math
-import re
 import signal
 import socket
 import subprocess
@@ -30,103 +28,33 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from configs.loader import CONFIG_DIR
+from configs.loader import ConfigError
+from edgempc.child_argv import settings_child
+from edgempc.flag_types import flag
+from edgempc.json_out import dumps
+from edgempc.run_settings import (
+    DEFAULT_MISSION,
+    RunSettings,
+    check_flyable,
+    from_args,
+    write_settings,
+)
 
-DEFAULT_VEHICLE = CONFIG_DIR / "vehicle.toml"
-DEFAULT_CONTROLLER = CONFIG_DIR / "controller.toml"
 MAX_VEHICLES = 64
-_KEY_LINE = re.compile(r"^(?P<key>[A-Za-z0-9_-]+)\s*=\s*(?P<rest>.*)$")
 
 
-# ---- TOML: rewrite top-level keys, keep everything else (comments included) ---------------------
-def toml_value(value: Any) -> str:
-    """A TOML literal for the simple values in our configs (bool, int, float, str, lists)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"cannot write non-finite float {value!r} to TOML")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def _comment_of(rest: str) -> str:
-    """The trailing comment of a simple `key = value  # comment` line (strings without '#')."""
-    in_str = False
-    for i, ch in enumerate(rest):
-        if ch == '"':
-            in_str = not in_str
-        elif ch == "#" and not in_str:
-            return "  " + rest[i:].rstrip() if i else rest.rstrip()
-    return ""
-
-
-def _bracket_balance(text: str) -> int:
-    """'[' minus ']' outside strings and comments (to skip multi-line arrays)."""
-    balance, in_str = 0, False
-    for ch in text:
-        if ch == '"':
-            in_str = not in_str
-        elif not in_str:
-            if ch == "#":
-                break
-            balance += (ch == "[") - (ch == "]")
-    return balance
-
-
-def set_toml_keys(text: str, changes: Mapping[str, Any]) -> str:
-    """`text` with the given top-level keys set: replaced in place, or added before the first
-    table. Comments, order and the tables are kept. Only top-level keys; checked by re-parsing."""
-    import tomllib
-
-    lines = text.splitlines()
-    todo = dict(changes)
-    first_table = len(lines)
-    depth = 0  # open brackets of a multi-line array value
-    for n, line in enumerate(lines):
-        stripped = line.strip()
-        if depth:
-            depth += _bracket_balance(stripped)
-            continue
-        if stripped.startswith("["):
-            first_table = n
-            break
-        m = _KEY_LINE.match(stripped)
-        if m:
-            depth = _bracket_balance(m["rest"])
-        if m and m["key"] in todo:
-            key = m["key"]
-            lines[n] = f"{key} = {toml_value(todo.pop(key))}{_comment_of(m['rest'])}"
-    added = [f"{key} = {toml_value(value)}" for key, value in todo.items()]
-    # After the last top-level line, so the blank line before the first table stays.
-    at = first_table
-    while at > 0 and not lines[at - 1].strip():
-        at -= 1
-    lines[at:at] = added
-    out = "\n".join(lines) + "\n"
-    parsed = tomllib.loads(out)
-    for key, value in changes.items():
-        want = list(value) if isinstance(value, tuple) else value
-        if parsed.get(key) != want:
-            raise ValueError(f"rewriting {key!r} failed: got {parsed.get(key)!r}")
-    return out
-
-
-def vehicle_toml(system_id: int, base: str | Path | None = None) -> str:
-    """configs/vehicle.toml (or `base`) with `system_id` set."""
-    return set_toml_keys(Path(base or DEFAULT_VEHICLE).read_text(), {"system_id": system_id})
-
-
-def controller_toml(target_system: int, base: str | Path | None = None) -> str:
-    """configs/controller.toml (or `base`) with `target_system` set."""
-    text = Path(base or DEFAULT_CONTROLLER).read_text()
-    return set_toml_keys(text, {"target_system": target_system})
+def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
+    """Vehicle `sysid`'s copy of the fleet's settings: its MAVLink ids, and its seeds moved on
+    by sysid - 1 so that the fleet's wind, noise and link faults differ between vehicles."""
+    step = sysid - 1
+    return dataclasses.replace(
+        settings,
+        vehicle=dataclasses.replace(
+            settings.vehicle, system_id=sysid, seed=settings.vehicle.seed + step
+        ),
+        controller=dataclasses.replace(settings.controller, target_system=sysid),
+        link=dataclasses.replace(settings.link, seed=settings.link.seed + step),
+    )
 
 
 # ---- processes --------------------------------------------------------------------------------
@@ -142,10 +70,6 @@ def free_udp_ports(k: int) -> list[int]:
     finally:
         for s in socks:
             s.close()
-
-
-def _opt(flag: str, value: object) -> list[str]:
-    return [] if value is None else [flag, str(value)]
 
 
 def _stop_all(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -> None:
@@ -172,17 +96,9 @@ def _progress(msg: str, quiet: bool) -> None:
 def fly_fleet(
     k: int,
     out: Path,
-    mission: str = "circle",
-    horizon: int | None = None,
-    rate: float | None = None,
-    duration: float | None = None,
-    extra_edge_args: Sequence[str] = (),
-    extra_vehicle_args: Sequence[str] = (),
+    settings: RunSettings,
     *,
-    vehicle_config: str | Path | None = None,
-    controller_config: str | Path | None = None,
     base_port: int = 0,
-    seed: int | None = None,
     timeout_s: float | None = None,
     quiet: bool = False,
 ) -> list[dict[str, Any]]:
@@ -191,33 +107,23 @@ def fly_fleet(
     Every summary is `edgempc.report.write_report`'s for OUT/vehicle_<i>, plus `vehicle` (the
     sysid), `port`, `run_dir` and `edge_rc`; a pair that left no logs gets
     `{"completed": False, "error": ...}`. `base_port` 0 picks free ports, else vehicle i uses
-    `base_port + i - 1`. `seed` (if given) is `seed + i - 1` for vehicle i, so the fleet's wind
-    and noise differ between vehicles. Ctrl-C stops every child (edges first) and still reports.
-    Writes OUT/fleet.json and prints the fleet table to stderr unless `quiet`.
+    `base_port + i - 1`. Vehicle i flies `pair_settings(settings, i)`. Ctrl-C stops every
+    child (edges first) and still reports. Writes OUT/fleet.json and prints the fleet table to
+    stderr unless `quiet`.
     """
     if not 1 <= k <= MAX_VEHICLES:
         raise ValueError(f"k must be in [1, {MAX_VEHICLES}], got {k}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ports = [base_port + i for i in range(k)] if base_port else free_udp_ports(k)
-    py = [sys.executable, "-m", "edgempc.cli"]
     pairs = []
     for i in range(k):
         sysid = i + 1
         run_dir = out / f"vehicle_{sysid}"
         run_dir.mkdir(parents=True, exist_ok=True)
-        vcfg = run_dir / "vehicle.toml"
-        ccfg = run_dir / "controller.toml"
-        vcfg.write_text(vehicle_toml(sysid, vehicle_config))
-        ccfg.write_text(controller_toml(sysid, controller_config))
-        seed_i = None if seed is None else seed + i
-        edge_cmd = py + ["edge", "--connect", f"udpin:127.0.0.1:{ports[i]}", "--out", str(run_dir)]
-        edge_cmd += ["--mission", mission, "--controller-config", str(ccfg)]
-        edge_cmd += _opt("--horizon", horizon) + _opt("--rate", rate)
-        edge_cmd += _opt("--duration", duration) + _opt("--seed", seed_i) + list(extra_edge_args)
-        veh_cmd = py + ["vehicle", "--connect", f"udpout:127.0.0.1:{ports[i]}"]
-        veh_cmd += ["--out", str(run_dir), "--vehicle-config", str(vcfg)]
-        veh_cmd += _opt("--seed", seed_i) + list(extra_vehicle_args)
+        path = write_settings(pair_settings(settings, sysid), run_dir)
+        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir)
+        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir)
         pairs.append((sysid, ports[i], run_dir, edge_cmd, veh_cmd))
 
     _progress(
@@ -281,14 +187,14 @@ def fly_fleet(
         summaries.append(s)
     fleet = {
         "vehicles": k,
-        "mission": mission,
+        "mission": settings.mission.name,
         "wall_s": wall_s,
         "interrupted": interrupted,
         "all_completed": all_completed(summaries),
         "misses": total_misses(summaries),
         "summaries": summaries,
     }
-    (out / "fleet.json").write_text(json.dumps(fleet, indent=2, default=str))
+    (out / "fleet.json").write_text(dumps(fleet, indent=True, default=str))
     if not quiet:
         print(fleet_table(summaries), file=sys.stderr, flush=True)
     if interrupted:
@@ -370,8 +276,6 @@ def check_vehicle_count(k: int) -> None:
 
 def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     """Add `--vehicles K` to the `fly` parser."""
-    from edgempc.cli import flag
-
     p.add_argument(
         "--vehicles",
         type=flag(int, check_vehicle_count),
@@ -382,112 +286,32 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-# Flags fly_fleet sets per vehicle itself; every other flag of `edgempc edge` / `edgempc vehicle`
-# that `fly` was given goes to every edge / vehicle unchanged.
-_EDGE_OWN = {
-    "connect",
-    "out",
-    "mission",
-    "horizon",
-    "rate",
-    "duration",
-    "controller_config",
-    "seed",
-}
-# The vehicle's link-model flags serve lockstep only, which a fleet does not fly: the link
-# faults are applied on each edge's side of its link, as in `fly`.
-_VEHICLE_LINK = {"link_config", "lockstep_rate", "lockstep_d2_ms", "lockstep_physics"}
-_VEHICLE_LINK |= {"blackout", "delay_spike"}
-_VEHICLE_LINK |= {
-    f"{side}_{k}" for side in ("uplink", "downlink") for k in ("delay_ms", "jitter_ms", "loss")
-}
-_VEHICLE_OWN = {"connect", "out", "vehicle_config", "seed", "max_sim_s"} | _VEHICLE_LINK
-
-
-def _passthrough(args: argparse.Namespace, command: str, own: set[str]) -> list[str]:
-    """The flags of `edgempc COMMAND` that `args` (a parsed `fly`) sets, as argv, less `own`.
-
-    Read from the CLI's parser, so a flag added to `edge` or `vehicle` (and to `fly`) reaches the
-    fleet's children without a change here."""
-    from edgempc.cli import _parser
-
-    sub = next(a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction))
-    argv: list[str] = []
-    for action in sub.choices[command]._actions:
-        if not action.option_strings or action.dest in own or action.dest == "help":
-            continue
-        value = getattr(args, action.dest, None)
-        if value is None or value is False or value == action.default:
-            continue
-        flag = action.option_strings[-1]
-        if isinstance(action, argparse._AppendAction):
-            for v in value:
-                argv += [flag, str(v)]
-        elif action.nargs == 0:
-            argv.append(flag)
-        else:
-            argv += [flag, str(value)]
-    return argv
-
-
 def fly_fleet_from_args(args: argparse.Namespace) -> int:
-    """`edgempc fly --vehicles K ...`: validate like `fly`, fly the fleet, exit code.
+    """`edgempc fly --vehicles K ...`: resolve and check like `fly`, fly the fleet, exit code.
 
     0 when every vehicle completed its mission, 3 (EXIT_FLIGHT) when one did not, 130 on Ctrl-C.
     """
-    from edge_controller.missions import load_mission
     from edgempc.fly import default_run_dir
-    from edgempc.settings_io import (
-        check_geofence,
-        controller_config,
-        failsafe_config,
-        vehicle_config,
-    )
+    from edgempc.runs import prepare_run_dir
 
     k = int(args.vehicles)
     if getattr(args, "lockstep", False):
-        from configs.loader import ConfigError
-
         raise ConfigError("--vehicles with --lockstep is not supported: fly the fleet in real time")
     try:
         check_vehicle_count(k)  # the flag checked it; this is also an API
     except ValueError as exc:
-        from configs.loader import ConfigError
-
         raise ConfigError(str(exc)) from None
-    ctrl = controller_config(args.controller_config, args.horizon, args.rate, args.solver)
-    vehicle_config(args.vehicle_config, args.seed)
-    fs_cfg = failsafe_config(args.failsafe_config)
-    check_geofence(load_mission(args.mission), fs_cfg, args.failsafe_config, args.duration)
-    if args.signing_key:
-        from mavlink_bridge.signing import load_key
-
-        load_key(args.signing_key)
+    settings = from_args(args)
+    check_flyable(settings, args.failsafe_config)
     if args.out:
         out = Path(args.out)
     else:
-        single = default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+        ctrl = settings.controller
+        single = default_run_dir(args.mission or DEFAULT_MISSION, ctrl.mpc.horizon, ctrl.rate_hz)
         out = single.with_name(f"{single.name}_x{k}")
-    from edgempc.cli import link_faults_from_args
-    from edgempc.runs import prepare_run_dir
-
-    link_faults_from_args(args)  # a bad fault flag fails here, before any process starts
     prepare_run_dir(out, force=getattr(args, "force", False))  # last: it clears an old run
     try:
-        summaries = fly_fleet(
-            k,
-            out,
-            args.mission,
-            args.horizon,
-            args.rate,
-            args.duration,
-            _passthrough(args, "edge", _EDGE_OWN),
-            _passthrough(args, "vehicle", _VEHICLE_OWN),
-            vehicle_config=args.vehicle_config,
-            controller_config=args.controller_config,
-            base_port=getattr(args, "port", 0) or 0,
-            seed=args.seed,
-        )
+        summaries = fly_fleet(k, out, settings, base_port=getattr(args, "port", 0) or 0)
     except KeyboardInterrupt:
         return 130
     print(f"fleet: {out / 'fleet.json'}")

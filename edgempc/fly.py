@@ -3,7 +3,7 @@
 The vehicle and the edge run as two child processes, exactly as `edgempc vehicle` and
 `edgempc edge` would on two hosts; this module only starts them, waits, stops them and reports.
 
-Exit codes (edgempc.cli): 0 the mission flown and everything written; 3 the mission not
+Exit codes (edgempc.exit_codes): 0 the mission flown and everything written; 3 the mission not
 completed (the edge said why); 4 flown, but a log or a report file could not be written (the
 disk full: a line says what was and was not written); 5 a child process died: the vehicle (the
 edge is stopped at once) or the edge (the vehicle's failsafe lands it first); 130 Ctrl-C.
@@ -28,15 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from configs.loader import ConfigError
-from edge_controller.missions import load_mission
+from edgempc.child_argv import settings_child
+from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
+from edgempc.run_settings import DEFAULT_MISSION, check_flyable, from_args, write_settings
 from edgempc.runs import prepare_run_dir
-from edgempc.settings_io import (
-    check_geofence,
-    controller_config,
-    failsafe_config,
-    vehicle_config,
-)
 
 
 def free_udp_port() -> int:
@@ -48,10 +43,6 @@ def free_udp_port() -> int:
 def default_run_dir(mission: str, horizon: int, rate_hz: float) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{stamp}_{Path(mission).stem}_N{horizon}_{rate_hz:g}hz"
-
-
-def _opt(flag: str, value: object) -> list[str]:
-    return [] if value is None else [flag, str(value)]
 
 
 def _pin_apart(*pids: int) -> None:
@@ -80,90 +71,29 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 
 def fly(args: argparse.Namespace) -> int:
-    # Validate everything here first: a typo should fail before any process starts.
-    from edgempc.cli import on_off
-
-    ctrl = controller_config(
-        args.controller_config, args.horizon, args.rate, args.solver, on_off(args.compensation)
-    )
-    vcfg = vehicle_config(args.vehicle_config, args.seed, on_off(args.sensor_noise))
-    per = vcfg.params.physics_rate_hz / ctrl.rate_hz
-    if args.lockstep and abs(per - round(per)) > 1e-9:
-        raise ConfigError(
-            f"--lockstep needs the physics rate ({vcfg.params.physics_rate_hz:g} Hz) to be a whole "
-            f"multiple of the control rate ({ctrl.rate_hz:g} Hz)"
-        )
-    if args.lockstep:
-        from vehicle_sim.lockstep import LockstepError, check_d2_s
-
-        try:
-            check_d2_s(args.lockstep_d2_ms / 1000.0, ctrl.rate_hz)
-        except LockstepError as exc:
-            raise ConfigError(f"--lockstep-d2-ms: {exc}") from None
-    fs_cfg = failsafe_config(args.failsafe_config)
-    check_geofence(load_mission(args.mission), fs_cfg, args.failsafe_config, args.duration)
-    from edgempc.cli import link_faults_from_args
-
-    link_faults_from_args(args)
-    from edgempc.bus import load_bus_config
-
-    load_bus_config(args.bus_config)
-    if args.signing_key:
-        from mavlink_bridge.signing import load_key
-
-        load_key(args.signing_key)  # a bad key file fails here, before any process starts
-
+    # Resolve and check everything here, once: a typo fails before any process starts, and
+    # the children fly exactly this (by file), resolving nothing themselves.
+    settings = from_args(args)
+    check_flyable(settings, args.failsafe_config)
+    ctrl = settings.controller
     run_dir = (
         Path(args.out)
         if args.out
-        else default_run_dir(args.mission, ctrl.mpc.horizon, ctrl.rate_hz)
+        else default_run_dir(args.mission or DEFAULT_MISSION, ctrl.mpc.horizon, ctrl.rate_hz)
     )
     prepare_run_dir(run_dir, force=args.force)  # last: it clears an old run of ours
+    settings_file = write_settings(settings, run_dir)
     port = args.port or free_udp_port()
-    py = [sys.executable, "-m", "edgempc.cli"]
-    vehicle_cmd = py + ["vehicle", "--connect", f"udpout:127.0.0.1:{port}", "--out", str(run_dir)]
-    vehicle_cmd += _opt("--vehicle-config", args.vehicle_config) + _opt(
-        "--failsafe-config", args.failsafe_config
-    )
-    vehicle_cmd += _opt("--seed", args.seed) + _opt("--signing-key", args.signing_key)
-    vehicle_cmd += _opt("--sensor-noise", args.sensor_noise)
-    link_flags = _opt("--link-config", args.link_config) + _opt("--seed", args.seed)
-    for side in ("uplink", "downlink"):
-        for key in ("delay_ms", "jitter_ms", "loss"):
-            flag = f"--{side}-{key.replace('_', '-')}"
-            link_flags += _opt(flag, getattr(args, f"{side}_{key}"))
-    for window in args.blackout or []:
-        link_flags += ["--blackout", window]
-    for spike in args.delay_spike or []:
-        link_flags += ["--delay-spike", spike]
-    link_flags += ["--lockstep-d2-ms", str(args.lockstep_d2_ms)]
-    link_flags += ["--lockstep-physics", args.lockstep_physics]
-    if args.lockstep:
-        # The vehicle simulates the link in sim time; the edge only needs its expected delays.
-        vehicle_cmd += ["--lockstep-rate", str(ctrl.rate_hz)] + link_flags
-    edge_cmd = py + [
-        "edge",
-        "--connect",
-        f"udpin:127.0.0.1:{port}",
-        "--out",
-        str(run_dir),
-        "--mission",
-        args.mission,
-    ]
-    edge_cmd += (
-        _opt("--horizon", args.horizon) + _opt("--rate", args.rate) + _opt("--solver", args.solver)
-    )
-    edge_cmd += _opt("--duration", args.duration) + _opt(
-        "--controller-config", args.controller_config
-    )
-    edge_cmd += _opt("--signing-key", args.signing_key) + _opt("--compensation", args.compensation)
-    edge_cmd += _opt("--bus", args.bus) + _opt("--bus-config", args.bus_config)
-    edge_cmd += link_flags + (["--lockstep"] if args.lockstep else [])
+    edge_cmd = settings_child("edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir)
+    vehicle_cmd = settings_child("vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir)
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
-    fs_cfg = failsafe_config(args.failsafe_config)
-    landing_bound_s = _failsafe_landing_bound_s(fs_cfg, vcfg, load_mission(args.mission))
-    flight = _fly_children(edge_cmd, vehicle_cmd, port, run_dir, args.lockstep, landing_bound_s)
+    landing_bound_s = _failsafe_landing_bound_s(
+        settings.failsafe, settings.vehicle, settings.mission
+    )
+    flight = _fly_children(
+        edge_cmd, vehicle_cmd, port, run_dir, settings.lockstep.enabled, landing_bound_s
+    )
     return _report(run_dir, flight)
 
 
@@ -303,7 +233,6 @@ def _fly_children(
     by itself once disarmed; after a mission the edge disarmed it already, after an edge that
     died its failsafe holds, lands and disarms it first. The vehicle ends first: it died; the
     edge is stopped at once. Nothing here waits on a fixed time: on the processes' exits."""
-    from edgempc.cli import EXIT_PROCESS
 
     def say(text: str) -> None:
         print(f"edgempc fly: {text}", file=sys.stderr, flush=True)
@@ -351,8 +280,6 @@ def _after_the_edge(
     say,
 ) -> int:
     """The edge has exited: the vehicle lands by itself (when it has to), then exits."""
-    from edgempc.cli import EXIT_CONFIG, EXIT_FLIGHT, EXIT_PROCESS
-
     died = edge_rc not in (0, EXIT_CONFIG, EXIT_FLIGHT)  # its own errors, or a signal
     t_s = time.monotonic() - t_start
     if died:
@@ -384,7 +311,6 @@ def _after_the_edge(
 # ---- the report ---------------------------------------------------------------------------
 def _report(run_dir: Path, flight: _Flight) -> int:
     """The report from what the logs hold, and one line on whatever could not be written."""
-    from edgempc.cli import EXIT_OUTPUT
     from edgempc.report import ReportWriteError, write_report
     from runlog.reader import LogError
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from configs.loader import dump_toml
+from configs.toml_writer import dump_toml
 from edgempc.runs import ensure_dir, fly_cell
 from runlog.reader import LogError, RunLog, read_log
 

@@ -27,6 +27,7 @@ import numpy as np
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
+from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
 from runlog.reader import LogError, RunLog, read_log
@@ -314,7 +315,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         written.append(name)
         return True
 
-    text = json.dumps(summary, indent=2, allow_nan=True) + "\n"
+    text = dumps(summary, indent=True) + "\n"  # NaN -> null
     write("summary.json", lambda tmp: tmp.write_text(text))
     if "latency_ms" in summary:
         csv = latency.csv_table(summary["latency_ms"])

@@ -30,7 +30,8 @@ RUN_FILES = (
     "vehicle.log",
     "edge.log",
     "replay_resolve.json",
-    "vehicle.toml",  # a fleet vehicle's own configs
+    "settings.json",  # the run's resolved settings, which its children flew
+    "vehicle.toml",  # a fleet vehicle's own configs, before settings.json held them
     "controller.toml",
     *FIGURES,
 )

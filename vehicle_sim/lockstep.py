@@ -58,7 +58,7 @@ class LockstepVehicle(VehicleServer):
         *args,
         control_rate_hz: float,
         link: LinkFaults | None = None,
-        d2_s: float = 0.002,
+        d2_s: float,  # the default is the run settings' (edgempc.run_settings.LockstepSettings)
         answer_timeout_s: float = 10.0,
         compiled_physics: bool = True,
         **kwargs,

@@ -1,0 +1,111 @@
+"""`edgempc edge`: the edge controller process against a MAVLink vehicle, from its settings."""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import signal
+import sys
+from pathlib import Path
+
+from configs.loader import ConfigError
+from edgempc.exit_codes import EXIT_FLIGHT
+from edgempc.heap import freeze_heap
+from edgempc.run_settings import RunSettings, settings_of
+from edgempc.settings_io import as_metadata, versions
+
+
+def main(args: argparse.Namespace) -> int:
+    settings = settings_of(args)
+    return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
+
+
+def _peer_address(text: str | None) -> tuple[str, int] | None:
+    """--peer HOST:PORT -> (host, port), or a one-line error."""
+    if text is None:
+        return None
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ConfigError(f"--peer {text!r}: expected HOST:PORT, e.g. 192.168.1.20:14580")
+    return host, int(port)
+
+
+def _open_bus(settings: RunSettings):
+    """The Zenoh bus if enabled; a failure to open it is an error, not a hang."""
+    if not settings.bus.enabled:
+        return None
+    from edgempc.bus import EdgeBus
+
+    name = settings.vehicle_id or f"vehicle{settings.controller.target_system}"
+    return EdgeBus(name, settings.bus)
+
+
+def run_edge(
+    settings: RunSettings,
+    connect: str,
+    out: str | Path | None = None,
+    peer: tuple[str, int] | None = None,
+    settings_file: str | Path | None = None,
+) -> int:
+    from edge_controller.node import EdgeNode
+    from edgempc.runs import ensure_dir
+    from mavlink_bridge.endpoint import MavEndpoint
+    from mavlink_bridge.faults import FaultyLink
+    from mavlink_bridge.link import open_link
+    from mavlink_bridge.signing import SigningKey, load_key
+    from runlog.writer import McapLog
+
+    cfg, mission, faults = settings.controller, settings.mission, settings.link
+    if out:
+        ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
+    link = open_link(connect, peer=peer)
+    lockstep_delays = None
+    if settings.lockstep.enabled:
+        # The vehicle simulates the link; we only expect its mean delays.
+        lockstep_delays = (
+            faults.uplink.delay_ms / 1000.0,
+            settings.lockstep.d2_ms / 1000.0,
+            faults.downlink.delay_ms / 1000.0,
+        )
+    elif faults.enabled:
+        link = FaultyLink(link, faults)
+    signing = SigningKey(load_key(settings.signing_key)) if settings.signing_key else None
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
+    metadata = {
+        "controller_config": as_metadata(cfg),
+        "link_faults": as_metadata(faults),
+        "mission": as_metadata(mission),
+        "run_settings": as_metadata(settings),
+        "run": {
+            "host": platform.node(),
+            "connect": connect,
+            "duration_cut_s": str(settings.duration_cut_s),
+            "lockstep": str(settings.lockstep.enabled).lower(),
+            "settings_file": str(settings_file or ""),
+            "argv": " ".join(sys.argv),
+        },
+        "versions": versions(),
+    }
+    run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
+    bus = _open_bus(settings)
+    node = EdgeNode(
+        cfg, mission, ep, run_log,
+        cut_s=settings.duration_cut_s, bus=bus, bus_metadata=metadata,
+        lockstep_delays_s=lockstep_delays,
+    )  # fmt: skip
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        node.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    freeze_heap()
+    try:
+        result = node.run()
+    finally:
+        if bus is not None:
+            bus.close()
+    if run_log is not None:
+        run_log.close()
+    ep.close()
+    return 0 if result.completed else EXIT_FLIGHT
