@@ -14,6 +14,7 @@ COPY vehicle_sim/ vehicle_sim/
 COPY mavlink_bridge/ mavlink_bridge/
 COPY failsafe/ failsafe/
 COPY runlog/ runlog/
+COPY geometry/ geometry/
 COPY bench/ bench/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 

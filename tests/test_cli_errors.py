@@ -74,6 +74,9 @@ CASES = [
     (["fly", "--out", "foreign"], ["--out foreign: not empty and not a run folder", "--force"]),
     (["edge", "--out", "/proc/edgempc_x"], ["--out /proc/edgempc_x: cannot write there"]),
     (["vehicle", "--out", "/proc/edgempc_x"], ["--out /proc/edgempc_x: cannot write there"]),
+    (["edge", "--settings", "missing.json"], ["missing.json: file not found"]),
+    (["edge", "--settings", "latin1.toml"], ["latin1.toml: not a settings.json of edgempc"]),
+    (["vehicle", "--settings", "empty.toml", "--seed", "3"], ["holds every setting", "--seed"]),
 ]
 
 

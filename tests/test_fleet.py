@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 
 import pytest
 
-from edgempc.fleet import (
-    controller_toml,
-    fleet_table,
-    fly_fleet,
-    free_udp_ports,
-    set_toml_keys,
-    vehicle_toml,
-)
+from configs.loader import ConfigError
+from configs.toml_writer import dump_toml, set_toml_keys
+from deploy.generate import controller_toml, vehicle_toml
+from edgempc.fleet import fleet_table, fly_fleet, free_udp_ports, pair_settings
+from edgempc.run_settings import from_args, read_settings, resolve
 from edgempc.settings_io import controller_config, vehicle_config
 from runlog.reader import read_log
 
@@ -49,6 +47,15 @@ def test_set_toml_keys_replaces_in_place_and_adds_before_the_first_table():
     assert tomllib.loads(out)["system_id"] == 3 and "system_id" not in tomllib.loads(out)["params"]
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), [1.0, float("-inf")]])
+def test_the_toml_writer_refuses_what_the_loader_refuses(bad):
+    # The loader refuses nan/inf in a file, so the writer never writes one.
+    with pytest.raises(ConfigError, match="finite"):
+        set_toml_keys("a = 1\n", {"x": bad})
+    with pytest.raises(ConfigError, match="finite"):
+        dump_toml({"t": {"x": bad}})
+
+
 def test_per_vehicle_configs_load_with_their_ids(tmp_path):
     for i in (1, 2, 17):
         v, c = tmp_path / f"v{i}.toml", tmp_path / f"c{i}.toml"
@@ -72,26 +79,44 @@ def test_fleet_table_handles_a_failed_vehicle():
     assert row.split("|")[1].strip() == "1" and "NO" in row and row.count("-") >= 6
 
 
-def test_fly_flags_reach_the_fleets_edges_and_vehicles(tmp_path):
-    from edgempc.fleet import _EDGE_OWN, _VEHICLE_OWN, _passthrough
-
+def test_fly_flags_reach_every_pair_of_the_fleet(tmp_path):
     key = tmp_path / "k"
+    fs = tmp_path / "f.toml"
+    fs.write_text("link_timeout_s = 0.7\n")
     argv = ["fly", "--vehicles", "3", "--solver", "opti_ipopt", "--uplink-delay-ms", "5"]
     argv += ["--blackout", "3:1", "--blackout", "9:1", "--signing-key", str(key)]
-    argv += ["--failsafe-config", "f.toml", "--horizon", "20", "--seed", "4", "--port", "9"]
+    argv += ["--failsafe-config", str(fs), "--horizon", "20", "--seed", "4", "--port", "9"]
     args = _fly_parser().parse_args(argv)
     assert args.vehicles == 3
-    edge = _passthrough(args, "edge", _EDGE_OWN)
-    assert edge[:2] == ["--solver", "opti_ipopt"] and "--horizon" not in edge
+    fleet = from_args(args)
+    for sysid in (1, 2, 3):
+        pair = pair_settings(fleet, sysid)
+        assert pair.vehicle.system_id == pair.controller.target_system == sysid
+        assert pair.vehicle.seed == pair.link.seed == 4 + sysid - 1
+        assert pair.controller.mpc.solver == "opti_ipopt" and pair.controller.mpc.horizon == 20
+        assert pair.link.uplink.delay_ms == 5.0 and len(pair.link.blackouts_s) == 2
+        assert pair.signing_key == str(key) and pair.failsafe.link_timeout_s == 0.7
+        # Nothing else differs from the fleet's settings.
+        back = dataclasses.replace(
+            pair,
+            vehicle=dataclasses.replace(pair.vehicle, system_id=1, seed=4),
+            controller=dataclasses.replace(pair.controller, target_system=1),
+            link=dataclasses.replace(pair.link, seed=4),
+        )
+        assert back == fleet
 
-    def pair(argv, flag):
-        return argv[argv.index(flag) + 1]
 
-    assert pair(edge, "--uplink-delay-ms") == "5.0" and pair(edge, "--signing-key") == str(key)
-    assert edge.count("--blackout") == 2
-    assert "--seed" not in edge and "--port" not in edge and "--failsafe-config" not in edge
-    veh = _passthrough(args, "vehicle", _VEHICLE_OWN)
-    assert veh == ["--failsafe-config", "f.toml", "--signing-key", str(key)]
+def test_a_fleet_child_flies_its_pairs_settings_file(tmp_path):
+    from edgempc.child_argv import settings_child
+    from edgempc.cli import _parser
+    from edgempc.run_settings import settings_of, write_settings
+
+    pair = pair_settings(resolve(horizon=30, seed=2), 2)
+    path = write_settings(pair, tmp_path)
+    for side in ("edge", "vehicle"):
+        argv = settings_child(side, path, "udpin:127.0.0.1:1", tmp_path)
+        args = _parser().parse_args(argv[3:])  # after `python -m edgempc.cli`
+        assert args.cmd == side and settings_of(args) == pair == read_settings(path)
 
 
 @pytest.mark.closed_loop
@@ -99,7 +124,8 @@ def test_two_vehicle_fleet_flies_with_distinct_sysids(tmp_path):
     mission = tmp_path / "short.toml"
     mission.write_text(SHORT)
     out = tmp_path / "fleet"
-    summaries = fly_fleet(2, out, str(mission), horizon=20, rate=50.0, timeout_s=90, quiet=True)
+    settings = resolve(mission=str(mission), horizon=20, rate_hz=50.0)
+    summaries = fly_fleet(2, out, settings, timeout_s=90, quiet=True)
     assert [s["vehicle"] for s in summaries] == [1, 2]
     assert len({s["port"] for s in summaries}) == 2
     sysids = set()
