@@ -34,6 +34,11 @@ def _bar(done: int, total: int, started: float, label: str) -> None:
     sys.stderr.flush()
 
 
+def _num(value: object) -> float:
+    """A number of a summary.json for the table: null (a NaN when written) and missing -> nan."""
+    return float("nan") if value is None else float(value)
+
+
 def table(title: str, column: str, cells: dict[int, dict], paper: dict[int, tuple]) -> list[str]:
     """Markdown: per column value, our inter-command rows beside the paper's."""
     keys = sorted(cells)
@@ -43,16 +48,14 @@ def table(title: str, column: str, cells: dict[int, dict], paper: dict[int, tupl
     for row in PAPER_ROWS:
         out = []
         for k in keys:
-            ours = cells[k].get("latency_ms", {}).get("inter_command", {}).get(row, float("nan"))
+            ours = _num(cells[k].get("latency_ms", {}).get("inter_command", {}).get(row))
             theirs = paper[k][PAPER_ROWS.index(row)] if k in paper else float("nan")
             out.append(f"{ours:.3f} / {theirs:.3f}")
         lines.append(f"| {row.replace('_', ' ')} | " + " | ".join(out) + " |")
     for metric in ("d1", "d2", "solve", "d_down", "L_total"):
-        vals = [
-            cells[k].get("latency_ms", {}).get(metric, {}).get("median", float("nan")) for k in keys
-        ]
+        vals = [_num(cells[k].get("latency_ms", {}).get(metric, {}).get("median")) for k in keys]
         lines.append(f"| {metric} median (ours) | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
-    vals = [cells[k].get("tracking", {}).get("rms_m", float("nan")) for k in keys]
+    vals = [_num(cells[k].get("tracking", {}).get("rms_m")) for k in keys]
     lines.append("| tracking RMS m (ours) | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
     return lines + [""]
 
