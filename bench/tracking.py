@@ -23,9 +23,13 @@ BOUNDS = {"fast_circle": (0.4, None)}  # mission -> (max_m, rms_m); default belo
 DEFAULT_BOUNDS = (0.25, 0.10)
 
 
+def _num(value: float | None) -> float:
+    return float("nan") if value is None else value  # summary.json writes a NaN as null
+
+
 def passes(mission: str, tracking: dict) -> bool:
     max_m, rms_m = BOUNDS.get(mission, DEFAULT_BOUNDS)
-    return tracking["max_m"] <= max_m and (rms_m is None or tracking["rms_m"] <= rms_m)
+    return _num(tracking["max_m"]) <= max_m and (rms_m is None or _num(tracking["rms_m"]) <= rms_m)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
                 "mission": mission,
                 "horizon": horizon,
                 "rate_hz": rate,
-                "horizon_time_s": s["horizon_time_s"],
+                "horizon_time_s": _num(s["horizon_time_s"]),
                 "completed": s["completed"],
-                "flown_s": s["duration_s"],
-                "rms_m": s["tracking"]["rms_m"],
-                "max_m": s["tracking"]["max_m"],
-                "p50_ms": s["solve_ms"]["p50"],
-                "p99_ms": s["solve_ms"]["p99"],
+                "flown_s": _num(s["duration_s"]),
+                "rms_m": _num(s["tracking"]["rms_m"]),
+                "max_m": _num(s["tracking"]["max_m"]),
+                "p50_ms": _num(s["solve_ms"]["p50"]),
+                "p99_ms": _num(s["solve_ms"]["p99"]),
                 "misses": s["solve_ms"]["misses"],
                 "pass": bool(s["completed"]) and passes(mission, s["tracking"]),
             }
