@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from edgempc.fleet import all_completed, fly_fleet, markdown_table, total_misses
+from edgempc.run_settings import resolve
 from runlog.reader import read_log
 
 HEADER = (
@@ -148,10 +149,12 @@ def main(argv: list[str] | None = None) -> int:
         summaries = fly_fleet(
             k,
             Path(args.out) / f"K{k}",
-            args.mission,
-            args.horizon,
-            args.rate,
-            args.seconds,
+            resolve(
+                mission=args.mission,
+                horizon=args.horizon,
+                rate_hz=args.rate,
+                duration_cut_s=args.seconds,
+            ),
             timeout_s=args.seconds + 120.0,  # a hung fleet is stopped, and counts as failed
             quiet=True,
         )
