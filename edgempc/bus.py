@@ -57,7 +57,7 @@ import zenoh
 
 from configs.loader import CONFIG_DIR, ConfigError, check_range, from_dict, load
 from edge_controller.missions import MissionConfig
-from edgempc.json_out import dumps_bytes
+from edgempc.json_out import dumps_bytes, nan_to_null
 
 BUS_CONFIG_PATH = CONFIG_DIR / "bus.toml"
 TOPICS = ("state", "estimate", "command", "reference", "prediction", "latency", "failsafe")
@@ -234,7 +234,9 @@ def encode(payload: dict[str, Any], **bus_fields: Any) -> bytes:
     """Payload + bus fields as JSON bytes; payload keys that clash get the `payload_` prefix."""
     body = {(f"payload_{k}" if k in RESERVED else k): v for k, v in payload.items()}
     body.update({k: v for k, v in bus_fields.items() if v is not None})
-    return dumps_bytes(body, default=_json_default)
+    # NaN -> null, as in the run logs; allow_nan=False proves none is left.
+    default = lambda obj: nan_to_null(_json_default(obj))  # noqa: E731
+    return json.dumps(nan_to_null(body), default=default, allow_nan=False).encode()
 
 
 def decode_sample(data: bytes | str) -> tuple[dict[str, Any], dict[str, Any]]:

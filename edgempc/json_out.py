@@ -3,6 +3,7 @@ as in the MCAP logs), so every file and bus sample is strict JSON any parser rea
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -20,3 +21,17 @@ def dumps(obj: Any, *, indent: bool = False, default: Callable[[Any], Any] | Non
 def dumps_bytes(obj: Any, *, default: Callable[[Any], Any] | None = None) -> bytes:
     option = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
     return orjson.dumps(obj, default=default, option=option)
+
+
+def nan_to_null(obj: Any) -> Any:
+    """`obj` with every non-finite float (numpy arrays as lists first) replaced by None, for
+    the json module, whose float text the bus keeps (orjson writes float32 arrays shorter)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: nan_to_null(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [nan_to_null(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return nan_to_null(obj.tolist())
+    return obj

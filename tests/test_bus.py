@@ -252,3 +252,18 @@ def test_connect_to_nobody_is_a_quick_clear_error():
 def test_listen_port_taken_is_a_clear_error(edge, endpoint):
     with pytest.raises(BusError, match=f"listen {endpoint}"):
         EdgeBus("uav2", BusConfig(listen=(endpoint,)))
+
+
+def test_a_nan_goes_on_the_bus_as_null_like_in_the_logs():
+    import json as json_module
+
+    import numpy as np
+
+    from edgempc.bus import encode
+
+    def refuse(token: str) -> None:
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    data = encode({"x": float("nan"), "v": np.array([1.5, np.inf]), "ok": 2.0}, seq=1)
+    body = json_module.loads(data, parse_constant=refuse)
+    assert body["x"] is None and body["v"] == [1.5, None] and body["ok"] == 2.0
