@@ -94,7 +94,7 @@ class LockstepVehicle:
         *,
         control_rate_hz: float,
         link: LinkFaults | None = None,
-        d2_s: float = 0.002,
+        d2_s: float,  # the default is the run settings' (edgempc.run_settings.LockstepSettings)
         answer_timeout_s: float = 10.0,
         compiled_physics: bool = True,
     ) -> None:
