@@ -105,6 +105,11 @@ class StepOutcome:
     prediction: dict | None = None  # /edge/prediction, every prediction_log_every steps
 
 
+# The expected state-to-send time before any solve has been timed (real time; lockstep charges
+# its own d2, edgempc/run_settings.py's LockstepSettings).
+PRIOR_D2_S = 0.002
+
+
 class ControlStep:
     """The control law and its memory (previous input, phase, reference memo)."""
 
@@ -140,8 +145,9 @@ class ControlStep:
         self.mpc.prepare(self.reference_at(mission, t_ref_s), self.u_prev)
 
     def expected_d2_s(self) -> float:
-        """How long a step takes from state to send, by the recent solve times."""
-        return float(np.median(self.recent_solve_s)) if self.recent_solve_s else 0.002
+        """How long a step takes from state to send, by the recent solve times (before the first
+        solve is timed: a prior of 2 ms, about a warm solve at the default horizon)."""
+        return float(np.median(self.recent_solve_s)) if self.recent_solve_s else PRIOR_D2_S
 
     def step(
         self, m: Measurement, t_x0_vehicle_s: float, mission: Mission, t0_vehicle_s: float
