@@ -31,8 +31,17 @@ from mavlink_bridge.messages import (
 SETTLE_S = 0.3
 
 
+# Real time: a disarm refused as "in the air" is asked again this often, this many times.
+DISARM_RETRY_S = 1.0
+DISARM_TRIES = 4
+
+
 class EdgeError(RuntimeError):
     """The edge cannot fly: no vehicle, no clock sync, arming refused... (message says which)."""
+
+
+class CommandRefused(EdgeError):
+    """The vehicle answered a command with a refusal (not silence)."""
 
 
 class Handshake:
@@ -122,7 +131,8 @@ class Handshake:
                         continue
                     if ack.result == MavResult.ACCEPTED:
                         return
-                    raise EdgeError(f"{what} refused by the vehicle: {MavResult(ack.result).name}")
+                    name = MavResult(ack.result).name
+                    raise CommandRefused(f"{what} refused by the vehicle: {name}")
         problem = self.ep.signing_problem()  # e.g. the vehicle refuses our unsigned commands
         hint = f": signing mismatch: {problem}" if problem else ""
         raise EdgeError(f"{what}: no COMMAND_ACK after {tries} tries{hint}")
@@ -178,10 +188,26 @@ class Handshake:
                     last = stamp
                     self._idle(stamp)
         else:
-            end = self.clock() + int(SETTLE_S * 1e9)
-            while self.clock() < end and not self.stop.is_set():
-                self._idle(inbox.pos.msg.time_boot_ms if inbox.pos else 0)
-                inbox.pump_until(self.clock() + self.period_ns, self.stop.is_set)
-        self.command(
-            MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming", armed_after=False
-        )
+            self._idle_for(SETTLE_S)
+        for attempt in range(1 if self.lockstep else DISARM_TRIES):
+            try:
+                self.command(
+                    MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming",
+                    armed_after=False,
+                )  # fmt: skip
+                return
+            except CommandRefused:
+                if self.lockstep or attempt == DISARM_TRIES - 1:
+                    raise
+                # In the air by the vehicle's landing detector: its failsafe caught a link
+                # fault during touchdown and holds just above the ground. Idling on hands
+                # control back and lets it settle; then ask again.
+                self._idle_for(DISARM_RETRY_S)
+
+    def _idle_for(self, seconds: float) -> None:
+        """Real time: idle setpoints each period for `seconds` on our clock."""
+        inbox = self.inbox
+        end = self.clock() + int(seconds * 1e9)
+        while self.clock() < end and not self.stop.is_set():
+            self._idle(inbox.pos.msg.time_boot_ms if inbox.pos else 0)
+            inbox.pump_until(self.clock() + self.period_ns, self.stop.is_set)
