@@ -27,7 +27,7 @@ from edgempc.record import Recorder, main_record
 from edgempc.watch import Watcher, main_watch, render
 from runlog.reader import read_log
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 
 VID = "uav1"
 

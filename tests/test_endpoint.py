@@ -20,6 +20,7 @@ def _pair() -> tuple[MavEndpoint, MavEndpoint]:
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_a_spinning_poll_gets_what_arrives_while_it_spins_and_works_in_between():
     rx, tx = _pair()
     work = []

@@ -15,7 +15,7 @@ from failsafe.monitor import FailsafeConfig
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 FS = FailsafeConfig()
 DT = 1 / 400
 HOLD_S = 3.0  # the long blackout's hold_timeout_s

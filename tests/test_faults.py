@@ -112,6 +112,7 @@ def downlink_timed(down: DirectionFaults, n: int, gap_s: float, settle_s: float)
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_downlink_delay_median_is_30ms():
     got, c = downlink_timed(DirectionFaults(delay_ms=30.0), n=60, gap_s=0.002, settle_s=0.06)
     delays_ms = [d / MS for _, d in got]
@@ -122,6 +123,7 @@ def test_downlink_delay_median_is_30ms():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_uplink_delay_is_added_to_the_stamp_and_not_returned_early():
     edge, vehicle = MemoryLink.pair()
     link = FaultyLink(edge, LinkFaults(uplink=DirectionFaults(delay_ms=30.0)))
@@ -140,6 +142,7 @@ def test_uplink_delay_is_added_to_the_stamp_and_not_returned_early():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_udp_end_to_end_delay():
     vehicle = UdpLink(Endpoint("udpin", "127.0.0.1", 0))
     edge_inner = UdpLink(Endpoint("udpout", "127.0.0.1", vehicle.local_port))
@@ -176,6 +179,7 @@ def test_uniform_jitter_bounds_and_spread():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_uniform_jitter_in_real_time():
     down = DirectionFaults(delay_ms=20.0, jitter_ms=5.0, preserve_order=False)
     got, _ = downlink_timed(down, n=150, gap_s=0.001, settle_s=0.05)
@@ -271,6 +275,7 @@ def test_duplicates_arrive_back_to_back():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_reorder_overtakes_in_real_time():
     down = DirectionFaults(delay_ms=5.0, reorder=0.2, reorder_ms=10.0)
     got, c = downlink_timed(down, n=200, gap_s=0.001, settle_s=0.04)
@@ -347,6 +352,7 @@ def test_blackout_drops_exactly_the_window_both_directions():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_blackout_with_other_faults_and_real_clock():
     edge, vehicle = MemoryLink.pair()
     link = FaultyLink(
@@ -438,6 +444,7 @@ def test_directions_draw_independent_streams():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_zero_faults_pass_through():
     faults = LinkFaults()
     assert not faults.enabled
@@ -468,6 +475,7 @@ def test_zero_faults_returns_inner_datagrams_untouched():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_recv_waits_for_the_due_time_but_never_past_the_timeout():
     edge, vehicle = MemoryLink.pair()
     link = FaultyLink(edge, LinkFaults(uplink=DirectionFaults(delay_ms=50.0)))
@@ -488,6 +496,7 @@ def test_recv_waits_for_the_due_time_but_never_past_the_timeout():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_recv_returns_on_an_undelayed_arrival_and_waits_through_drops():
     edge, vehicle = MemoryLink.pair()
     link = FaultyLink(edge, LinkFaults(uplink=DirectionFaults(loss=0.5), seed=3))
@@ -511,6 +520,7 @@ def test_recv_returns_on_an_undelayed_arrival_and_waits_through_drops():
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_close_stops_the_thread_and_flushes_nothing():
     edge, vehicle = MemoryLink.pair()
     link = FaultyLink(edge, LinkFaults(downlink=DirectionFaults(delay_ms=100.0)))

@@ -133,6 +133,7 @@ def test_a_full_disk_cuts_the_logs_not_the_flight(tmp_path, mission, lockstep):
         assert not (out / "summary.json").exists()
 
 
+@pytest.mark.timing
 def test_a_vehicle_killed_mid_flight_ends_fly_at_once_naming_it(tmp_path, mission):
     fly = Fly(tmp_path / "run", mission)
     pids = fly.pids()

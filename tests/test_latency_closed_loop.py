@@ -14,8 +14,9 @@ import pytest
 from edgempc import figures
 from edgempc.report import summarise
 from runlog.reader import read_log
+from tests.closed_loop_util import wait_for_line
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 
 SHORT = """name = "short"
 kind = "circle"
@@ -153,12 +154,16 @@ def test_sigkill_mid_flight_loses_at_most_the_last_second(tmp_path, mission):
 def test_ctrl_c_closes_both_logs_cleanly(tmp_path, mission):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission]
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
-    )
-    time.sleep(7.0)
-    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
-    _, err = proc.communicate(timeout=60)
+    log = tmp_path / "fly.log"
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True
+        )
+        # Mid-flight: on the trajectory, some 150 commands in (take-off and hover flown).
+        wait_for_line(log, r"edge: t=.* trajectory")
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+        proc.wait(timeout=60)
+    err = log.read_text()
     assert proc.returncode == 130, err[-2000:]
     v, e = read_log(out / "vehicle.mcap"), read_log(out / "edge.mcap")
     assert not v.truncated and not e.truncated

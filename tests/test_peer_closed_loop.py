@@ -22,7 +22,7 @@ from mavlink_bridge.signing import SigningKey, write_key
 from runlog.reader import read_log
 from tests.closed_loop_util import Pair, write_mission
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 FLOOD_HZ, FLOOD_S = 2000, 2.0
 TAKEOFF_S, HOVER_S = 2.0, 1.0
 FLOOD_AT_S = 1.0  # into the circle, mission time

@@ -33,7 +33,7 @@ from vehicle_sim.params_protocol import PARAMS, Settings
 from vehicle_sim.realtime import VehicleServer
 from vehicle_sim.settings import VehicleConfig
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 
 NAN = float("nan")
 LEVEL = (1.0, 0.0, 0.0, 0.0)

@@ -31,6 +31,7 @@ def test_an_owner_that_never_waits_loses_nothing(tmp_path):
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_the_lag_is_bounded_when_the_owner_never_waits(tmp_path):
     """The owner never calls set_idle(True): the thread still writes and closes a chunk every
     flush_s, so a reader of the unfinished file (as after a SIGKILL) sees the messages."""
@@ -43,6 +44,7 @@ def test_the_lag_is_bounded_when_the_owner_never_waits(tmp_path):
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 def test_an_idle_owner_has_its_queue_written_while_it_waits(tmp_path):
     log = McapLog(tmp_path / "idle.mcap", flush_s=10.0)
     _log_many(log, 500)
@@ -77,6 +79,7 @@ def test_a_full_queue_drops_and_counts(tmp_path):
 
 
 @pytest.mark.realtime
+@pytest.mark.timing
 @pytest.mark.parametrize("owner", ["thread", "write_some"])
 def test_a_full_disk_ends_the_log_not_its_owner(tmp_path, capsys, monkeypatch, owner):
     """On a 256 kB tmpfs: the first write error is kept and said once, the writer's thread does

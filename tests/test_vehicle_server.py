@@ -26,7 +26,7 @@ from vehicle_sim.realtime import VehicleServer
 from vehicle_sim.settings import VehicleConfig
 from vehicle_sim.telemetry import MODE_NUMBER, rate_due, rates_due
 
-pytestmark = pytest.mark.realtime
+pytestmark = [pytest.mark.realtime, pytest.mark.timing]
 
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 
