@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.records import Channel, DataEnd, Message, Metadata
 from mcap.stream_reader import StreamReader
 
@@ -62,6 +63,15 @@ class _Counted:
         return data
 
 
+def _loads(data: bytes) -> dict:
+    """One message's JSON. orjson parses it several times faster than json (most of a log's
+    read time); json still reads what orjson refuses, a NaN token of an older writer."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
 def read_log(path: str | Path) -> RunLog:
     """All messages by topic (payload dicts plus `_publish_ns` and `_log_ns`) and metadata.
 
@@ -99,7 +109,7 @@ def read_log(path: str | Path) -> RunLog:
                     ch = channels.get(record.channel_id)
                     if ch is None or ch.message_encoding != "json":
                         continue
-                    payload = json.loads(record.data)
+                    payload = _loads(record.data)
                     payload["_publish_ns"] = record.publish_time
                     payload["_log_ns"] = record.log_time
                     out.messages.setdefault(ch.topic, []).append(payload)
