@@ -38,8 +38,9 @@ from pymavlink.generator import mavcrc
 
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import ModelParams
-from edge_controller.mpc import MpcSettings, _RtiHpipm
+from edge_controller.mpc_problem import MpcSettings
 from edge_controller.propagation import BLOCKS, Propagator
+from edge_controller.rti_hpipm import RtiHpipm
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
 from mavlink_bridge.messages import Heartbeat
@@ -136,7 +137,7 @@ def propagate_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     """(buffered, plain) times of the RTI's QP on one circle point: bounds, solve, step."""
-    rti = _RtiHpipm(ModelParams(), MpcSettings(horizon=20))
+    rti = RtiHpipm(ModelParams(), MpcSettings(horizon=20))
     circle = Mission(load_mission("circle"), np.zeros(3))
     x_ref = circle.state_reference(20.0 + 0.05 * np.arange(1, 21))
     x0, u_prev = x_ref[0], ModelParams().hover_input()

@@ -33,7 +33,8 @@ import numpy as np
 
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import NX, ModelParams, rk4_step_numpy
-from edge_controller.mpc import Mpc, MpcSettings
+from edge_controller.mpc import Mpc
+from edge_controller.mpc_problem import MpcSettings
 from edgempc.settings_io import controller_config
 from geometry.rotation import euler_to_quat, quat_to_euler
 from mavlink_bridge.frames import (

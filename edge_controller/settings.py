@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from configs.loader import check_range
 from edge_controller.estimator import EstimatorConfig
 from edge_controller.model import ModelParams
-from edge_controller.mpc import MpcSettings
+from edge_controller.mpc_problem import MpcSettings
 
 RATE_RANGE_HZ = (20.0, 100.0)  # the control rates the solver is tuned and tested for
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from configs.loader import ConfigError
 from edge_controller.missions import check_cut_s
-from edge_controller.mpc import HORIZON_RANGE
+from edge_controller.mpc_problem import HORIZON_RANGE
 from edge_controller.settings import RATE_RANGE_HZ
 from edgempc.bus import BusError
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS

@@ -13,7 +13,9 @@ import edge_controller.mpc as mpc_mod
 from bench.mpc import Rk4Plant, run_closed_loop
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import NU, NX, ModelParams, linearise_hover
-from edge_controller.mpc import Mpc, MpcSettings, _SolveOut, weight_matrices
+from edge_controller.mpc import Mpc
+from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
+from edge_controller.rti_hpipm import RtiHpipm
 
 MODEL = ModelParams()
 U_HOVER = MODEL.hover_input()
@@ -89,7 +91,7 @@ def test_hpipm_qp_matches_dense_solver() -> None:
     """HPIPM can return a wrong answer with success=True on a badly structured QP: check the
     RTI's QP against qpOASES (dense) on data with active input bounds."""
     settings = MpcSettings(horizon=20)
-    rti = mpc_mod._RtiHpipm(MODEL, settings)
+    rti = RtiHpipm(MODEL, settings)
     n = settings.horizon
     x0 = np.array([0.5, -0.3, 0.2, 0.4, 0.1, -0.2, 0.05, -0.1])
     x_ref = _circle_ref(n, settings.dt_pred_s)
@@ -118,7 +120,7 @@ def test_buffered_qp_matches_plain_call_over_a_sequence() -> None:
     re-bound, every answer after the first is the first one again). Over QPs that change, it
     must give what the plain call gives, to the last bit."""
     settings = MpcSettings(horizon=20)
-    rti = mpc_mod._RtiHpipm(MODEL, settings)
+    rti = RtiHpipm(MODEL, settings)
     n = settings.horizon
     rng = np.random.default_rng(5)
     answers = []
@@ -224,7 +226,7 @@ def test_failure_walks_the_old_plan_then_hovers(monkeypatch, mode: str) -> None:
         if mode == "raise":
             raise RuntimeError("solver exploded")
         bad = np.full((n, NU), np.nan) if mode == "nan" else u_guess
-        return _SolveOut(x_guess, bad, "broken", mode != "status", 0)
+        return SolveOut(x_guess, bad, "broken", mode != "status", 0)
 
     monkeypatch.setattr(ctrl._solver, "solve", broken)
     x0 = _circle_state(0.05)

@@ -9,7 +9,7 @@ import pytest
 
 from configs.loader import ConfigError, check_finite, load
 from edge_controller.model import ModelParams
-from edge_controller.mpc import MpcSettings
+from edge_controller.mpc_problem import MpcSettings
 from edge_controller.settings import ControllerConfig
 from failsafe.hold_controller import HoldParams
 from vehicle_sim.disturbances import SensorNoiseConfig, WindConfig

@@ -1,0 +1,212 @@
+"""The default MPC solver: Gauss-Newton real-time iteration, the QP solved by HPIPM.
+
+The input-rate term couples neighbouring stages, so the previous input is carried as three extra
+states (8 -> 11) and the problem keeps the banded OCP structure HPIPM needs. One CasADi Function
+builds the QP (in the step dw around the warm start) from (w, x0, u_prev, x_ref); HPIPM solves it
+through ``casadi.conic``. The cost is exactly quadratic in w, so its Hessian is the constant GN
+Hessian; only the dynamics are linearised each step, around the shifted plan (its first state too:
+the measured x0 enters through the initial-value bounds only, as in Diehl's RTI). So the
+linearisation can be built before x0 arrives (`prepare`: the preparation phase); the step then
+only solves the QP (the feedback phase), and gives the same result either way.
+"""
+
+from __future__ import annotations
+
+import casadi
+import numpy as np
+
+from edge_controller.model import NU, NX, ModelParams, euler_step_casadi
+from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
+
+_NZ = NX + NU  # augmented state of the RTI: [x, u_{k-1}]
+_HPIPM_INF = 1e4  # HPIPM boxes for "unbounded": 1e8 made HPIPM hit its iteration limit every QP
+
+
+class RtiHpipm:
+    """Gauss-Newton real-time iteration; the QP is built by one CasADi Function, solved by HPIPM.
+
+    Decision vector w = [z_0, u_0, z_1, u_1, ..., z_N], z_k = [x_k, u_{k-1}] (11), u_k (3).
+    Dynamics gaps per stage: [F(x_k, u_k); u_k] - z_{k+1} = 0; z_0 fixed to [x0, u_prev] by its
+    bounds. No general constraints (ng = 0): the input limits are HPIPM boxes.
+    """
+
+    def __init__(self, model: ModelParams, settings: MpcSettings) -> None:
+        n = settings.horizon
+        self.n = n
+        self.nw = (n + 1) * _NZ + n * NU
+        self.iterations = settings.sqp_iterations
+        self.prepared_used = 0  # steps that solved a QP prepared before their state came
+        self._prepared: tuple | None = None
+        qx, qu, qdu, qf = weight_matrices(settings)
+        f_step = euler_step_casadi(model, settings.dt_pred_s)
+        z = casadi.SX.sym("z", _NZ)
+        u = casadi.SX.sym("u", NU)
+        f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
+
+        w = casadi.SX.sym("w", self.nw)
+        x_ref = casadi.SX.sym("x_ref", NX, n)  # column j-1 is the reference for x_j
+        stage = casadi.reshape(casadi.vertcat(w, casadi.SX.zeros(NU)), _NZ + NU, n + 1)
+        zs = stage[:_NZ, :]  # (11, N+1)
+        us = stage[_NZ:, :n]  # (3, N)
+        gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us) - zs[:, 1:])
+
+        u_d = casadi.DM(model.hover_input())
+        cost = 0
+        for j in range(1, n + 1):
+            ex = x_ref[:, j - 1] - zs[:NX, j]
+            eu = u_d - us[:, j - 1]
+            edu = us[:, j - 1] - zs[NX:, j - 1]
+            cost += casadi.bilin(qx, ex, ex) + casadi.bilin(qu, eu, eu)
+            cost += casadi.bilin(qdu, edu, edu)
+        if qf is not None:
+            ex = x_ref[:, n - 1] - zs[:NX, n]
+            cost += casadi.bilin(casadi.DM(qf), ex, ex)
+        hess, grad = casadi.hessian(cost, w)
+        jac = casadi.jacobian(gaps, w)
+
+        lbw = np.full((n + 1, _NZ + NU), -np.inf)
+        ubw = np.full((n + 1, _NZ + NU), np.inf)
+        lbw[:, _NZ:] = [settings.thrust_min_mps2, -settings.max_tilt_rad, -settings.max_tilt_rad]
+        ubw[:, _NZ:] = [settings.thrust_max_mps2, settings.max_tilt_rad, settings.max_tilt_rad]
+        self._lbw, self._ubw = lbw.ravel()[: self.nw], ubw.ravel()[: self.nw]
+        # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, and the boxes of
+        # `bounds` (numpy: x0 and u_prev only fix the first stage). Dense g and b: the QP's
+        # inputs are, and the buffers below hold every number.
+        self.qp_data = casadi.Function(
+            "rti_qp_data",
+            [w, x_ref],
+            [hess, casadi.densify(grad), jac, casadi.densify(-gaps)],
+            ["w", "x_ref"],
+            ["h", "g", "a", "b"],
+        )
+        self.qp = casadi.conic(
+            "rti_qp",
+            "hpipm",
+            {"h": hess.sparsity(), "a": jac.sparsity()},
+            {
+                "N": n,
+                "nx": [_NZ] * (n + 1),
+                "nu": [NU] * n + [0],
+                "ng": [0] * (n + 1),
+                "inf": _HPIPM_INF,
+                # speed_abs: the same iterations and plans as "speed", in less time per QP.
+                # mu0 = 1: the QP is in the step dw from a shifted plan, so its start is close
+                # and HPIPM needs fewer interior-point iterations for the same dw (tests/test_mpc.py
+                # checks dw against a dense solver). `python -m bench.mpc` times the QPs.
+                "hpipm": {"mode": "speed_abs", "iter_max": settings.qp_max_iter, "mu0": 1.0},
+                "error_on_fail": False,
+            },
+        )
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
+        FunctionBuffer): the linearisation writes h, g, a and b where the QP reads them, and the
+        QP writes its step where `solve` reads it. Through `Function.__call__` each call would
+        convert between numpy, DM and dicts, a sizeable part of the QP's time: `python -m
+        bench.micro`, row mpc qp, measures both ways."""
+        lin = self.qp_data
+        self._w = np.zeros(self.nw)  # the point the QP data were built at
+        self._x_ref = np.zeros((self.n, NX))  # row-major (N, 8): the (8, N) symbol's nonzeros
+        self._data = {name: np.zeros(lin.nnz_out(name)) for name in ("h", "g", "a")}
+        self._data["lbx"], self._data["ubx"] = np.zeros(self.nw), np.zeros(self.nw)
+        self._data["lba"] = self._data["uba"] = np.zeros(lin.nnz_out("b"))  # jac dw = b exactly
+        self._lin_buf, self._lin_eval = lin.buffer()
+        for i, arr in enumerate((self._w, self._x_ref)):
+            self._lin_buf.set_arg(i, memoryview(arr))
+        for i, name in enumerate(("h", "g", "a", "lba")):
+            self._lin_buf.set_res(i, memoryview(self._data[name]))
+        qp = self.qp
+        self._qp_args = [
+            self._data.get(qp.name_in(i), np.zeros(qp.nnz_in(i))) for i in range(qp.n_in())
+        ]
+        self._qp_res = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
+        self._dw = self._qp_res[qp.index_out("x")]
+        for name, arr in zip(qp.name_in(), self._qp_args, strict=True):
+            if arr.size != qp.nnz_in(name):
+                raise AssertionError(f"QP input {name}: {arr.size} numbers, not {qp.nnz_in(name)}")
+        self._qp_buf, self._qp_eval = qp.buffer()
+        for i, arr in enumerate(self._qp_args):
+            self._qp_buf.set_arg(i, memoryview(arr))
+
+    def _run_qp(self) -> dict:
+        """Solve the QP held in the bound arrays; its stats. The HPIPM plugin keeps its own
+        pointer tables in the buffer's array of output pointers: after one evaluation the
+        answers go elsewhere (ours stay the first one's), so the outputs are bound anew each
+        time; the inputs stay put (tests/test_mpc.py checks the answers against plain calls)."""
+        buf = self._qp_buf
+        for i, arr in enumerate(self._qp_res):
+            buf.set_res(i, memoryview(arr))
+        self._qp_eval()
+        return buf.stats()
+
+    def pack(self, x_plan: np.ndarray, u_plan: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Plan -> decision vector w (the augmented states carry the previous inputs)."""
+        stage = np.zeros((self.n + 1, _NZ + NU))
+        stage[:, :NX] = x_plan
+        stage[0, NX:_NZ] = u_prev
+        stage[1:, NX:_NZ] = u_plan
+        stage[:-1, _NZ:] = u_plan
+        return stage.ravel()[: self.nw]
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Decision vector w -> (x_plan (N+1, 8), u_plan (N, 3))."""
+        stage = np.append(w, np.zeros(NU)).reshape(self.n + 1, _NZ + NU)
+        return stage[:, :NX].copy(), stage[:-1, _NZ:].copy()
+
+    def bounds(
+        self, w: np.ndarray, x0: np.ndarray, u_prev: np.ndarray, out: tuple | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's boxes on dw: the first stage fixed to [x0, u_prev] (the only place x0
+        enters: the initial-value embedding), the input limits on the rest. Into `out`'s two
+        arrays if given."""
+        lbx, ubx = out if out is not None else (np.empty(self.nw), np.empty(self.nw))
+        np.subtract(self._lbw, w, out=lbx)
+        np.subtract(self._ubw, w, out=ubx)
+        lbx[:NX] = ubx[:NX] = x0 - w[:NX]
+        lbx[NX:_NZ] = ubx[NX:_NZ] = u_prev - w[NX:_NZ]
+        return lbx, ubx
+
+    def _linearise(self, w: np.ndarray, x_ref: np.ndarray) -> None:
+        """The QP data (h, g, a, b) at w, into the bound arrays."""
+        self._w[:] = w
+        self._x_ref[:] = x_ref
+        self._lin_eval()
+        if self._lin_buf.ret() != 0:
+            raise RuntimeError(f"rti_linearise failed (return code {self._lin_buf.ret()})")
+
+    def prepare(self, u_prev, x_ref, x_guess, u_guess) -> None:
+        w = self.pack(x_guess, u_guess, u_prev)
+        self._linearise(w, x_ref)
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy())
+
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> bool:
+        """True if the bound arrays hold the QP prepared for exactly these arguments (the
+        guess: the same arrays)."""
+        prep, self._prepared = self._prepared, None
+        if prep is None:
+            return False
+        px, pu, pp, pr = prep
+        same = px is x_guess and pu is u_guess
+        same = same and np.array_equal(pp, u_prev) and np.array_equal(pr, x_ref)
+        self.prepared_used += same
+        return same
+
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> SolveOut:
+        prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref)
+        w = self._w.copy() if prepared else self.pack(x_guess, u_guess, u_prev)
+        iters = 0
+        status, success = "", True
+        bound_out = (self._data["lbx"], self._data["ubx"])
+        for _ in range(self.iterations):
+            if not prepared:
+                self._linearise(w, x_ref)
+            prepared = False
+            self.bounds(w, x0, u_prev, out=bound_out)
+            stats = self._run_qp()
+            iters += int(stats.get("iter_count", 0))
+            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
+            success = success and bool(stats.get("success", False))
+            w = w + self._dw
+        x_plan, u_plan = self.unpack(w)
+        return SolveOut(x_plan, u_plan, status, success, iters)
