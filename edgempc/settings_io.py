@@ -13,7 +13,7 @@ from configs.loader import CONFIG_DIR, ConfigError, load, to_dict
 from edge_controller.missions import MissionConfig, geofence_violation
 from edge_controller.settings import ControllerConfig
 from failsafe.monitor import FailsafeConfig
-from mavlink_bridge.faults import LinkFaults, parse_blackout, parse_spike
+from mavlink_bridge.fault_settings import LinkFaults, parse_blackout, parse_spike
 from vehicle_sim.disturbances import SensorNoiseConfig
 from vehicle_sim.settings import VehicleConfig
 

@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavlink_bridge.faults import (
+from mavlink_bridge.fault_settings import (
     DirectionFaults,
-    FaultyLink,
     GilbertElliott,
     LinkFaults,
     parse_blackout,
 )
+from mavlink_bridge.faulty_link import FaultyLink
 from mavlink_bridge.link import Datagram, Endpoint, MemoryLink, UdpLink
 
 MS = 1_000_000

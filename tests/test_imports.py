@@ -150,3 +150,15 @@ def test_the_cycle_finder_finds_a_cycle():
 def test_no_import_cycles_between_modules():
     found = set(cycles(module_graph()))
     assert found == set(), [sorted(c) for c in found]
+
+
+# Old module paths kept for modules the lockstep branch owns, until they import the new homes.
+TRANSITIONAL = {
+    "mavlink_bridge.faults": {"vehicle_sim.lockstep", "edgempc.run_settings", "edgempc.edge_cmd"},
+}
+
+
+@pytest.mark.parametrize("module", sorted(TRANSITIONAL))
+def test_only_the_named_modules_use_a_transitional_path(module):
+    users = {m for m, names in module_graph().items() if module in names}
+    assert users <= TRANSITIONAL[module]
