@@ -13,7 +13,7 @@ from configs.loader import ConfigError
 from edge_controller.missions import check_cut_s
 from edge_controller.mpc_problem import HORIZON_RANGE
 from edge_controller.settings import RATE_RANGE_HZ
-from edgempc.bus import BusError
+from edgempc.bus_session import BusError
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
 from edgempc.flag_types import PORT, flag, in_range
 from edgempc.run_settings import DEFAULT_MISSION, LOCKSTEP_PHYSICS, LockstepSettings, check_d2_ms

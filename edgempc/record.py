@@ -31,15 +31,9 @@ from typing import Any
 import zenoh
 
 from configs.loader import ConfigError, to_dict
-from edgempc.bus import (
-    BusConfig,
-    BusError,
-    add_tool_arguments,
-    decode_sample,
-    open_session,
-    tool_config,
-    zenoh_version,
-)
+from edgempc.bus_config import BusConfig, add_tool_arguments, tool_config
+from edgempc.bus_encoding import decode_sample
+from edgempc.bus_session import BusError, open_session, zenoh_version
 from runlog.writer import McapLog
 
 

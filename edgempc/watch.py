@@ -33,15 +33,9 @@ from typing import Any
 import zenoh
 
 from configs.loader import ConfigError
-from edgempc.bus import (
-    BusConfig,
-    BusError,
-    add_tool_arguments,
-    decode_sample,
-    finite_or_none,
-    open_session,
-    tool_config,
-)
+from edgempc.bus_config import BusConfig, add_tool_arguments, tool_config
+from edgempc.bus_encoding import decode_sample
+from edgempc.bus_session import BusError, open_session
 
 COLUMNS = (
     ("vehicle", "vehicle", "{}"),
@@ -220,3 +214,10 @@ def main_watch(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main_watch())
+
+
+def finite_or_none(value: Any) -> float | None:
+    """A float for display, or None for missing / non-finite values."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None

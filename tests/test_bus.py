@@ -13,16 +13,11 @@ import time
 import pytest
 
 from configs.loader import ConfigError, from_dict
-from edgempc.bus import (
-    BusConfig,
-    BusError,
-    EdgeBus,
-    decode_sample,
-    load_bus_config,
-    open_session,
-    query_status,
-    send_mission,
-)
+from edgempc.bus import EdgeBus
+from edgempc.bus_config import BusConfig, load_bus_config
+from edgempc.bus_encoding import decode_sample
+from edgempc.bus_query import query_status, send_mission
+from edgempc.bus_session import BusError, open_session
 from edgempc.record import Recorder, main_record
 from edgempc.watch import Watcher, main_watch, render
 from runlog.reader import read_log
@@ -261,7 +256,7 @@ def test_a_nan_goes_on_the_bus_as_null_like_in_the_logs():
 
     import numpy as np
 
-    from edgempc.bus import encode
+    from edgempc.bus_encoding import encode
 
     def refuse(token: str) -> None:
         raise AssertionError(f"non-standard JSON token {token}")

@@ -11,7 +11,9 @@ import time
 
 import pytest
 
-from edgempc.bus import load_bus_config, open_session, send_mission
+from edgempc.bus_config import load_bus_config
+from edgempc.bus_query import send_mission
+from edgempc.bus_session import open_session
 from edgempc.replay import edge_log, resolve
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission

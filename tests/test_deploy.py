@@ -72,7 +72,7 @@ def test_generated_manifests_are_up_to_date():
 
 
 def test_configmap_holds_the_repo_configs_verbatim_and_they_load(tmp_path):
-    from edgempc.bus import load_bus_config
+    from edgempc.bus_config import load_bus_config
     from edgempc.settings_io import (
         controller_config,
         failsafe_config,

@@ -152,13 +152,14 @@ def test_no_import_cycles_between_modules():
     assert found == set(), [sorted(c) for c in found]
 
 
-# Old module paths kept for modules the lockstep branch owns, until they import the new homes.
+# Old import paths kept for modules the lockstep branch owns, until they import the new homes.
 TRANSITIONAL = {
     "mavlink_bridge.faults": {"vehicle_sim.lockstep", "edgempc.run_settings", "edgempc.edge_cmd"},
+    "edgempc.bus.load_bus_config": {"edgempc.run_settings"},
 }
 
 
-@pytest.mark.parametrize("module", sorted(TRANSITIONAL))
-def test_only_the_named_modules_use_a_transitional_path(module):
-    users = {m for m, names in module_graph().items() if module in names}
-    assert users <= TRANSITIONAL[module]
+@pytest.mark.parametrize("name", sorted(TRANSITIONAL))
+def test_only_the_named_modules_use_a_transitional_path(name):
+    users = {m for m, names in imports().items() if name in names}
+    assert users <= TRANSITIONAL[name]

@@ -8,7 +8,7 @@ metadata:
     app.kubernetes.io/part-of: edgempc
 data:
   controller.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
 
@@ -85,7 +85,7 @@ data:
     hold_timeout_s = 10.0
     recover_s = 0.5
   link.toml: |
-    # Network fault injection, applied on the edge's side of the link (mavlink_bridge/faults.py).
+    # Network fault injection, applied on the edge's side of the link (mavlink_bridge/fault_settings.py).
     # uplink = vehicle -> edge (telemetry), downlink = edge -> vehicle (commands). All zero: a clean
     # link. Blackout windows [start_s, length_s] count from the mission start (take-off), both
     # directions. The `edgempc fly` / `edgempc edge` flags override these values.
@@ -177,7 +177,7 @@ data:
     vel_std_mps = 0.0
     att_std_rad = 0.0
   controller-vehicle-1.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     target_system = 1
@@ -247,7 +247,7 @@ data:
     vel_std_mps = 0.0
     att_std_rad = 0.0
   controller-vehicle-2.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     target_system = 2
