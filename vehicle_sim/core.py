@@ -30,16 +30,13 @@ from mavlink_bridge.messages import (
     MSG_ID_LOCAL_POSITION_NED,
     MSG_ID_SYS_STATUS,
     Attitude,
-    AttitudeTarget,
     AutopilotVersion,
-    ExtendedSysState,
     Heartbeat,
     HomePosition,
     Inbound,
     LocalPositionNed,
     Message,
     StatusText,
-    SysStatus,
 )
 from vehicle_sim import dynamics, modes, px4, telemetry
 from vehicle_sim.commands import Outcome
@@ -279,25 +276,7 @@ class VehicleCore(InboundHandlers):
 
     def stream_message(self, msg_id: int) -> Message | None:
         """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
-        t_ms = int(round(self.t_sim_s * 1000))
-        s = self.state
-        if msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
-            p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
-            if msg_id == MSG_ID_LOCAL_POSITION_NED:
-                return LocalPositionNed(t_ms, tuple(p), tuple(v))
-            roll, pitch, yaw = rotation.quat_to_euler(q)
-            return Attitude(t_ms, roll, pitch, yaw, tuple(s[dynamics.OMEGA]))
-        if msg_id == MSG_ID_ATTITUDE_TARGET:
-            return AttitudeTarget(t_ms, tuple(self.applied_q), self.applied_thrust)
-        if msg_id == MSG_ID_SYS_STATUS:
-            load = int(1000 * self.busy_ns / max(1, int(self.t_sim_s * 1e9)))
-            return SysStatus(
-                load_permille=min(1000, load),
-                errors_comm=sum(self.counters.refused.values()) % 65536,
-            )
-        if msg_id == MSG_ID_EXTENDED_SYS_STATE:
-            return ExtendedSysState(px4.landed_state(self.flight_mode(), self.armed, self.landed))
-        return None
+        return telemetry.stream_message(self, msg_id)
 
     def flight_mode(self) -> int:
         """PX4 custom_mode of what is flown now."""

@@ -1,13 +1,14 @@
-"""What the vehicle says about itself: its telemetry streams and their rates, HEARTBEAT, the
-autopilot's identity, home, and the truth records of the vehicle log. Pure functions of what
-they are given; no I/O. Tick numbers count physics steps; times are the vehicle clock.
+"""What the vehicle says about itself: its telemetry streams, their messages and rates,
+HEARTBEAT, the autopilot's identity, home, and the truth records of the vehicle log. Functions
+of what they are given (a measured stream message draws the vehicle's sensor noise); no I/O.
+Tick numbers count physics steps; times are the vehicle clock.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -29,13 +30,20 @@ from mavlink_bridge.messages import (
     MSG_ID_HEARTBEAT,
     MSG_ID_LOCAL_POSITION_NED,
     MSG_ID_SYS_STATUS,
+    Attitude,
+    AttitudeTarget,
     AutopilotVersion,
+    ExtendedSysState,
     Heartbeat,
     HomePosition,
+    LocalPositionNed,
+    Message,
+    SysStatus,
 )
 from runlog.schemas import POSE_IN_FRAME, pose_in_frame
 from vehicle_sim import dynamics, px4
 from vehicle_sim.commands import Outcome, accepted, denied
+from vehicle_sim.disturbances import SensorNoise
 from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
 
@@ -143,6 +151,47 @@ def set_message_interval(
     else:
         return denied(f"interval: {interval_us:.0f} us (> {physics_rate_hz:.0f} Hz)")
     return accepted()
+
+
+class StreamSource(Protocol):
+    """What a stream message is read from (the vehicle core)."""
+
+    state: np.ndarray
+    noise: SensorNoise
+    applied_q: tuple[float, ...]
+    applied_thrust: float
+    busy_ns: int
+    counters: VehicleCounters
+    armed: bool
+    landed: bool
+
+    @property
+    def t_sim_s(self) -> float: ...
+
+    def flight_mode(self) -> int: ...
+
+
+def stream_message(core: StreamSource, msg_id: int) -> Message | None:
+    """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
+    t_ms = int(round(core.t_sim_s * 1000))
+    s = core.state
+    if msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
+        p, v, q = core.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+        if msg_id == MSG_ID_LOCAL_POSITION_NED:
+            return LocalPositionNed(t_ms, tuple(p), tuple(v))
+        roll, pitch, yaw = rotation.quat_to_euler(q)
+        return Attitude(t_ms, roll, pitch, yaw, tuple(s[dynamics.OMEGA]))
+    if msg_id == MSG_ID_ATTITUDE_TARGET:
+        return AttitudeTarget(t_ms, tuple(core.applied_q), core.applied_thrust)
+    if msg_id == MSG_ID_SYS_STATUS:
+        load = int(1000 * core.busy_ns / max(1, int(core.t_sim_s * 1e9)))
+        return SysStatus(
+            load_permille=min(1000, load),
+            errors_comm=sum(core.counters.refused.values()) % 65536,
+        )
+    if msg_id == MSG_ID_EXTENDED_SYS_STATE:
+        return ExtendedSysState(px4.landed_state(core.flight_mode(), core.armed, core.landed))
+    return None
 
 
 def heartbeat_key(fs_mode: Mode, requested: Requested, armed: bool) -> tuple[int, int, int]:
