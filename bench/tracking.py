@@ -1,4 +1,5 @@
-"""Tracking over the issue's grid, flown for real: `edgempc fly` per cell, UDP on loopback.
+"""Tracking over a grid of missions, horizons and rates, flown for real: `edgempc fly` per
+cell, UDP on loopback.
 
     python -m bench.tracking [--missions circle,spiral] [--horizons 20,40,100]
                              [--rates 20,50,100] [--duration S] [--out DIR] [--json FILE]

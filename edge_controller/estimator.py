@@ -17,7 +17,8 @@ measurement interval the model's nonlinearity (sin/cos of tilt angles of a few t
 radian, multiplied by thrust) is tiny, so linearising it loses nothing measurable. The UKF would
 integrate 2n + 1 = 17 sigma points through RK4 per interval, about 17 times the cost, for no
 gain in accuracy; the EKF integrates one trajectory and propagates the covariance with the
-model's analytic Jacobian, which keeps add_measurement + predict well under 0.5 ms at 50 Hz.
+model's analytic Jacobian, which keeps add_measurement + predict a small part of a control
+period (`python -m bench.micro`, row propagate, times the prediction).
 
 Late and out-of-order measurements: every posterior is stored with its stamp. A measurement that
 lands between stored ones rolls the filter back to the posterior just before it and re-fuses

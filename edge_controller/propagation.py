@@ -8,8 +8,8 @@ Per step of length h (A = df/dx at the step's start, CasADi's exact derivative o
     x   = RK4(x, u, h)
 Runs of 16, 8, 4, 2 and 1 steps are unrolled into SX functions, any n a sum of them, each
 evaluated through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts
-every argument. Ten steps with the covariance took 33 us this way and 117 us through plain calls
-of the same blocks (`python -m bench.micro`, row propagate, one run).
+every argument, which costs more than the steps themselves (`python -m bench.micro`, row
+propagate, times both).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class Propagator:
         self._x_out = np.zeros(NX)
         self._phi_out = np.zeros((NX, NX), order="F")
         self._qd_out = np.zeros((NX, NX), order="F")
-        # All built now (~40 ms): building one in flight would stall the control loop.
+        # All built now: building one (many control periods long) in flight would stall the loop.
         self._built = {(n, cov): self._bind(n, cov) for n in BLOCKS for cov in (False, True)}
 
     def _bind_function(self, n: int, with_cov: bool) -> casadi.Function:

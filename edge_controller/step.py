@@ -105,8 +105,9 @@ class StepOutcome:
     prediction: dict | None = None  # /edge/prediction, every prediction_log_every steps
 
 
-# The expected state-to-send time before any solve has been timed (real time; lockstep charges
-# its own d2, edgempc/run_settings.py's LockstepSettings).
+# The expected state-to-send time before any solve has been timed, about a warm solve at the
+# default horizon (`python -m bench.mpc` times them; real time only: lockstep charges its own
+# d2, edgempc/run_settings.py's LockstepSettings).
 PRIOR_D2_S = 0.002
 
 
@@ -146,7 +147,7 @@ class ControlStep:
 
     def expected_d2_s(self) -> float:
         """How long a step takes from state to send, by the recent solve times (before the first
-        solve is timed: a prior of 2 ms, about a warm solve at the default horizon)."""
+        solve is timed: PRIOR_D2_S)."""
         return float(np.median(self.recent_solve_s)) if self.recent_solve_s else PRIOR_D2_S
 
     def step(

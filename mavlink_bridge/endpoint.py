@@ -20,9 +20,9 @@ from mavlink_bridge.signing import SigningKey
 log = logging.getLogger("edgempc.link")
 
 # How long a lockstep wait spins before it blocks: well beyond one process's share of a
-# lockstep period (~1 ms) and its occasional stalls (a log chunk closed, a garbage collection:
-# a few ms), after which blocking would add a wake-up; short enough that a partner that is
-# stalled for long (start-up, pre-flight) costs little CPU.
+# lockstep period and its occasional stalls (a log chunk closed, a garbage collection), after
+# which blocking would add a wake-up; short enough that a partner that is stalled for long
+# (start-up, pre-flight) costs little CPU.
 LOCKSTEP_SPIN_S = 0.02
 
 
@@ -95,9 +95,9 @@ class MavEndpoint:
 
         With `spin_s`, first try without blocking for up to that long, doing `on_spin` work in
         between, then block for the rest. For lockstep, where each process waits for the other
-        for about a millisecond: a process woken from a blocking wait on this VM takes
-        ~100-200 us to run again, 10-20 % of a lockstep period per hand-over
-        (`python -m bench.micro` measures the hand-over both ways).
+        every period: a process woken from a blocking wait needs a wake-up to run again, a
+        sizeable part of a lockstep period per hand-over (`python -m bench.micro`, row
+        hand-over, measures both ways).
         """
         if spin_s > 0.0:
             end = time.monotonic() + min(spin_s, timeout_s)

@@ -6,11 +6,11 @@ forth every switch interval). So the writer works while its owner is idle, told 
 `set_idle(True)` just before the owner blocks waiting for input and `set_idle(False)` when it
 wakes (mavlink_bridge.endpoint.MavEndpoint.poll does both); an owner that stays busy for flush_s
 has its queue written anyway, so the lag stays bounded. A spinning owner (lockstep) writes on
-its own thread instead (`write_some`). Before the gate a lockstep flight ran at ~60 % of the
-speed it reached with logging switched off.
+its own thread instead (`write_some`). Without the gate a lockstep flight with logging on runs
+well below the speed it reaches with logging off.
 
-Messages are encoded with orjson (numpy arrays natively, ~10x faster than the json module;
-`python -m bench.micro`): less of the interpreter's time taken from the control loop. JSON has
+Messages are encoded with orjson (numpy arrays natively, many times faster than the json module:
+`python -m bench.micro`, row log json): less of the interpreter's time taken from the loop. JSON has
 no NaN: orjson writes NaN and inf as null (the json module wrote tokens that strict parsers
 reject). Nothing we log is meant to be non-finite.
 
@@ -90,8 +90,8 @@ class McapLog:
         flush_s: float = 0.5,
         max_queue: int = 100_000,
         # Closing a chunk (index, compression) happens on whichever thread writes the message
-        # that fills it: a lockstep owner's spin. 64 kB: 0.13 ms a close, 256 kB: 0.42 ms
-        # (bench.micro; ~1.5 ms seen in lockstep flights).
+        # that fills it: a lockstep owner's spin. A close takes longer the bigger the chunk;
+        # 64 kB keeps it a small part of a period (`python -m bench.micro`, row chunk).
         chunk_size: int = 64 * 1024,
     ) -> None:
         self.path = Path(path)

@@ -17,10 +17,8 @@ the plant, not of the controller):
 Translational: a = R(q) [0, 0, -T] + [0, 0, g] - diag(drag) (v - v_wind), T = g thrust / hover.
 
 The derivative is written with plain Python floats: numpy's per-call overhead on 3- and 4-element
-arrays would dominate a 400 Hz loop that shares the interpreter with networking. Measured on the
-dev box (CPython 3.11): one ``step`` ~16 us median (~9 us while landed), ``derivatives`` ~5 us;
-an equivalent numpy derivative costs ~29 us, i.e. ~120 us per RK4 step. At 400 Hz the float
-version uses ~0.6 % of a core. tests/test_vehicle_dynamics.py::test_step_cost_report re-measures.
+arrays would dominate a 400 Hz loop that shares the interpreter with networking (an RK4 step
+takes four derivatives). `python -m bench.micro`, row period, times twenty Python steps.
 
 Ground: the ground is the plane z_ned = 0 (positive z is below ground). ``step`` never returns a
 state below it; see ``step_detailed`` for the contact rules.

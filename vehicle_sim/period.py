@@ -1,9 +1,10 @@
 """The truth model's flight step, compiled with CasADi, over a whole control period at once.
 
-In lockstep (vehicle_sim/lockstep.py) a Python RK4 step of the 400 Hz truth model costs
-~18 us, twenty of them per 20 Hz period (~0.35 ms). The same step (`dynamics.flight_step`, one
-definition for floats and symbols), built as a CasADi SX function and unrolled over the period,
-integrates it in one call from Python in ~25 us (`python -m bench.micro`). It models the air
+In lockstep (vehicle_sim/lockstep.py) the truth model runs many physics steps per control
+period, each a Python RK4 step. The same step (`dynamics.flight_step`, one definition for floats
+and symbols), built as a CasADi SX function and unrolled over the period, integrates them in one
+call from Python, in a fraction of the Python steps' time (`python -m bench.micro`, rows period,
+times both). It models the air
 only: the caller checks that no step touched the ground (and falls back to `dynamics.step`,
 which has the contact rules, when one did).
 
@@ -51,7 +52,8 @@ class PeriodIntegrator:
     `dynamics.unpack_cmd` gives them) and `winds` (n_steps, 3: NED wind during each step, m/s)
     in place, call `run()`, read `states` (n_steps, STATE_DIM; row j is the state after step
     j). The arrays are bound to the compiled function once (CasADi's FunctionBuffer): a plain
-    call converts every argument and costs ~75 us, more than the twenty steps themselves.
+    call converts every argument, which costs more than the steps themselves (`python -m
+    bench.micro`, row period, buffer vs call).
     """
 
     def __init__(self, params: VehicleParams, n_steps: int) -> None:
