@@ -102,10 +102,10 @@ data:
     jitter_ms = 0.0
     loss = 0.0
   bus.toml: |
-    # The Zenoh bus beside the MAVLink link (edgempc/bus.py): live telemetry for `edgempc watch` and
-    # `edgempc record`, missions and status over queries. Off unless enabled: the bus is never needed
-    # to fly. The edge listens on `listen`; watch and record dial those same endpoints (or
-    # `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
+    # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
+    # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
+    # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
     # off, so nothing is broadcast on the LAN and hosts without multicast work.
     enabled = false
     mode = "peer"                      # peer | client | router
@@ -119,10 +119,10 @@ data:
     congestion_control = "block"       # block | drop (see BusConfig)
   bus-cluster.toml: |
     # deploy: configs/bus.toml with the bus on, a client of the cluster's zenoh router.
-    # The Zenoh bus beside the MAVLink link (edgempc/bus.py): live telemetry for `edgempc watch` and
-    # `edgempc record`, missions and status over queries. Off unless enabled: the bus is never needed
-    # to fly. The edge listens on `listen`; watch and record dial those same endpoints (or
-    # `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
+    # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
+    # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
+    # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
     # off, so nothing is broadcast on the LAN and hosts without multicast work.
     enabled = true
     mode = "client"  # peer | client | router
