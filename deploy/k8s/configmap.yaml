@@ -105,8 +105,9 @@ data:
     # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
     # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
     # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
-    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
-    # off, so nothing is broadcast on the LAN and hosts without multicast work.
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are
+    # explicit and multicast scouting is off, so nothing is broadcast on the LAN and hosts without
+    # multicast work.
     enabled = false
     mode = "peer"                      # peer | client | router
     listen = ["tcp/127.0.0.1:7447"]    # the edge's endpoint; "tcp/0.0.0.0:7447" for other hosts
@@ -122,8 +123,9 @@ data:
     # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
     # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
     # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
-    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
-    # off, so nothing is broadcast on the LAN and hosts without multicast work.
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are
+    # explicit and multicast scouting is off, so nothing is broadcast on the LAN and hosts without
+    # multicast work.
     enabled = true
     mode = "client"  # peer | client | router
     listen = []  # the edge's endpoint; "tcp/0.0.0.0:7447" for other hosts
