@@ -85,7 +85,7 @@ data:
     hold_timeout_s = 10.0
     recover_s = 0.5
   link.toml: |
-    # Network fault injection, applied on the edge's side of the link (mavlink_bridge/fault_settings.py).
+    # Network fault injection on the edge's side of the link (mavlink_bridge/fault_settings.py).
     # uplink = vehicle -> edge (telemetry), downlink = edge -> vehicle (commands). All zero: a clean
     # link. Blackout windows [start_s, length_s] count from the mission start (take-off), both
     # directions. The `edgempc fly` / `edgempc edge` flags override these values.
