@@ -8,7 +8,7 @@ metadata:
     app.kubernetes.io/part-of: edgempc
 data:
   controller.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
 
@@ -85,7 +85,7 @@ data:
     hold_timeout_s = 10.0
     recover_s = 0.5
   link.toml: |
-    # Network fault injection, applied on the edge's side of the link (mavlink_bridge/faults.py).
+    # Network fault injection on the edge's side of the link (mavlink_bridge/fault_settings.py).
     # uplink = vehicle -> edge (telemetry), downlink = edge -> vehicle (commands). All zero: a clean
     # link. Blackout windows [start_s, length_s] count from the mission start (take-off), both
     # directions. The `edgempc fly` / `edgempc edge` flags override these values.
@@ -102,11 +102,12 @@ data:
     jitter_ms = 0.0
     loss = 0.0
   bus.toml: |
-    # The Zenoh bus beside the MAVLink link (edgempc/bus.py): live telemetry for `edgempc watch` and
-    # `edgempc record`, missions and status over queries. Off unless enabled: the bus is never needed
-    # to fly. The edge listens on `listen`; watch and record dial those same endpoints (or
-    # `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
-    # off, so nothing is broadcast on the LAN and hosts without multicast work.
+    # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
+    # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
+    # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are
+    # explicit and multicast scouting is off, so nothing is broadcast on the LAN and hosts without
+    # multicast work.
     enabled = false
     mode = "peer"                      # peer | client | router
     listen = ["tcp/127.0.0.1:7447"]    # the edge's endpoint; "tcp/0.0.0.0:7447" for other hosts
@@ -119,11 +120,12 @@ data:
     congestion_control = "block"       # block | drop (see BusConfig)
   bus-cluster.toml: |
     # deploy: configs/bus.toml with the bus on, a client of the cluster's zenoh router.
-    # The Zenoh bus beside the MAVLink link (edgempc/bus.py): live telemetry for `edgempc watch` and
-    # `edgempc record`, missions and status over queries. Off unless enabled: the bus is never needed
-    # to fly. The edge listens on `listen`; watch and record dial those same endpoints (or
-    # `--connect`), so one file serves both sides. Endpoints are explicit and multicast scouting is
-    # off, so nothing is broadcast on the LAN and hosts without multicast work.
+    # The Zenoh bus beside the MAVLink link (edgempc/bus.py; these settings: edgempc/bus_config.py):
+    # live telemetry for `edgempc watch` and `edgempc record`, missions and status over queries. Off
+    # unless enabled: the bus is never needed to fly. The edge listens on `listen`; watch and record
+    # dial those same endpoints (or `--connect`), so one file serves both sides. Endpoints are
+    # explicit and multicast scouting is off, so nothing is broadcast on the LAN and hosts without
+    # multicast work.
     enabled = true
     mode = "client"  # peer | client | router
     listen = []  # the edge's endpoint; "tcp/0.0.0.0:7447" for other hosts
@@ -177,7 +179,7 @@ data:
     vel_std_mps = 0.0
     att_std_rad = 0.0
   controller-vehicle-1.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     target_system = 1
@@ -247,7 +249,7 @@ data:
     vel_std_mps = 0.0
     att_std_rad = 0.0
   controller-vehicle-2.toml: |
-    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc.py.
+    # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     target_system = 2
