@@ -52,40 +52,17 @@ def run_edge(
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faults import FaultyLink
     from mavlink_bridge.link import open_link
-    from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
 
     cfg, mission, faults = settings.controller, settings.mission, settings.link
     if out:
         ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
     link = open_link(connect, peer=peer)
-    lockstep_delays = None
-    if settings.lockstep.enabled:
-        # The vehicle simulates the link; we only expect its mean delays.
-        lockstep_delays = (
-            faults.uplink.delay_ms / 1000.0,
-            settings.lockstep.d2_ms / 1000.0,
-            faults.downlink.delay_ms / 1000.0,
-        )
-    elif faults.enabled:
+    lockstep_delays = lockstep_delays_s(settings)
+    if lockstep_delays is None and faults.enabled:
         link = FaultyLink(link, faults)
-    signing = SigningKey(load_key(settings.signing_key)) if settings.signing_key else None
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
-    metadata = {
-        "controller_config": as_metadata(cfg),
-        "link_faults": as_metadata(faults),
-        "mission": as_metadata(mission),
-        "run_settings": as_metadata(settings),
-        "run": {
-            "host": platform.node(),
-            "connect": connect,
-            "duration_cut_s": str(settings.duration_cut_s),
-            "lockstep": str(settings.lockstep.enabled).lower(),
-            "settings_file": str(settings_file or ""),
-            "argv": " ".join(sys.argv),
-        },
-        "versions": versions(),
-    }
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings))
+    metadata = edge_metadata(settings, connect, settings_file)
     run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
     bus = _open_bus(settings)
     node = EdgeNode(
@@ -109,3 +86,43 @@ def run_edge(
         run_log.close()
     ep.close()
     return 0 if result.completed else EXIT_FLIGHT
+
+
+def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | None:
+    """Lockstep: the (d1, d2, d_down) the vehicle simulates, s (we only expect the link's mean
+    delays); None in real time."""
+    if not settings.lockstep.enabled:
+        return None
+    faults = settings.link
+    return (
+        faults.uplink.delay_ms / 1000.0,
+        settings.lockstep.d2_ms / 1000.0,
+        faults.downlink.delay_ms / 1000.0,
+    )
+
+
+def edge_signing(settings: RunSettings):
+    from mavlink_bridge.signing import SigningKey, load_key
+
+    return SigningKey(load_key(settings.signing_key)) if settings.signing_key else None
+
+
+def edge_metadata(
+    settings: RunSettings, connect: str, settings_file: str | Path | None
+) -> dict[str, dict]:
+    """What edge.mcap says of its run (replay --refly flies it again from this)."""
+    return {
+        "controller_config": as_metadata(settings.controller),
+        "link_faults": as_metadata(settings.link),
+        "mission": as_metadata(settings.mission),
+        "run_settings": as_metadata(settings),
+        "run": {
+            "host": platform.node(),
+            "connect": connect,
+            "duration_cut_s": str(settings.duration_cut_s),
+            "lockstep": str(settings.lockstep.enabled).lower(),
+            "settings_file": str(settings_file or ""),
+            "argv": " ".join(sys.argv),
+        },
+        "versions": versions(),
+    }

@@ -27,18 +27,13 @@ def run_vehicle(
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.link import open_link
-    from mavlink_bridge.signing import SigningKey, load_key
     from runlog.writer import McapLog
     from vehicle_sim.realtime import VehicleServer, serve
 
     cfg, fs_cfg = settings.vehicle, settings.failsafe
     if out:
         ensure_dir(Path(out))  # not cleared: under `fly` the edge writes there too
-    key_file = settings.signing_key or cfg.signing_key_file
-    signing = None
-    if key_file:
-        # Unsigned is fine for what cannot move the vehicle: heartbeats and clock requests.
-        signing = SigningKey(load_key(key_file), unsigned_allowed=frozenset({0, 111}))
+    signing = vehicle_signing(settings)
     link = open_link(connect, max_batch=64)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
     print(
@@ -49,38 +44,62 @@ def run_vehicle(
     )
     run_log = None
     if out:
-        run_log = McapLog(
-            Path(out) / "vehicle.mcap",
-            metadata={
-                "vehicle_config": as_metadata(cfg),
-                "failsafe_config": as_metadata(fs_cfg),
-                "run_settings": as_metadata(settings),
-                "run": {
-                    "host": platform.node(),
-                    "connect": connect,
-                    "seed": str(cfg.seed),
-                    "settings_file": str(settings_file or ""),
-                    "argv": " ".join(sys.argv),
-                },
-                "versions": versions(),
-            },
-        )
+        metadata = vehicle_metadata(settings, connect, settings_file)
+        run_log = McapLog(Path(out) / "vehicle.mcap", metadata=metadata)
     if settings.lockstep.enabled:
-        from vehicle_sim.lockstep import LockstepError, LockstepVehicle
-
-        try:
-            server = LockstepVehicle(
-                cfg, fs_cfg, ep, run_log,
-                control_rate_hz=settings.controller.rate_hz,
-                link=settings.link,
-                d2_s=settings.lockstep.d2_ms / 1000.0,
-                compiled_physics=settings.lockstep.physics == "compiled",
-            )  # fmt: skip
-        except LockstepError as exc:
-            raise ConfigError(str(exc)) from None
+        server = lockstep_vehicle(settings, ep, run_log)
     else:
         server = VehicleServer(cfg, fs_cfg, ep, run_log)
     freeze_heap()
     serve(server, max_sim_s=max_sim_s)
     ep.close()
     return 0
+
+
+def vehicle_signing(settings: RunSettings):
+    """The vehicle's key (the run's, else its config's), or None: signing off."""
+    from mavlink_bridge.signing import SigningKey, load_key
+
+    key_file = settings.signing_key or settings.vehicle.signing_key_file
+    if not key_file:
+        return None
+    # Unsigned is fine for what cannot move the vehicle: heartbeats and clock requests.
+    return SigningKey(load_key(key_file), unsigned_allowed=frozenset({0, 111}))
+
+
+def vehicle_metadata(
+    settings: RunSettings, connect: str, settings_file: str | Path | None
+) -> dict[str, dict]:
+    """What vehicle.mcap says of its run."""
+    return {
+        "vehicle_config": as_metadata(settings.vehicle),
+        "failsafe_config": as_metadata(settings.failsafe),
+        "run_settings": as_metadata(settings),
+        "run": {
+            "host": platform.node(),
+            "connect": connect,
+            "seed": str(settings.vehicle.seed),
+            "settings_file": str(settings_file or ""),
+            "argv": " ".join(sys.argv),
+        },
+        "versions": versions(),
+    }
+
+
+def lockstep_vehicle(settings: RunSettings, ep, run_log, clock=None):
+    """The lockstep runner of these settings; a rate it cannot step is a ConfigError."""
+    import time
+
+    from vehicle_sim.lockstep import LockstepError, LockstepVehicle
+
+    try:
+        return LockstepVehicle(
+            settings.vehicle, settings.failsafe, ep, run_log,
+            control_rate_hz=settings.controller.rate_hz,
+            link=settings.link,
+            d2_s=settings.lockstep.d2_ms / 1000.0,
+            compiled_physics=settings.lockstep.physics == "compiled",
+            clock=clock or time.monotonic_ns,
+        )  # fmt: skip
+    except LockstepError as exc:
+        raise ConfigError(str(exc)) from None

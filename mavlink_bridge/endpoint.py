@@ -99,7 +99,9 @@ class MavEndpoint:
         ~100-200 us to run again, 10-20 % of a lockstep period per hand-over
         (`python -m bench.micro` measures the hand-over both ways).
         """
-        if spin_s > 0.0:
+        # A link whose recv runs the peer instead of waiting (edgempc.inprocess) has nothing
+        # to spin for.
+        if spin_s > 0.0 and not getattr(self.link, "runs_peer", False):
             end = time.monotonic() + min(spin_s, timeout_s)
             on_spin = self.on_spin
             while True:

@@ -269,11 +269,13 @@ class TcpLink:
 
 
 class MemoryLink:
-    """An in-process link for unit tests; make two ends with `MemoryLink.pair()`."""
+    """An in-process link (unit tests, the one-process lockstep); make two ends with
+    `MemoryLink.pair()`. `clock` stamps arrivals (CLOCK_MONOTONIC ns by default)."""
 
     is_stream = False
 
-    def __init__(self) -> None:
+    def __init__(self, clock=time.monotonic_ns) -> None:
+        self.clock = clock
         self._inbox: collections.deque[Datagram] = collections.deque()
         self._cond = threading.Condition()
         self.peer_link: MemoryLink | None = None
@@ -281,8 +283,8 @@ class MemoryLink:
         self.send_errors = 0
 
     @classmethod
-    def pair(cls) -> tuple[MemoryLink, MemoryLink]:
-        a, b = cls(), cls()
+    def pair(cls, clock=time.monotonic_ns) -> tuple[MemoryLink, MemoryLink]:
+        a, b = cls(clock), cls(clock)
         a.peer_link, b.peer_link = b, a
         return a, b
 
@@ -296,7 +298,7 @@ class MemoryLink:
 
     def deliver(self, data: bytes) -> None:
         with self._cond:
-            self._inbox.append(Datagram(bytes(data), time.monotonic_ns()))
+            self._inbox.append(Datagram(bytes(data), self.clock()))
             self._cond.notify_all()
 
     def recv(self, timeout_s: float) -> list[Datagram]:

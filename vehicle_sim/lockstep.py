@@ -7,13 +7,15 @@ configured link model (`mavlink_bridge.faults.SimulatedLink`), so a run is repea
 given seed and runs as fast as the two processes can compute:
 
     at t_k:  d1 <- link model;  send the state of t_k - d1 (stamped with that time)
-             wait for the edge's command computed from that stamp (wall time, bounded)
+             the edge's command computed from that stamp (awaited on the wall clock, bounded)
              d_down <- link model;  the command takes effect at t_k + d2 + d_down
     then:    physics from t_k to t_k+1, applying commands at their effect times
 
 A runner of the vehicle core (vehicle_sim/core.py), as vehicle_sim/realtime.py is in real
-time. Before arming, sim time stands still at 0 while the vehicle answers requests (arming, clock
-sync, parameters) and repeats its telemetry on the wall clock, so the edge can connect.
+time, a turn at a time (`turn`): `run` blocks on the endpoint between turns (two processes),
+edgempc.inprocess runs the edge's step in between (one process). Before arming, sim time
+stands still at 0 while the vehicle answers requests (arming, clock sync, parameters) and
+repeats its telemetry on the wall clock (`clock`), so the edge can connect.
 """
 
 from __future__ import annotations
@@ -24,12 +26,12 @@ import itertools
 import math
 import threading
 import time
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
 
-from failsafe.commands import unit_quaternion
-from failsafe.monitor import FailsafeConfig, Mode, edge_steady
+from failsafe.monitor import FailsafeConfig, Mode
 from geometry import rotation
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
 from mavlink_bridge.faults import LinkFaults, SimulatedLink
@@ -37,8 +39,8 @@ from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAtti
 from runlog.writer import McapLog, NullLog
 from vehicle_sim import dynamics
 from vehicle_sim.core import Emission, StepOutput, VehicleCore
+from vehicle_sim.lockstep_compiled import CompiledPeriods, arrives_by
 from vehicle_sim.period import PeriodIntegrator
-from vehicle_sim.px4 import Requested
 from vehicle_sim.realtime import link_counts
 from vehicle_sim.settings import VehicleConfig
 
@@ -81,9 +83,10 @@ class TruthAfterState:
         self._held.clear()
 
 
-class LockstepVehicle:
-    """One simulated vehicle in lockstep. `run()` blocks until `stop()`; the vehicle itself
-    is `core`."""
+class LockstepVehicle(CompiledPeriods):
+    """One simulated vehicle in lockstep. `run()` blocks until `stop()`; `start`, `turn` and
+    `finish` are its steps for a driver that runs the edge in the same process. The vehicle
+    itself is `core`."""
 
     def __init__(
         self,
@@ -97,6 +100,7 @@ class LockstepVehicle:
         d2_s: float,  # the default is the run settings' (edgempc.run_settings.LockstepSettings)
         answer_timeout_s: float = 10.0,
         compiled_physics: bool = True,
+        clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.ep = endpoint
         self.log = run_log or NullLog()
@@ -108,7 +112,9 @@ class LockstepVehicle:
             cfg, fs_cfg, signing=endpoint.codec.signing is not None, log_sink=self.truth,
             emission=Emission(streams=False, heartbeat=True),
         )  # fmt: skip
-        self.boot_ns = time.monotonic_ns()  # CLOCK_MONOTONIC when the process booted
+        # CLOCK_MONOTONIC ns (in one process: plus the waits skipped, edgempc.inprocess)
+        self.clock = clock
+        self.boot_ns = clock()  # when the vehicle booted
         self._stop = threading.Event()
         # Told (SIGUSR1) that no edge will answer: see _wait_answer and done().
         self.edge_gone = threading.Event()
@@ -130,6 +136,9 @@ class LockstepVehicle:
         self.unanswered = 0  # states the edge did not answer within answer_timeout_s
         self.integrator = PeriodIntegrator(p, self.steps_per_period) if compiled_physics else None
         self._winds_ahead: collections.deque = collections.deque()
+        self._arrived: collections.deque[Inbound] = collections.deque()  # not yet taken
+        self._awaiting: tuple[int, float, int] | None = None  # (stamp_ms, t_k, deadline_ns)
+        self._next_hb_ns = 0  # pre-flight telemetry is repeated from then on (clock())
 
     @property
     def t_sim_s(self) -> float:
@@ -184,39 +193,70 @@ class LockstepVehicle:
                 return t, x
         return self._history[0]
 
-    # ---- the loop ------------------------------------------------------------------------
+    # ---- the loop, a turn at a time --------------------------------------------------------
+    # A turn takes what has arrived and runs on until the vehicle would have to wait (for the
+    # edge's answer, or pre-flight for a request). `run` then blocks on the endpoint (two
+    # processes); edgempc.inprocess gives the edge its turn instead. Same code, same flight.
     def run(self, max_sim_s: float | None = None) -> None:
-        core = self.core
+        """Two processes: turns until done, blocking on the endpoint in between."""
+        self.start()
+        while self.turn(max_sim_s=max_sim_s):
+            spin_s = LOCKSTEP_SPIN_S if self._awaiting is not None else 0.0
+            self._arrived.extend(self.ep.poll(self._wait_s(), spin_s=spin_s))
+        self.finish()
+
+    def start(self) -> None:
         self._log_clock("boot")
-        self._history.append((0.0, core.state.copy()))
-        next_hb = time.monotonic()
-        while not self.done():
-            if not core.armed:
-                next_hb = self._preflight(next_hb)
-                continue
-            self._period()
-            if max_sim_s is not None and core.t_sim_s >= max_sim_s:
-                break
+        self._history.append((0.0, self.core.state.copy()))
+        self._next_hb_ns = self.clock()
+
+    def finish(self) -> None:
         self.truth.flush()
-        core.log_counters(link_counts(self.ep))
+        self.core.log_counters(link_counts(self.ep))
         self.log.close()
 
-    def _preflight(self, next_hb: float) -> float:
+    def turn(self, arrived: Iterable[Inbound] = (), max_sim_s: float | None = None) -> bool:
+        """Take `arrived` and run on, without waiting, until the vehicle waits for the edge's
+        answer or for a request. False once the run is over (done, or max_sim_s reached)."""
+        self._arrived.extend(arrived)
+        core = self.core
+        while not self.done():
+            if self._awaiting is not None:
+                if not self._take_answer():
+                    return True
+            elif not core.armed:
+                self._preflight()
+                if not core.armed:
+                    return True
+            elif max_sim_s is not None and core.t_sim_s >= max_sim_s:
+                return False
+            else:
+                self._period()
+        return False
+
+    def _wait_s(self) -> float:
+        """How long `run` may block: until the answer's deadline, or the next heartbeat."""
+        if self._awaiting is None:
+            return 0.02
+        left_s = (self._awaiting[2] - self.clock()) / 1e9
+        return max(0.0, min(left_s, 0.05))
+
+    def _preflight(self) -> None:
         """Disarmed: time stands still; answer requests, repeat telemetry on the wall clock."""
         core = self.core
-        for inbound in self.ep.poll(0.02):
-            self._send(core.handle(core.t_sim_s, inbound))
+        while self._arrived:
+            self._send(core.handle(core.t_sim_s, self._arrived.popleft()))
         self._send(core.update_failsafe())
-        if time.monotonic() >= next_hb:
+        now = self.clock()
+        if now >= self._next_hb_ns:
             self.ep.send(core.beat())
             self._send_state(core.t_sim_s, core.state, noisy=False)
-            next_hb = time.monotonic() + 0.1
-        return next_hb
+            self._next_hb_ns = now + 100_000_000
 
     def _period(self) -> None:
-        """Physics over one control period, then the exchange at its end. Pre-flight telemetry
-        is stamped 0 (time stands still before arming); flight states never are: the first is
-        at least one physics step in, so the edge can tell the two apart."""
+        """Physics over one control period, then its state out (the answer awaited). Pre-flight
+        telemetry is stamped 0 (time stands still before arming); flight states never are: the
+        first is at least one physics step in, so the edge can tell the two apart."""
         core = self.core
         self._advance()
         if not core.armed:
@@ -228,12 +268,40 @@ class LockstepVehicle:
             t_state, state = self._state_at(max(core.dt_s, t_k - d1))
             stamp_ms = self._send_state(t_state, state)
             self.truth.flush()
-            answer = self._wait_answer(stamp_ms, t_k)
-            if answer is not None:
-                d_down = self.link.downlink_delay_s(t_k + self.d2_s)
-                if d_down is not None:
-                    t_effect = t_k + self.d2_s + d_down
-                    heapq.heappush(self._pending, (t_effect, next(self._order), answer))
+            deadline_ns = self.clock() + int(self.answer_timeout_s * 1e9)
+            self._awaiting = (stamp_ms, t_k, deadline_ns)
+
+    def _take_answer(self) -> bool:
+        """The edge's command for the awaited state, from what has arrived; other messages are
+        handled as they come (commands, clock sync, late answers refused as stale), at the
+        period's end. True once the period is settled: answered, or given up on (the edge
+        gone, the answer's deadline passed, stopped, disarmed); False: still waiting."""
+        stamp_ms, t_k, deadline_ns = self._awaiting
+        core = self.core
+        answer = None
+        settled = False
+        while self._arrived and not settled:
+            inbound = self._arrived.popleft()
+            msg = inbound.msg
+            if isinstance(msg, SetAttitudeTarget) and msg.time_boot_ms == stamp_ms:
+                answer, settled = inbound, True
+                continue
+            self._send(core.handle(t_k, inbound))
+            settled = not core.armed
+        if not settled:
+            # Nobody will answer (the edge gone): sim time runs on at once, so the failsafe
+            # lands in seconds.
+            gone = self.edge_gone.is_set() or self._stop.is_set()
+            if not (gone or self.clock() >= deadline_ns):
+                return False
+            self.unanswered += 1
+        self._awaiting = None
+        if answer is not None:
+            d_down = self.link.downlink_delay_s(t_k + self.d2_s)
+            if d_down is not None:
+                t_effect = t_k + self.d2_s + d_down
+                heapq.heappush(self._pending, (t_effect, next(self._order), answer))
+        return True
 
     def _advance(self) -> None:
         core = self.core
@@ -247,7 +315,7 @@ class LockstepVehicle:
 
     def _apply_due(self, t: float) -> None:
         """Commands whose simulated arrival falls on this step, handled as they arrive."""
-        while _arrives_by(self._pending, t):
+        while arrives_by(self._pending, t):
             t_effect, _, inbound = heapq.heappop(self._pending)
             self._send(self.core.handle(t_effect, inbound))
 
@@ -255,159 +323,3 @@ class LockstepVehicle:
         """The wind drawn ahead for this step by the compiled period, else None (the core's
         wind model draws it)."""
         return self._winds_ahead.popleft() if self._winds_ahead else None
-
-    def _advance_compiled(self) -> int:
-        """The period's physics in one compiled call (vehicle_sim/period.py), the onboard
-        decisions still taken step by step by the same code as always.
-
-        The period is integrated ahead with the commands the edge is expected to fly: the one
-        in force and those in flight, each from the step it arrives on if the vehicle will
-        accept it. Then each step decides as the core's `step` does, on the precomputed state;
-        while the command it decides equals the planned one the precomputed step stands. At
-        the first step where it does not (a failsafe switch, a refused command, a ground
-        station) that step and the rest of the period go through `dynamics.step` instead. Also
-        when a step would touch the ground: the compiled model has no contact rules.
-
-        A step on which nothing can change its mind is not decided at all: no command arrives,
-        the failsafe stays as it is (`failsafe.monitor.edge_steady`), the vehicle is inside the
-        fence, no hand-back blend or onboard mode runs. Returns the steps done.
-        """
-        core = self.core
-        if not core.armed or core.landed or core.fs.mode is not Mode.EDGE:
-            return 0  # onboard control depends on the state: the plan would not hold
-        ig = self.integrator
-        plan = self._planned_commands()
-        k0 = core.step_index
-        n = self.steps_per_period
-        dt = core.dt_s
-        j0 = 0
-        for j in range(1, n + 1):  # one row per run of steps flying the same command
-            if j == n or plan[j] is not plan[j0]:
-                qc, thrust = dynamics.unpack_cmd(plan[j0])
-                ig.cmds[j0:j] = (*qc, thrust)
-                j0 = j
-        wind_model = core.wind
-        if wind_model.calm:  # nothing drawn: the mean for every step
-            self._winds_ahead.extend([wind_model.wind_ned] * n)
-            ig.winds[:] = wind_model.wind_ned
-        else:
-            for j in range(n):
-                wind = wind_model.step(dt)
-                self._winds_ahead.append(wind)
-                ig.winds[j] = wind
-        ig.x0[:] = core.state
-        states = ig.run().copy()
-        if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
-            return 0
-        # Well inside the fence before each step (the state it starts from); on its edge
-        # (within 1 um, where numpy's and math's hypot may round apart) the step is decided.
-        before = np.vstack([core.state[None, :], states[:-1]])
-        inside = core.fs_cfg.geofence.well_inside(before[:, dynamics.POS] - core.home_ned).tolist()
-        # Only a decided step can change these (what arrives is handled in _apply_due).
-        quiet = self._quiet()
-        emits = core.emits_due(k0 + 1, n)
-        j = 0
-        while j < n:
-            t = (k0 + j) * dt
-            skip = (
-                quiet
-                and inside[j]
-                and not _arrives_by(self._pending, t)
-                and edge_steady(core.fs, t, core.invalid_streak, core.fs_cfg)
-            )
-            if skip:
-                # Nothing changes on a skipped step, so neither do the tests above: the run of
-                # skipped steps ends where one of them first fails (edge_steady only ever
-                # turns False as t grows), and is taken in one go.
-                end = j + 1
-                while end < n and inside[end]:
-                    t = (k0 + end) * dt
-                    if _arrives_by(self._pending, t) or not edge_steady(
-                        core.fs, t, core.invalid_streak, core.fs_cfg
-                    ):
-                        break
-                    end += 1
-                self._take_precomputed(states, emits, j, end)
-                j = end
-                continue
-            self._apply_due(t)
-            applied = core.decide()
-            self._send(core.take_output())
-            if applied != plan[j]:
-                core.integrate(self._next_wind())
-                core.end_step()
-                self._send(core.emit(core.step_index))
-                self._history.append((core.t_sim_s, core.state.copy()))
-                return j + 1
-            quiet = self._quiet()
-            self._take_precomputed(states, emits, j, j + 1)
-            j += 1
-        return n
-
-    def _take_precomputed(self, states: np.ndarray, emits: list[bool], a: int, b: int) -> None:
-        """Steps a .. b - 1 of the period stand as the compiled call integrated them: the
-        state, the clock and the counters move on, and the core emits on the steps it is due."""
-        core = self.core
-        k0 = core.step_index - a
-        winds, history, dt = self._winds_ahead, self._history, core.dt_s
-        for j in range(a, b):
-            winds.popleft()
-            k = k0 + j + 1
-            if emits[j]:  # what emit reads, as it was after this step
-                core.stand(states[j], k)
-                self._send(core.emit(k))
-            history.append((k * dt, states[j]))
-        core.stand(states[b - 1], k0 + b)
-
-    def _quiet(self) -> bool:
-        """No command just arrived, no hand-back blend and no onboard mode asked for: the
-        step-independent part of "nothing can change the vehicle's mind"."""
-        core = self.core
-        return (
-            not core.cmd_arrived
-            and core.modes.handback_start_s is None
-            and core.modes.requested in (Requested.NONE, Requested.OFFBOARD)
-        )
-
-    def _planned_commands(self) -> list[tuple[tuple[float, ...], float]]:
-        """The command the edge is expected to fly on each step of the coming period."""
-        core = self.core
-        cmd = (core.cmd_q, core.cmd_thrust)
-        due = sorted(self._pending)
-        plan = []
-        for j in range(self.steps_per_period):
-            t = (core.step_index + j) * core.dt_s
-            while _arrives_by(due, t):
-                t_effect, _, inbound = due.pop(0)
-                msg = inbound.msg
-                reason, _, vehicle_clock = core.judge_attitude_target(msg, inbound, t_effect)
-                if reason is None and core.flies_setpoints(vehicle_clock):
-                    cmd = (unit_quaternion(msg.q_ned), float(msg.thrust_norm))
-            plan.append(cmd)
-        return plan
-
-    def _wait_answer(self, stamp_ms: int, t_k: float) -> Inbound | None:
-        """The edge's command for this state; other messages are handled as they come."""
-        if self.edge_gone.is_set():
-            # Nobody will answer: sim time runs on at once, so the failsafe lands in seconds.
-            self.unanswered += 1
-            return None
-        core = self.core
-        deadline = time.monotonic() + self.answer_timeout_s
-        while not self._stop.is_set() and (left := deadline - time.monotonic()) > 0:
-            for inbound in self.ep.poll(min(left, 0.05), spin_s=LOCKSTEP_SPIN_S):
-                msg = inbound.msg
-                if isinstance(msg, SetAttitudeTarget) and msg.time_boot_ms == stamp_ms:
-                    return inbound
-                # Commands, clock sync, late answers (refused as stale), at the period's end.
-                self._send(core.handle(t_k, inbound))
-                if not core.armed:
-                    return None
-        self.unanswered += 1
-        return None
-
-
-def _arrives_by(pending: list, t: float) -> bool:
-    """Whether the first of the (t_effect, ...) entries, sorted or a heap, takes effect at or
-    before step time t (1e-9 s absorbs the rounding of sums of periods and delays)."""
-    return bool(pending) and pending[0][0] <= t + 1e-9
