@@ -16,7 +16,13 @@ from edge_controller.settings import RATE_RANGE_HZ
 from edgempc.bus import BusError
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
 from edgempc.flag_types import PORT, flag, in_range
-from edgempc.run_settings import DEFAULT_MISSION, LOCKSTEP_PHYSICS, LockstepSettings, check_d2_ms
+from edgempc.run_settings import (
+    DEFAULT_MISSION,
+    LOCKSTEP_PHYSICS,
+    LOCKSTEP_PROCESSES,
+    LockstepSettings,
+    check_d2_ms,
+)
 from mavlink_bridge.signing import SigningError
 from runlog.reader import LogError
 
@@ -126,6 +132,13 @@ def _parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="write the run into a non-empty --out that is not a run folder (its files stay)",
+    )
+    fly.add_argument(
+        "--lockstep-processes",
+        choices=LOCKSTEP_PROCESSES,
+        help="lockstep: vehicle and edge in one process over an in-memory link (the real "
+        "MAVLink codec), or as two over UDP on loopback; the same flight (default "
+        f"{_LOCKSTEP.processes})",
     )
     fly.add_argument("--vehicle-config", help="vehicle TOML (default configs/vehicle.toml)")
     fly.add_argument("--failsafe-config", help="failsafe TOML (default configs/failsafe.toml)")

@@ -2,6 +2,8 @@
 
 The vehicle and the edge run as two child processes, exactly as `edgempc vehicle` and
 `edgempc edge` would on two hosts; this module only starts them, waits, stops them and reports.
+In lockstep they take turns in this process instead (edgempc.inprocess) unless
+`--lockstep-processes two` asks for the two children.
 
 Exit codes (edgempc.exit_codes): 0 the mission flown and everything written; 3 the mission not
 completed (the edge said why); 4 flown, but a log or a report file could not be written (the
@@ -83,6 +85,8 @@ def fly(args: argparse.Namespace) -> int:
     )
     prepare_run_dir(run_dir, force=args.force)  # last: it clears an old run of ours
     settings_file = write_settings(settings, run_dir)
+    if settings.lockstep.enabled and settings.lockstep.processes == "one":
+        return _report(run_dir, _fly_in_process(settings, run_dir, settings_file))
     port = args.port or free_udp_port()
     edge_cmd = settings_child("edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir)
     vehicle_cmd = settings_child("vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir)
@@ -104,8 +108,30 @@ def fly(args: argparse.Namespace) -> int:
 @dataclass
 class _Flight:
     code: int  # the flight's exit code, before the logs and the report are looked at
-    vehicle_tee: _VehicleStderr
+    vehicle_tee: _VehicleStderr | _Noted
     edge_rc: int | None = None
+
+
+@dataclass
+class _Noted:
+    """What the report needs of the vehicle's stderr, from a flight in this process."""
+
+    file_error: str | None  # vehicle.log could not be written: why
+    log_lines: list[str]  # what the logs' writers said ("vehicle.mcap: disk full")
+
+
+def _fly_in_process(settings, run_dir: Path, settings_file: Path) -> _Flight:
+    """Lockstep in this process (edgempc.inprocess): no child, no socket."""
+    from edgempc.inprocess import fly_in_process
+
+    print(f"edgempc fly: run folder {run_dir} (lockstep in one process)", file=sys.stderr)
+    bound_s = _failsafe_landing_bound_s(settings.failsafe, settings.vehicle, settings.mission)
+    try:
+        flight = fly_in_process(settings, run_dir, settings_file, after_edge_s=bound_s)
+    except KeyboardInterrupt:
+        return _Flight(130, _Noted(None, []))
+    code = 0 if flight.result.completed else EXIT_FLIGHT
+    return _Flight(flight.code, _Noted(flight.vehicle_log_error, flight.log_errors), code)
 
 
 def _failsafe_landing_bound_s(fs_cfg, vcfg, mission_cfg) -> float:

@@ -27,6 +27,7 @@ from pathlib import Path
 from edge_controller.node import EdgeNode, EdgeResult
 from edgempc.edge_cmd import _open_bus, edge_metadata, edge_signing, lockstep_delays_s
 from edgempc.exit_codes import EXIT_FLIGHT
+from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings
 from edgempc.vehicle_cmd import lockstep_vehicle, vehicle_metadata, vehicle_signing
 from mavlink_bridge.endpoint import MavEndpoint
@@ -144,6 +145,7 @@ def fly_in_process(
         vehicle.stop()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    freeze_heap()
     try:
         vehicle.start()
         result = node.run()

@@ -35,6 +35,7 @@ from vehicle_sim.settings import VehicleConfig
 DEFAULT_MISSION = "circle"
 SETTINGS_FILE = "settings.json"
 LOCKSTEP_PHYSICS = ("compiled", "python")
+LOCKSTEP_PROCESSES = ("one", "two")
 
 
 @dataclass(frozen=True)
@@ -48,12 +49,19 @@ class LockstepSettings:
     # The truth model's periods compiled (CasADi) or stepped in Python (the benchmark's
     # baseline; same dynamics).
     physics: Literal["compiled", "python"] = "compiled"
+    # `fly`: vehicle and edge take turns in one process over the in-memory link (real codec;
+    # edgempc.inprocess), or run as two processes over UDP on loopback. Same flight.
+    processes: Literal["one", "two"] = "one"
 
     def __post_init__(self) -> None:
         check_d2_ms(self.d2_ms)
         if self.physics not in LOCKSTEP_PHYSICS:
             raise ValueError(
                 f"physics must be one of {list(LOCKSTEP_PHYSICS)}, got {self.physics!r}"
+            )
+        if self.processes not in LOCKSTEP_PROCESSES:
+            raise ValueError(
+                f"processes must be one of {list(LOCKSTEP_PROCESSES)}, got {self.processes!r}"
             )
 
 
@@ -105,6 +113,7 @@ def resolve(
     lockstep: bool = False,
     lockstep_d2_ms: float | None = None,
     lockstep_physics: str | None = None,
+    lockstep_processes: str | None = None,
 ) -> RunSettings:
     """The files (configs/ defaults where none is given), then these overrides (None: the
     file's value). Every error is a ConfigError naming the file or the flag."""
@@ -117,6 +126,7 @@ def resolve(
             enabled=lockstep,
             d2_ms=step.d2_ms if lockstep_d2_ms is None else lockstep_d2_ms,
             physics=lockstep_physics or step.physics,  # type: ignore[arg-type]
+            processes=lockstep_processes or step.processes,  # type: ignore[arg-type]
         )
         return RunSettings(
             controller=controller_config(controller_file, horizon, rate_hz, solver, compensation),
@@ -147,7 +157,7 @@ SETTINGS_DESTS = (
     "mission", "horizon", "rate", "solver", "compensation", "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
-    "lockstep_d2_ms", "lockstep_physics", "lockstep_rate",
+    "lockstep_d2_ms", "lockstep_physics", "lockstep_processes", "lockstep_rate",
     *(f"{side}_{k}" for side in ("uplink", "downlink") for k in _LINK_KEYS),
 )  # fmt: skip
 
@@ -188,6 +198,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         lockstep=bool(get("lockstep")) or get("lockstep_rate") is not None,
         lockstep_d2_ms=get("lockstep_d2_ms"),
         lockstep_physics=get("lockstep_physics"),
+        lockstep_processes=get("lockstep_processes"),
     )
 
 
