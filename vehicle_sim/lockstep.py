@@ -225,9 +225,10 @@ class LockstepVehicle(CompiledPeriods):
                 if not self._take_answer():
                     return True
             elif not core.armed:
+                # Armed here or not, the turn ends: the edge takes off from what it has when
+                # its arming is acknowledged, not from a first period's state sent with it.
                 self._preflight()
-                if not core.armed:
-                    return True
+                return True
             elif max_sim_s is not None and core.t_sim_s >= max_sim_s:
                 return False
             else:
@@ -237,7 +238,7 @@ class LockstepVehicle(CompiledPeriods):
     def _wait_s(self) -> float:
         """How long `run` may block: until the answer's deadline, or the next heartbeat."""
         if self._awaiting is None:
-            return 0.02
+            return 0.0 if self.core.armed else 0.02
         left_s = (self._awaiting[2] - self.clock()) / 1e9
         return max(0.0, min(left_s, 0.05))
 
