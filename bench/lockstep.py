@@ -1,16 +1,18 @@
 """How much faster than real time a lockstep flight runs (sim seconds per wall second).
 
     python -m bench.lockstep [--rates 20,50] [--horizon 20] [--seconds 60] [--repeats 3]
-                             [--json FILE]
+                             [--processes one,two] [--physics compiled] [--json FILE]
 
 Each cell flies `edgempc fly --lockstep`; the factor is the flight's sim time (first to last
-command, on the vehicle's clock) over the wall time the edge took for it (its own monotonic
-clock), so process start-up and solver warm-up are not counted. Real time is factor 1.
+command, on the vehicle's clock) over the wall time the edge took for it (its own clock), so
+start-up and solver warm-up are not counted. Real time is factor 1.
 
 The baseline, flown in the same run and interleaved with the default so that the machine's
-load falls on both alike: `--lockstep-physics python`, the truth model stepped in Python (how
-lockstep ran before its periods were compiled). Every cell is flown `--repeats` times; the
-table shows the median factor and the range, and the ratio of the medians. Beside them, where
+load falls on both alike: `--lockstep-processes two`, vehicle and edge as two processes over
+UDP (the default flies them in one, edgempc.inprocess). `--physics compiled,python` adds the
+truth model stepped in Python. Every cell is flown `--repeats` times; the table shows the
+median factor and the range, and the ratio of the medians to the two-process cell of the same
+rate, compensation and physics. Beside them, where
 a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
 edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
 its next state at the edge), and the tail: the wall time spent beyond the median period.
@@ -29,7 +31,8 @@ import numpy as np
 from edgempc.runs import fly_cell
 from runlog.reader import read_log
 
-TARGET_FACTOR, TARGET_RATE_HZ, TARGET_N = 50.0, 20.0, 20  # issue 5: >= 50x at N = 20
+# Issue 13: in one process, >= 100x real time at 50 Hz and >= 200x at 20 Hz, N = 20.
+TARGETS, TARGET_N = {50.0: 100.0, 20.0: 200.0}, 20
 PARTS = ("period_p50_us", "period_mean_us", "edge_p50_us", "uplink_p50_us", "vehicle_p50_us",
          "tail")  # fmt: skip
 
@@ -83,81 +86,83 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compensation", default="on,off")
+    ap.add_argument("--processes", default="one,two")
+    ap.add_argument("--physics", default="compiled")
     ap.add_argument("--out", default="runs/bench_lockstep")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     cells = [
-        (float(rate), comp, physics)
+        (float(rate), comp, physics, procs)
         for rate in args.rates.split(",")
         for comp in args.compensation.split(",")
-        for physics in ("compiled", "python")
+        for physics in args.physics.split(",")
+        for procs in args.processes.split(",")
     ]
     runs: dict[tuple, list[dict]] = {cell: [] for cell in cells}
     total = len(cells) * args.repeats
     done = 0
     for rep in range(args.repeats):
-        for rate, comp, physics in cells:
+        for rate, comp, physics, procs in cells:
             done += 1
             print(
-                f"[{done}/{total}] lockstep {rate:g} Hz, compensation {comp}, {physics} physics",
+                f"[{done}/{total}] lockstep {rate:g} Hz, compensation {comp}, {physics} physics,"
+                f" {procs} process(es)",
                 file=sys.stderr,
                 flush=True,
             )
-            run = Path(args.out) / f"{rate:g}hz_{comp}_{physics}_{rep}"
+            run = Path(args.out) / f"{rate:g}hz_{comp}_{physics}_{procs}_{rep}"
             s = fly_cell(
                 run, "--lockstep", "--mission", args.mission, "--horizon", str(args.horizon),
                 "--rate", str(rate), "--duration", str(args.seconds), "--compensation", comp,
-                "--lockstep-physics", physics,
+                "--lockstep-physics", physics, "--lockstep-processes", procs,
             )  # fmt: skip
             if not s.get("completed"):
                 print(f"  flight failed: {s.get('error', '')[-300:]}", file=sys.stderr)
                 continue
             sim_s, wall_s, f = factor(run)
-            runs[(rate, comp, physics)].append(
+            runs[(rate, comp, physics, procs)].append(
                 {"sim_s": sim_s, "wall_s": wall_s, "factor": f,
                  "rms_m": s.get("tracking", {}).get("rms_m"), **period_parts(run)}
             )  # fmt: skip
 
     rows = []
     print(
-        f"{'rate_hz':>8} {'N':>4} {'comp':>5} {'physics':>9} {'sim_s':>6} {'x real':>7} "
-        f"{'range':>13} {'rms_m':>7} {'vs python':>9}   period us p50/mean  edge  up  vehicle tail"
+        f"{'rate_hz':>8} {'N':>4} {'comp':>5} {'physics':>9} {'procs':>5} {'sim_s':>6} "
+        f"{'x real':>7} {'range':>13} {'rms_m':>7} {'vs two':>7}   period us p50/mean  edge  up"
+        "  vehicle tail"
     )
-    for rate, comp, physics in cells:
-        got = runs[(rate, comp, physics)]
+    for rate, comp, physics, procs in cells:
+        got = runs[(rate, comp, physics, procs)]
         if not got:
             continue
         med = statistics.median(r["factor"] for r in got)
-        base = runs[(rate, comp, "python")]
+        base = runs.get((rate, comp, physics, "two"))
         ratio = med / statistics.median(r["factor"] for r in base) if base else float("nan")
         row = {
             "rate_hz": rate, "horizon": args.horizon, "compensation": comp, "physics": physics,
-            "factor_median": med, "factor_min": min(r["factor"] for r in got),
-            "factor_max": max(r["factor"] for r in got), "ratio_vs_python": ratio,
+            "processes": procs, "factor_median": med, "factor_min": min(r["factor"] for r in got),
+            "factor_max": max(r["factor"] for r in got), "ratio_vs_two": ratio,
             "sim_s": got[0]["sim_s"], "rms_m": got[0]["rms_m"], "runs": got,
         }  # fmt: skip
         parts = {k: statistics.median(r[k] for r in got) for k in PARTS}
         row.update(parts)
         rows.append(row)
         print(
-            f"{rate:>8g} {args.horizon:>4} {comp:>5} {physics:>9} {row['sim_s']:>6.1f} "
+            f"{rate:>8g} {args.horizon:>4} {comp:>5} {physics:>9} {procs:>5} {row['sim_s']:>6.1f} "
             f"{med:>7.1f} {row['factor_min']:>6.1f}-{row['factor_max']:<6.1f} "
-            f"{row['rms_m']:>7.4f} {ratio:>8.2f}x   {parts['period_p50_us']:>9.0f}/"
+            f"{row['rms_m']:>7.4f} {ratio:>6.2f}x   {parts['period_p50_us']:>9.0f}/"
             f"{parts['period_mean_us']:<5.0f} {parts['edge_p50_us']:>7.0f} "
             f"{parts['uplink_p50_us']:>3.0f} {parts['vehicle_p50_us']:>8.0f} {parts['tail']:>4.0%}"
         )
-    target = [
-        r
-        for r in rows
-        if r["rate_hz"] == TARGET_RATE_HZ
-        and r["physics"] == "compiled"
-        and r["horizon"] == TARGET_N
-    ]
-    for r in target:
-        verdict = "holds" if r["factor_median"] >= TARGET_FACTOR else "MISSED"
+    for r in rows:
+        target = TARGETS.get(r["rate_hz"])
+        if target is None or r["processes"] != "one" or r["horizon"] != TARGET_N:
+            continue
+        verdict = "holds" if r["factor_median"] >= target else "MISSED"
         print(
-            f"target: >= {TARGET_FACTOR:g}x real time at N = {TARGET_N}, {TARGET_RATE_HZ:g} Hz, "
-            f"compensation {r['compensation']}: median {r['factor_median']:.1f}x, {verdict}"
+            f"target: >= {target:g}x real time in one process at N = {TARGET_N}, "
+            f"{r['rate_hz']:g} Hz, compensation {r['compensation']}, {r['physics']} physics: "
+            f"median {r['factor_median']:.1f}x, {verdict}"
         )
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))

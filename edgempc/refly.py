@@ -1,5 +1,6 @@
-"""`edgempc replay RUN --refly`: fly a recorded mission again in lockstep, with the run's own
-seed, link conditions and settings (or another controller config), and compare side by side.
+"""`edgempc replay RUN --refly`: fly a recorded mission again in lockstep (in one process,
+edgempc.inprocess), with the run's own seed, link conditions and settings (or another
+controller config), and compare side by side.
 
 Everything the new flight needs comes from the two logs' metadata (the settings as JSON, the
 seed, the trajectory cut), so a run folder explains and reproduces itself. A lockstep run flown
@@ -96,7 +97,8 @@ def refly(args) -> int:
     cut = edge.metadata.get("run", {}).get("duration_cut_s", "None")
     controller = args.controller_config or str(configs["controller"])
     cell_args = [
-        "--lockstep", "--mission", str(configs["mission"]), "--controller-config", controller,
+        "--lockstep", "--lockstep-processes", "one", "--mission", str(configs["mission"]),
+        "--controller-config", controller,
         "--vehicle-config", str(configs["vehicle"]), "--failsafe-config", str(configs["failsafe"]),
         "--link-config", str(configs["link"]), "--seed", seed,
     ]  # fmt: skip
