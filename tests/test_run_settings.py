@@ -112,7 +112,7 @@ def test_the_children_fly_what_the_parent_resolved(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--lockstep", "--out", str(out)]
     cmd += ["--mission", mission, "--horizon", "20", "--uplink-delay-ms", "15", "--seed", "5"]
-    cmd += ["--lockstep-d2-ms", "3", "--sensor-noise", "on"]
+    cmd += ["--lockstep-d2-ms", "3", "--sensor-noise", "on", "--lockstep-processes", "two"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     settings = read_settings(out / "settings.json")
