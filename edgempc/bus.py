@@ -40,9 +40,7 @@ import zenoh
 
 from configs.loader import ConfigError, from_dict
 from edge_controller.missions import MissionConfig
-
-# load_bus_config: for edgempc/run_settings.py (the lockstep branch's) until it imports bus_config.
-from edgempc.bus_config import BusConfig, check_vehicle_id, load_bus_config  # noqa: F401
+from edgempc.bus_config import BusConfig, check_vehicle_id
 from edgempc.bus_encoding import encode
 from edgempc.bus_session import open_session
 from edgempc.json_out import dumps_bytes

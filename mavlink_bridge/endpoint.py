@@ -99,7 +99,9 @@ class MavEndpoint:
         sizeable part of a lockstep period per hand-over (`python -m bench.micro`, row
         hand-over, measures both ways).
         """
-        if spin_s > 0.0:
+        # A link whose recv runs the peer instead of waiting (edgempc.inprocess) has nothing
+        # to spin for.
+        if spin_s > 0.0 and not getattr(self.link, "runs_peer", False):
             end = time.monotonic() + min(spin_s, timeout_s)
             on_spin = self.on_spin
             while True:
