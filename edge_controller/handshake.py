@@ -110,7 +110,8 @@ class Handshake:
     ) -> None:
         """COMMAND_LONG until its ACK. With `armed_after`, a HEARTBEAT sent after the first try
         that shows that armed state counts as done too: on a lossy link every ACK can be lost
-        while the command itself got through (30 % loss each way: 3 % of 5-try arm/disarms)."""
+        while the command itself got through (at 30 % loss each way, a few arm/disarms in a
+        hundred lose all five ACKs)."""
         inbox = self.inbox
         msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
         t_first_ns = self.clock()

@@ -49,10 +49,10 @@ def default_run_dir(mission: str, horizon: int, rate_hz: float) -> Path:
 
 def _pin_apart(*pids: int) -> None:
     """Lockstep: each process on a CPU of its own, for the whole run. The two take turns and
-    spin while they wait; left to the scheduler they were moved between CPUs and preempted
-    by each other's threads: 5 % of the periods took over 3 ms, and those cost 17 % of the
-    run's wall time beyond the median period; pinned, 2 % and 6 %. Not done with fewer CPUs
-    than processes."""
+    spin while they wait; left to the scheduler they are moved between CPUs and preempted by
+    each other's threads, and the slow periods that makes are a large part of a run's wall
+    time (`python -m bench.lockstep --processes two` prints that tail). Not done with fewer
+    CPUs than processes."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(cpus) < len(pids):
         return

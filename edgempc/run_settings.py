@@ -43,8 +43,9 @@ class LockstepSettings:
     """Sim time waits for the controller; the vehicle simulates the link's delays."""
 
     enabled: bool = False
-    # The solve time a lockstep period charges (the real one costs no sim time): about a
-    # median RTI solve here. The bound (below the control period) is lockstep.check_d2_s's.
+    # The solve time a lockstep period charges (the real one costs no sim time): of the order
+    # of a warm RTI solve at the default horizon (`python -m bench.mpc` measures it). The bound
+    # (below the control period) is lockstep.check_d2_s's.
     d2_ms: float = 2.0
     # The truth model's periods compiled (CasADi) or stepped in Python (the benchmark's
     # baseline; same dynamics).
