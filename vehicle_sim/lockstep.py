@@ -24,14 +24,13 @@ import collections
 import heapq
 import itertools
 import math
-import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
 
-from failsafe.monitor import FailsafeConfig, Mode
+from failsafe.monitor import FailsafeConfig
 from geometry import rotation
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
 from mavlink_bridge.fault_settings import LinkFaults
@@ -43,6 +42,7 @@ from vehicle_sim.core import Emission, StepOutput, VehicleCore
 from vehicle_sim.lockstep_compiled import CompiledPeriods, arrives_by
 from vehicle_sim.period import PeriodIntegrator
 from vehicle_sim.realtime import link_counts
+from vehicle_sim.runner import Runner
 from vehicle_sim.settings import VehicleConfig
 
 TRUTH_TOPICS = ("/vehicle/truth", "/vehicle/pose")
@@ -84,7 +84,7 @@ class TruthAfterState:
         self._held.clear()
 
 
-class LockstepVehicle(CompiledPeriods):
+class LockstepVehicle(CompiledPeriods, Runner):
     """One simulated vehicle in lockstep. `run()` blocks until `stop()`; `start`, `turn` and
     `finish` are its steps for a driver that runs the edge in the same process. The vehicle
     itself is `core`."""
@@ -103,10 +103,7 @@ class LockstepVehicle(CompiledPeriods):
         compiled_physics: bool = True,
         clock: Callable[[], int] = time.monotonic_ns,
     ) -> None:
-        self.ep = endpoint
-        self.log = run_log or NullLog()
-        # The log is written while we wait (on our own thread while we spin).
-        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self.log.write_some
+        self._attach(endpoint, run_log)
         self.truth = TruthAfterState(self.log)
         # Heartbeats on sim time; states go out once per period, from here (_send_state).
         self.core = core = VehicleCore(
@@ -116,9 +113,6 @@ class LockstepVehicle(CompiledPeriods):
         # CLOCK_MONOTONIC ns (in one process: plus the waits skipped, edgempc.inprocess)
         self.clock = clock
         self.boot_ns = clock()  # when the vehicle booted
-        self._stop = threading.Event()
-        # Told (SIGUSR1) that no edge will answer: see _wait_answer and done().
-        self.edge_gone = threading.Event()
         p = core.p
         per = p.physics_rate_hz / control_rate_hz
         if abs(per - round(per)) > 1e-9:
@@ -140,23 +134,6 @@ class LockstepVehicle(CompiledPeriods):
         self._arrived: collections.deque[Inbound] = collections.deque()  # not yet taken
         self._awaiting: tuple[int, float, int] | None = None  # (stamp_ms, t_k, deadline_ns)
         self._next_hb_ns = 0  # pre-flight telemetry is repeated from then on (clock())
-
-    @property
-    def t_sim_s(self) -> float:
-        return self.core.t_sim_s
-
-    def stop(self) -> None:
-        self._stop.set()
-
-    @property
-    def stopped(self) -> bool:
-        return self._stop.is_set()
-
-    def done(self) -> bool:
-        """Stopped, or disarmed with the edge gone (after the failsafe's LANDED->DISARMED)."""
-        c = self.core
-        gone = self.edge_gone.is_set() and not c.armed and c.fs.mode is Mode.DISARMED
-        return self._stop.is_set() or gone
 
     def _log_clock(self, event: str) -> None:
         t_s = self.core.t_sim_s

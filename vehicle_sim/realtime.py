@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import signal
 import sys
-import threading
 import time
 from typing import Any
 
-from failsafe.monitor import FailsafeConfig, Mode
+from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
 from runlog.writer import McapLog, NullLog
 from vehicle_sim.core import StepOutput, VehicleCore
+from vehicle_sim.runner import Runner
 from vehicle_sim.settings import VehicleConfig
 
 
@@ -43,7 +43,7 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
     }
 
 
-class VehicleServer:
+class VehicleServer(Runner):
     """One simulated vehicle in real time. `run()` blocks until `stop()` (or SIGINT/SIGTERM via
     `serve`). The vehicle itself is `core`."""
 
@@ -54,39 +54,16 @@ class VehicleServer:
         endpoint: MavEndpoint,
         run_log: McapLog | NullLog | None = None,
     ) -> None:
-        self.ep = endpoint
-        self.log = run_log or NullLog()
-        # The log is written while we wait (on our own thread while we spin).
-        self.ep.on_wait, self.ep.on_spin = self.log.set_idle, self.log.write_some
+        self._attach(endpoint, run_log)
         signing = endpoint.codec.signing is not None
         self.core = VehicleCore(cfg, fs_cfg, signing=signing, log_sink=self.log)
         self.boot_ns = time.monotonic_ns()  # CLOCK_MONOTONIC at vehicle time 0
         self._hb_period_ns = 1_000_000_000
         self._next_hb_ns = 0
-        self._stop = threading.Event()
-        self.edge_gone = threading.Event()
-
-    @property
-    def t_sim_s(self) -> float:
-        return self.core.t_sim_s
 
     def to_vehicle_s(self, t_mono_ns: int) -> float:
         """A local monotonic stamp (e.g. a datagram's arrival) on the vehicle's clock."""
         return (t_mono_ns - self.boot_ns) / 1e9
-
-    def stop(self) -> None:
-        self._stop.set()
-
-    @property
-    def stopped(self) -> bool:
-        return self._stop.is_set()
-
-    def done(self) -> bool:
-        """The loop should end: stopped, or disarmed with the edge gone (the failsafe too, so
-        the log ends with its LANDED->DISARMED after an onboard landing)."""
-        c = self.core
-        gone = self.edge_gone.is_set() and not c.armed and c.fs.mode is Mode.DISARMED
-        return self._stop.is_set() or gone
 
     def _log_clock(self, event: str) -> None:
         """Where the vehicle clock sits on this host's CLOCK_MONOTONIC (changes only on a slip),
