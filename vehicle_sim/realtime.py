@@ -110,6 +110,10 @@ class VehicleServer(Runner):
             next_tick_ns += period_ns
             if max_sim_s is not None and core.t_sim_s >= max_sim_s:
                 break
+        if core.step_index and not core.rate_due(core.step_index, core.cfg.truth_log_rate_hz):
+            # The state the run ended in (on the ground after an onboard landing, say), not
+            # the last one the truth rate happened to fall on.
+            core.log_truth(core.truth_snapshot())
         core.log_counters(link_counts(self.ep))
         self.log.close()
 
