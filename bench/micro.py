@@ -27,6 +27,7 @@ import argparse
 import io
 import json
 import multiprocessing
+import socket
 import sys
 import time
 from collections.abc import Callable
@@ -162,6 +163,44 @@ def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     return _paired_times_us(buffered, plain, n // 2)
 
 
+def stranger_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A stranger's 20-byte datagram at a udpin link locked on to its peer: read and dropped
+    undecoded (what the link does), against read and given to the codec (what it did before
+    the lock). Each sample sends one datagram and reads it back."""
+    from mavlink_bridge.codec import MavCodec
+    from mavlink_bridge.link import open_link
+
+    link = open_link("udpin:127.0.0.1:0", peer=("127.0.0.1", 9))
+    codec = MavCodec(255, 191)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    to = ("127.0.0.1", link.local_port)
+    junk = bytes(range(20))
+    sock = link.sock
+
+    def dropped():
+        tx.sendto(junk, to)
+        while link.peer_lock.foreign == dropped.count:
+            link.recv(0.0)
+        dropped.count += 1
+
+    dropped.count = 0
+
+    def decoded():
+        tx.sendto(junk, to)
+        while True:
+            try:
+                data = sock.recv(65535)
+                break
+            except BlockingIOError:
+                continue
+        codec.decode_datagram(data, 0)
+
+    out = _paired_times_us(dropped, decoded, n)
+    tx.close()
+    link.close()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.micro", description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=2000)
@@ -227,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
+    drop, decode = stranger_rows(n)
+    rows.append(("stranger", "dropped", drop, "decoded", decode))
 
     print(f"{'what':<10} {'chosen':>8} {'p50 us':>9} {'p99 us':>9}   {'other':>8} {'p50 us':>9} "
           f"{'p99 us':>9} {'ratio':>7}")  # fmt: skip
