@@ -317,10 +317,10 @@ def _after_the_edge(
     # Worth waiting for: an edge that died, or a failsafe that holds or lands the vehicle. An
     # edge that ended on purpose left it disarmed (it exits at once) or to a ground station.
     last = tee.failsafe[-1].split("->")[-1] if tee.failsafe else ""
-    wait_s = landing_bound_s if died or last in ("HOLD", "LAND", "LANDED") else 2.0
+    landing = died or last in ("HOLD", "LAND", "LANDED")
     with contextlib.suppress(ProcessLookupError):
         vehicle.send_signal(signal.SIGUSR1)
-    if _wait_any({"vehicle": vehicle}, wait_s) is None and not died and wait_s < landing_bound_s:
+    if _wait_any({"vehicle": vehicle}, landing_bound_s if landing else 2.0) is None and not landing:
         _stop(vehicle)  # flying under a ground station's command: the simulation ends here
         return edge_rc
     if vehicle.returncode is None:
