@@ -20,7 +20,10 @@ from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MSG_ID_ATTITUDE,
+    MSG_ID_LOCAL_POSITION_NED,
     PX4_MAIN_MODE_OFFBOARD,
     CommandLong,
     MavResult,
@@ -73,6 +76,18 @@ class Handshake:
             lambda: inbox.pos is not None and inbox.att is not None,
             3.0,
         )
+
+    def request_state_stream(self, rate_hz: float) -> None:
+        """LOCAL_POSITION_NED and ATTITUDE at `rate_hz`, by SET_MESSAGE_INTERVAL (as PX4 takes
+        it): the state schedule steps on each one. A refusal is an EdgeError naming it."""
+        interval_us = float(round(1e6 / rate_hz))
+        for msg_id, name in ((MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
+                             (MSG_ID_ATTITUDE, "ATTITUDE")):  # fmt: skip
+            self.command(
+                MAV_CMD_SET_MESSAGE_INTERVAL,
+                (float(msg_id), interval_us, 0, 0, 0, 0, 0),
+                f"{name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)",
+            )
 
     def arm_and_offboard(self) -> None:
         self.command(

@@ -28,6 +28,7 @@ from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
+from edge_controller.state_scheduler import StateScheduler
 from edge_controller.step import ControlStep
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import MavEndpoint
@@ -45,6 +46,8 @@ class EdgeResult:
     commands_sent: int = 0
     stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
     overruns: int = 0  # periods that started late by more than one period
+    fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
+    schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None
 
@@ -137,6 +140,7 @@ class EdgeNode:
                 "/edge/result",
                 dataclasses.asdict(self.result)
                 | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+                | {"mpc_prepared_used": self.mpc.prepared_used}
                 | self._link_counters(),
                 publish_time_ns=self.clock(),
             )
@@ -147,6 +151,9 @@ class EdgeNode:
         self.mpc.warmup()
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
+        state_schedule = self.cfg.schedule == "state" and self.lockstep_delays_s is None
+        if state_schedule:
+            self.handshake.request_state_stream(self.cfg.rate_hz)
         self.handshake.arm_and_offboard()
         self.progress("edge: armed; taking off")
         # Take-off from the latest full state: the mission's start and its t0.
@@ -169,10 +176,15 @@ class EdgeNode:
         }
         self.telemetry.record("/edge/mission", self.telemetry.start_event, self.clock())
         self.runner.flight = Flight(mission, t0)
+        # Lockstep steps on each state the vehicle sends whatever the schedule: the vehicle sends
+        # one per period and waits for its answer, so no state waits for a tick there.
         if self.lockstep_delays_s is not None:
+            self.result.schedule = "state"
             scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
         else:
-            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
+            kind = StateScheduler if state_schedule else RealtimeScheduler
+            self.result.schedule = self.cfg.schedule
+            scheduler = kind(self.runner, self.handshake, self.sync, self._stop)
         landed = scheduler.run()
         if self._stop.is_set():
             self.result.reason = "stopped by signal"

@@ -4,8 +4,9 @@
 for every scheduler; a scheduler only decides when to call it and with which times:
 - `RealtimeScheduler`: one step per control period on our clock, on the latest measurement;
 - `LockstepScheduler`: one step per state the vehicle sends, the vehicle waiting for our answer,
-  and the next step's work that needs no state prepared while the vehicle computes.
-A state-triggered scheduler is the realtime one's checks with the lockstep one's trigger.
+  and the next step's work that needs no state prepared while the vehicle computes;
+- `StateScheduler` (edge_controller/state_scheduler.py): the realtime one's checks with the
+  lockstep one's trigger and preparation, and a fallback tick when a state does not come.
 Clocks: `clock()` and `*_ns` are CLOCK_MONOTONIC ns; `t_*_vehicle_s` the vehicle's clock.
 """
 
@@ -158,7 +159,7 @@ class RealtimeScheduler:
         return self.runner.control.expected_d2_s(), d_down
 
     def run(self) -> bool:
-        cfg, runner, inbox, result = self.cfg, self.runner, self.runner.inbox, self.runner.result
+        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
         next_tick = self.clock()
         next_sync = next_tick
         while not self.stop.is_set():
@@ -168,32 +169,11 @@ class RealtimeScheduler:
                 result.overruns += 1
                 next_tick = now
             next_tick += self.period_ns
-            if now >= next_sync:
-                runner.ep.send(self.sync.request(now))
-                next_sync = now + int(1e9 / cfg.timesync_rate_hz)
-            armed_ns, hb = self.handshake.armed_ns, inbox.heartbeat
-            hb_after_arm = armed_ns is not None and inbox.heartbeat_rx_ns > armed_ns
-            if hb_after_arm and not hb.armed:
-                # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
-                result.reason = "the vehicle disarmed (its failsafe or a ground station)"
-                return False
-            if hb_after_arm and px4_main_mode(hb.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
-                self._out_of_offboard_ns = self._out_of_offboard_ns or now
-                if now - self._out_of_offboard_ns > cfg.offboard_wait_s * 1e9:
-                    result.reason = f"the vehicle left OFFBOARD for {cfg.offboard_wait_s} s"
+            next_sync = self._sync_if_due(now, next_sync)
+            gate = self.gate(now)
+            if gate is not None:
+                if gate == "stop":
                     return False
-            else:
-                self._out_of_offboard_ns = 0
-            quiet_ns = now - inbox.pos.t_rx_ns
-            self._say_quiet(quiet_ns)
-            if quiet_ns > cfg.vehicle_lost_s * 1e9:
-                result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
-                return False
-            if quiet_ns > cfg.state_timeout_s * 1e9:
-                # Flying on an old state would be worse than not flying: the vehicle holds.
-                result.stale_skips += 1
-                continue
-            if inbox.measurement is None:  # positions, but no attitude of the same stamp yet
                 continue
             d2_s, d_down_s = self.expected_delays_s()
             t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
@@ -201,6 +181,43 @@ class RealtimeScheduler:
             if done is not None:
                 return done
         return False
+
+    def _sync_if_due(self, now: int, next_sync: int) -> int:
+        """A TIMESYNC request when one is due; when the next one is."""
+        if now < next_sync:
+            return next_sync
+        self.runner.ep.send(self.sync.request(now))
+        return now + int(1e9 / self.cfg.timesync_rate_hz)
+
+    def gate(self, now: int) -> str | None:
+        """Whether to step now: None (step), "skip" (not this time: no fresh state, or no
+        attitude of its stamp yet) or "stop" (give the flight up; the result says why)."""
+        cfg, inbox, result = self.cfg, self.runner.inbox, self.runner.result
+        armed_ns, hb = self.handshake.armed_ns, inbox.heartbeat
+        hb_after_arm = armed_ns is not None and inbox.heartbeat_rx_ns > armed_ns
+        if hb_after_arm and not hb.armed:
+            # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
+            result.reason = "the vehicle disarmed (its failsafe or a ground station)"
+            return "stop"
+        if hb_after_arm and px4_main_mode(hb.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
+            self._out_of_offboard_ns = self._out_of_offboard_ns or now
+            if now - self._out_of_offboard_ns > cfg.offboard_wait_s * 1e9:
+                result.reason = f"the vehicle left OFFBOARD for {cfg.offboard_wait_s} s"
+                return "stop"
+        else:
+            self._out_of_offboard_ns = 0
+        quiet_ns = now - inbox.pos.t_rx_ns
+        self._say_quiet(quiet_ns)
+        if quiet_ns > cfg.vehicle_lost_s * 1e9:
+            result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
+            return "stop"
+        if quiet_ns > cfg.state_timeout_s * 1e9:
+            # Flying on an old state would be worse than not flying: the vehicle holds.
+            result.stale_skips += 1
+            return "skip"
+        if inbox.measurement is None:  # positions, but no attitude of the same stamp yet
+            return "skip"
+        return None
 
     def _say_quiet(self, quiet_ns: int) -> None:
         """Say when the vehicle's telemetry stops (a link outage or the vehicle gone: the same

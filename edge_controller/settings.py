@@ -10,6 +10,8 @@ from edge_controller.model import ModelParams
 from edge_controller.mpc_problem import MpcSettings
 
 RATE_RANGE_HZ = (20.0, 100.0)  # the control rates the solver is tuned and tested for
+# When the edge steps (edge_controller/schedulers.py): on each arriving state, or on its own tick.
+SCHEDULES = ("state", "tick")
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,13 @@ class ControllerConfig:
     offboard_prestream_s: float = 0.5
     offboard_wait_s: float = 12.0
     landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
+    # "state": one step per arriving state (the vehicle asked to stream it at rate_hz), the
+    # RTI prepared before it is due; "tick": one step per period of our clock on the latest
+    # state (the paper's loop, which `sweep` flies). Lockstep steps per state either way.
+    schedule: str = "state"
+    # State schedule: a state this late after it was due (one period after the last one, plus
+    # the usual d1) is given up for this step: the step runs on the estimator's prediction.
+    fallback_margin_s: float = 0.005
     model: ModelParams = field(default_factory=ModelParams)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcSettings = field(default_factory=MpcSettings)
@@ -54,3 +63,6 @@ class ControllerConfig:
         check_range("offboard_prestream_s", self.offboard_prestream_s, 0.0, 10.0, "s")
         check_range("offboard_wait_s", self.offboard_wait_s, 0.5, 3600.0, "s")
         check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {list(SCHEDULES)}, got {self.schedule!r}")
+        check_range("fallback_margin_s", self.fallback_margin_s, 0.0005, 1.0, "s")

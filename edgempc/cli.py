@@ -12,7 +12,7 @@ from pathlib import Path
 from configs.loader import ConfigError
 from edge_controller.missions import check_cut_s
 from edge_controller.mpc_problem import HORIZON_RANGE
-from edge_controller.settings import RATE_RANGE_HZ
+from edge_controller.settings import RATE_RANGE_HZ, SCHEDULES
 from edgempc.bus_session import BusError
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
 from edgempc.flag_types import PORT, flag, in_range
@@ -71,6 +71,13 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
         "--compensation",
         choices=("on", "off"),
         help="delay compensation: the estimator predicts the state at the command's apply time",
+    )
+    p.add_argument(
+        "--schedule",
+        choices=SCHEDULES,
+        help="when the edge steps: on each arriving state, the vehicle asked to stream at the "
+        "control rate (state, the default), or on its own clock's tick on the latest state "
+        "(tick, the paper's loop); lockstep steps on each state either way",
     )
     p.add_argument(
         "--lockstep",

@@ -10,6 +10,8 @@ cannot see an asymmetric delay: it splits the round trip evenly). Which one was 
 L_total needs no offset at all: each command carries the vehicle stamp of the state it was
 computed from, so L_total = (vehicle time the command arrived) - (that stamp). With one offset
 for everything, d1 + d2 + d_down = L_total per command by construction; the report checks it.
+Beside it, L_apply: how long the command then waits on the vehicle for the physics step that
+first flies it (the vehicle's clock; under one physics step).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from runlog.reader import RunLog
 
 ROWS = ("min", "lower_adjacent", "p25", "median", "p75", "upper_adjacent", "max", "mean", "n")
-METRICS = ("inter_command", "d1", "d2", "solve", "d_down", "L_total")
+METRICS = ("inter_command", "d1", "d2", "solve", "d_down", "L_total", "L_apply")
 
 # The paper's Tables I (horizons at 40 Hz) and II (rates at N = 20), milliseconds, for the rows
 # min, lower adjacent, p25, median, p75, upper adjacent, max. They measure the inter-command
@@ -94,6 +96,7 @@ class LatencySeries:
     L_total: np.ndarray
     inter_command: np.ndarray
     identity_error: np.ndarray  # |d1 + d2 + d_down - L_total| per joined command
+    L_apply: np.ndarray  # per joined command: arrival to its first physics step (vehicle)
     t_command_vehicle_s: np.ndarray  # arrival time of each joined command (vehicle clock)
     # d1 in two, per state (NaN where the vehicle logged no send time): how late the vehicle
     # sent it against its own stamp, and the rest, the trip (with any injected delay).
@@ -146,7 +149,7 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
     arrivals: dict[tuple[int, int], dict] = {}
     for v in vehicle.topic("/vehicle/command"):
         arrivals.setdefault((v["state_stamp_ms"], v.get("seq", -1)), v)
-    d2, solve, d_down, l_total, ident, t_cmd, d1_cmd = [], [], [], [], [], [], []
+    d2, solve, d_down, l_total, ident, t_cmd, d1_cmd, l_apply = [], [], [], [], [], [], [], []
     for c in commands:
         solve.append(c["solve_ms"])
         d2.append(c["d2_ms"])
@@ -164,6 +167,7 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
         ident.append(abs(d1c + c["d2_ms"] + dd - lt))
         t_cmd.append(v["t_vehicle_s"])
         d1_cmd.append(d1c)
+        l_apply.append(v.get("L_apply_ms", np.nan))  # logs from before it have none
     rx = np.sort(np.array([v["t_vehicle_s"] for v in vehicle.topic("/vehicle/command")]))
     inter = np.diff(rx) * 1e3
     return LatencySeries(
@@ -174,6 +178,7 @@ def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySe
         L_total=np.array(l_total),
         inter_command=inter,
         identity_error=np.array(ident),
+        L_apply=np.array(l_apply, dtype=float),
         t_command_vehicle_s=np.array(t_cmd),
         d1_vehicle=d1_vehicle,
         d1_transit=d1 - d1_vehicle if d1.size else np.array([]),

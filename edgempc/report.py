@@ -244,6 +244,9 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "reason": reason,
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
+        # When the edge stepped (a log from before schedules were chosen: on its tick).
+        "schedule": result.get("schedule", "tick"),
+        "fallback_steps": int(result.get("fallback_steps", 0)),
         "failsafe": failsafe,
         "estimator": estimator_summary(vehicle, edge, ctrl, series),
         "lockstep": edge.metadata.get("run", {}).get("lockstep", "false") == "true",
@@ -327,6 +330,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         "",
         f"Mission **{summary['mission']}**, N = {summary['horizon']} "
         f"(looks {summary['horizon_time_s']:.2f} s ahead), {summary['rate_hz']:g} Hz, "
+        f"{summary['schedule']} schedule ({summary['fallback_steps']} fallback steps), "
         f"solver {summary['solver']}; completed: **{summary['completed']}** ({summary['reason']}).",
         "",
         "| tracking (trajectory phase) | value |",

@@ -96,6 +96,7 @@ def resolve(
     rate_hz: float | None = None,
     solver: str | None = None,
     compensation: bool | None = None,
+    schedule: str | None = None,
     controller_file: str | Path | None = None,
     vehicle_file: str | Path | None = None,
     failsafe_file: str | Path | None = None,
@@ -130,7 +131,9 @@ def resolve(
             processes=lockstep_processes or step.processes,  # type: ignore[arg-type]
         )
         return RunSettings(
-            controller=controller_config(controller_file, horizon, rate_hz, solver, compensation),
+            controller=controller_config(
+                controller_file, horizon, rate_hz, solver, compensation, schedule
+            ),
             vehicle=vehicle_config(vehicle_file, seed, sensor_noise),
             failsafe=failsafe_config(failsafe_file),
             link=link_faults(link_file, uplink, downlink, blackouts, seed, spikes),
@@ -155,7 +158,7 @@ def on_off(value: str | None) -> bool | None:
 _LINK_KEYS = ("delay_ms", "jitter_ms", "loss")
 # Every flag (argparse dest) that is a setting of the run: `--settings` holds them all.
 SETTINGS_DESTS = (
-    "mission", "horizon", "rate", "solver", "compensation", "controller_config",
+    "mission", "horizon", "rate", "solver", "compensation", "schedule", "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
     "lockstep_d2_ms", "lockstep_physics", "lockstep_processes", "lockstep_rate",
@@ -181,6 +184,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         rate_hz=rate,
         solver=get("solver"),
         compensation=on_off(get("compensation")),
+        schedule=get("schedule"),
         controller_file=get("controller_config"),
         vehicle_file=get("vehicle_config"),
         failsafe_file=get("failsafe_config"),
@@ -247,6 +251,12 @@ def check_flyable(settings: RunSettings, failsafe_file: str | Path | None = None
     ctrl, params = settings.controller, settings.vehicle.params
     if settings.lockstep.enabled:
         from vehicle_sim.lockstep import LockstepError, check_d2_s
+
+        if ctrl.schedule != "state":
+            raise ConfigError(
+                f"--lockstep steps on each state the vehicle sends: schedule {ctrl.schedule!r} "
+                "is for real time (use --schedule state or leave it out)"
+            )
 
         per = params.physics_rate_hz / ctrl.rate_hz
         if abs(per - round(per)) > 1e-9:

@@ -39,13 +39,14 @@ def controller_config(
     rate_hz: float | None = None,
     solver: str | None = None,
     compensation: bool | None = None,
+    schedule: str | None = None,
 ) -> ControllerConfig:
     cfg = load(ControllerConfig, path or DEFAULT_CONTROLLER)
     cfg = dataclasses.replace(
         cfg, estimator=_replace(cfg.estimator, "--compensation", enabled=compensation)
     )
     mpc = _replace(cfg.mpc, "command line", horizon=horizon, solver=solver)
-    cfg = _replace(cfg, "command line", rate_hz=rate_hz)
+    cfg = _replace(cfg, "command line", rate_hz=rate_hz, schedule=schedule)
     # The warm start shifts and the fallback walks the plan by one control period.
     mpc = _replace(mpc, "controller", control_period_s=1.0 / cfg.rate_hz)
     return dataclasses.replace(cfg, mpc=mpc)

@@ -10,6 +10,7 @@ every time is the vehicle clock: `t_rx_s` is the arrival time the runner put on 
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -52,12 +53,20 @@ def attitude_command(msg: SetAttitudeTarget) -> command_rules.AttitudeCommand:
     )
 
 
+def apply_wait_ms(t_rx_s: float, dt_s: float) -> float:
+    """How long a command that arrived at `t_rx_s` waits for the physics step that first flies
+    it: the next one at or after its arrival on the grid of `dt_s` (vehicle clock, ms)."""
+    k = math.ceil(t_rx_s / dt_s - 1e-9)  # a command on a tick is flown from that tick
+    return max(0.0, k * dt_s - t_rx_s) * 1000.0
+
+
 class InboundHandlers:
     """The handlers of VehicleCore. They use the core's state below and its t_sim_s, status,
     park_failsafe and home_position; nothing here is defined twice."""
 
     cfg: VehicleConfig
     fs_cfg: FailsafeConfig
+    dt_s: float  # the physics step
     senders: SenderPolicy
     counters: VehicleCounters
     log: Any  # the core's log sink
@@ -175,6 +184,8 @@ class InboundHandlers:
                 "thrust_norm": self.cmd_thrust,
                 # The whole loop on the vehicle's own clock: state stamp -> this command applied.
                 "L_total_ms": t_rx_s * 1000.0 - msg.time_boot_ms if vehicle_clock else None,
+                # Beside it: the wait from arrival to the physics step that first flies it.
+                "L_apply_ms": apply_wait_ms(t_rx_s, self.dt_s),
             },
             publish_time_ns=int(t_rx_s * 1e9),
         )

@@ -52,8 +52,11 @@ FIRST_ORDER_FIT_RATIO = 1.057
 class VehicleParams:
     """Everything the truth model needs. SI units unless the field name says otherwise."""
 
-    # Integration rate. 400 Hz is PX4's typical attitude-loop rate and keeps dt/tau_rate = 0.125.
-    physics_rate_hz: float = 400.0
+    # Integration rate (dt/tau_rate = 0.036). A command waits for the next physics step
+    # (L_apply, half a step on average): at 1200 Hz that is below the loop's own latency, and
+    # 1200 is a whole multiple of every control rate of the paper's tables and of 50 Hz
+    # (lockstep needs one).
+    physics_rate_hz: float = 1200.0
     # Normalised thrust command that hovers the vehicle (PX4's MPC_THR_HOVER default is 0.5).
     # Thrust is linear in the command: T = g * thrust_norm / hover_thrust (see frames.py).
     hover_thrust: float = 0.5

@@ -119,10 +119,14 @@ class VehicleServer(Runner):
 
     def _send(self, out: StepOutput) -> None:
         t_send_ns = time.monotonic_ns()
+        if out.state_stamp_ms is not None:
+            # A tick's telemetry in one datagram, as PX4 fills one per cycle: the edge wakes
+            # once for the state's position and attitude, not once for each.
+            self.ep.send_many(out.messages)
+            self._log_state_sent(out.state_stamp_ms, t_send_ns)
+            return
         for msg in out.messages:
             self.ep.send(msg)
-        if out.state_stamp_ms is not None:
-            self._log_state_sent(out.state_stamp_ms, t_send_ns)
 
     def _log_state_sent(self, stamp_ms: int, t_send_ns: int) -> None:
         """How late a state left against its own stamp (this vehicle's clock): the part of d1

@@ -1,0 +1,154 @@
+"""The state-triggered schedule: one control step per state as it arrives, not on our clock.
+
+The vehicle streams LOCAL_POSITION_NED and ATTITUDE at the control rate (asked for with
+SET_MESSAGE_INTERVAL by the handshake); the step runs as soon as both of one `time_boot_ms` are
+here, so a state does not wait for a tick. The RTI's two phases are split in time: after a step,
+everything the next one needs that no new state enters (the linearisation along the shifted
+plan, the reference rows for the expected arrival, the estimator's prior and gain) is prepared
+for the state expected next; on its arrival only the feedback phase runs (fuse, QP, send). What
+was prepared is used only if the step asks for exactly that (`Mpc.prepare`,
+`DelayedStateEstimator.prepare`), so results are those of an unprepared step.
+
+A state that does not come (loss, jitter, a slow vehicle) is waited for one period after the
+last one was due plus `fallback_margin_s`; then the step runs on the latest state and the
+estimator's prediction to now (a fallback step, counted), and again each period until a state
+comes. The vehicle's failsafe rules do not change.
+
+Clocks: `*_ns` are CLOCK_MONOTONIC ns (`clock()`); `t_*_vehicle_s` and `*_stamp_ms` the vehicle's.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge_controller.measurement import Measurement
+from edge_controller.schedulers import RealtimeScheduler
+
+# How many recent states the expected d1 is the median of.
+D1_WINDOW = 25
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The step planned for the state expected next."""
+
+    stamp_ms: int  # that state's time_boot_ms
+    t_x0_vehicle_s: float  # when its command is expected to act: the stamp + d1 + d2 + d_down
+    t_ref_s: float  # mission time of the reference rows it will ask for
+    d_down_s: float  # the command's expected trip
+
+
+def next_stamp_ms(stamp_ms: int, rate_hz: float) -> int:
+    """The stamp of the state one stream period after `stamp_ms` (the vehicle rounds its
+    clock to whole ms; at a rate the physics rate divides in whole ms, this is exact)."""
+    return int(round(stamp_ms + 1000.0 / rate_hz))
+
+
+def plan_for(
+    stamp_ms: int, delays_s: tuple[float, float, float], t0_vehicle_s: float, compensation: bool
+) -> Plan:
+    """The step for the state of `stamp_ms`, its command expected to act d1 + d2 + d_down
+    (`delays_s`) after that stamp. Without compensation the MPC starts from the state itself,
+    and its reference from the state's stamp (as ControlStep.step does)."""
+    t_state_s = stamp_ms / 1000.0
+    t_x0 = t_state_s + sum(delays_s)
+    t_ref = (t_x0 if compensation else t_state_s) - t0_vehicle_s
+    return Plan(stamp_ms, t_x0, t_ref, delays_s[2])
+
+
+class StateScheduler(RealtimeScheduler):
+    """Real time, one step per arriving state; a fallback step when one does not come."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.recent_d1_s: collections.deque[float] = collections.deque(maxlen=D1_WINDOW)
+        self.plan: Plan | None = None
+        self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
+
+    def expected_d1_s(self, m: Measurement) -> float:
+        """d1 expected of the next state: the median of the recent ones (this one's before)."""
+        return float(np.median(self.recent_d1_s)) if self.recent_d1_s else self._d1_s(m)
+
+    def _d1_s(self, m: Measurement) -> float:
+        return self.sync.to_vehicle_s(m.t_rx_ns) - m.t_vehicle_s
+
+    def run(self) -> bool:
+        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
+        period_ns, rate_hz = self.period_ns, self.cfg.rate_hz
+        next_sync = self.clock()
+        last_stamp = -1
+        expected_ms: int | None = None  # the stamp of the state expected next
+        fallback_ns = self.clock() + period_ns
+        while not self.stop.is_set():
+            m = self._wait_state(last_stamp, min(fallback_ns, next_sync))
+            now = self.clock()
+            if m is None and now < fallback_ns:
+                next_sync = self._sync_if_due(now, next_sync)
+                continue  # woken for the clock sync
+            gate = self.gate(now)
+            if gate == "stop":
+                return False
+            if m is not None:
+                last_stamp = m.time_boot_ms
+                self.recent_d1_s.append(self._d1_s(m))
+                plan = self.plan
+                if plan is None or plan.stamp_ms != last_stamp:  # not the state planned for
+                    plan = self.plan_for(last_stamp, m)
+                t_x0, d_down_s = plan.t_x0_vehicle_s, plan.d_down_s
+                expected_ms = next_stamp_ms(last_stamp, rate_hz)
+                due_ns = self.sync.to_edge_ns(expected_ms / 1000.0)
+                fallback_ns = due_ns + int(self.expected_d1_s(m) * 1e9) + self.margin_ns
+            else:
+                # No state in time: step on the latest one, its command's state predicted.
+                fallback_ns = max(fallback_ns + period_ns, now + period_ns // 2)
+                if expected_ms is not None:
+                    expected_ms = next_stamp_ms(expected_ms, rate_hz)
+                if gate is not None:
+                    continue
+                m = inbox.measurement
+                result.fallback_steps += 1
+                d2_s, d_down_s = self.expected_delays_s()
+                t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+            if gate is not None:
+                continue
+            done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s)
+            if done is not None:
+                return done
+            if expected_ms is not None:
+                self.prepare(self.plan_for(expected_ms, m))
+            next_sync = self._sync_if_due(self.clock(), next_sync)  # after the step, not before
+        return False
+
+    def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:
+        """A state newer than `last_stamp` (position and attitude of one stamp) as soon as it
+        is here, or None at `wake_ns`."""
+        inbox = self.runner.inbox
+        while not self.stop.is_set():
+            m = inbox.current()
+            if m is not None and m.time_boot_ms > last_stamp:
+                return m
+            remaining_ns = wake_ns - self.clock()
+            if remaining_ns <= 0:
+                return None
+            inbox.pump(remaining_ns / 1e9)
+        return None
+
+    def plan_for(self, stamp_ms: int, m: Measurement) -> Plan:
+        """The step for the state of `stamp_ms` by the delays expected now."""
+        d2_s, d_down_s = self.expected_delays_s()
+        delays_s = (self.expected_d1_s(m), d2_s, d_down_s)
+        estimator = self.runner.control.estimator
+        compensation = self.cfg.estimator.enabled and estimator.ready
+        return plan_for(stamp_ms, delays_s, self.runner.flight.t0_vehicle_s, compensation)
+
+    def prepare(self, plan: Plan) -> None:
+        """All of `plan`'s step that needs no state, done now: the MPC's linearisation and
+        reference rows, the estimator's prior and gain for that stamp."""
+        self.plan = plan
+        control = self.runner.control
+        control.prepare(self.runner.flight.mission, plan.t_ref_s)
+        if self.cfg.estimator.enabled and control.estimator.ready:
+            control.estimator.prepare(plan.stamp_ms / 1000.0)
