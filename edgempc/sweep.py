@@ -4,6 +4,7 @@ Experiment I: horizons 20..100 at 40 Hz (the paper's Table I). Experiment II: ra
 N = 20 (Table II). The paper's tables are the interval between consecutive commands at the
 vehicle; ours are printed beside them, with the true split (d1, d2, d_down, L_total) next to it.
 Each cell is a whole `fly`; the cell shared by both experiments (N = 20 at 40 Hz) flies once.
+Cells fly the tick schedule unless `--schedule state` (the paper's edge stepped on its clock).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_controller.settings import SCHEDULES
 from edgempc.latency import PAPER_TABLE_I, PAPER_TABLE_II
 from edgempc.runs import fly_cell
 
@@ -107,7 +109,7 @@ def sweep(args: argparse.Namespace) -> int:
         _bar(i, len(cells), started, f"N={n} at {r:g} Hz")
         run = out / f"N{n}_{r:g}hz"
         cell_args = ["--mission", args.mission, "--horizon", str(n), "--rate", str(r)]
-        cell_args += ["--duration", str(args.seconds)]
+        cell_args += ["--duration", str(args.seconds), "--schedule", args.schedule]
         results[(n, r)] = fly_cell(run, *cell_args)
         run_dirs[(n, r)] = run
     _bar(len(cells), len(cells), started, "done")
@@ -169,3 +171,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rates", default="20,40,60,80,100", help="experiment II rates, Hz")
     p.add_argument("--fixed-horizon", type=int, default=20, help="experiment II horizon")
     p.add_argument("--out", default="runs/sweep", help="folder for the cells and the tables")
+    p.add_argument(
+        "--schedule",
+        choices=SCHEDULES,
+        default="tick",
+        help="when the edge steps in each cell (default tick: the paper's loop, whose interval "
+        "between commands its tables are; state: one step per arriving state)",
+    )

@@ -61,7 +61,7 @@ class Scenario:
                 x = rk4_step_numpy(x, self.u[i // per_cmd], P, TRUTH_DT)
                 states.append(x)
         else:
-            vp = VehicleParams()
+            vp = VehicleParams(physics_rate_hz=1.0 / TRUTH_DT)
             assert vp.dt_s == TRUTH_DT
             s = dynamics.make_state(
                 p_ned=(1.5, 0.0, -1.0), v_ned=(0.0, -1.5, 0.0), thrust_norm=vp.hover_thrust

@@ -150,7 +150,7 @@ def test_a_nan_command_is_refused_and_the_vehicle_flies_on_finite():
 def test_telemetry_is_due_at_the_configured_rates_stamped_with_its_tick():
     core, log = make()
     sent = []
-    for _ in range(400):  # one second of the vehicle clock
+    for _ in range(round(core.p.physics_rate_hz)):  # one second of the vehicle clock
         out = core.step()
         sent += out.messages
         if out.state_stamp_ms is not None:
@@ -173,20 +173,22 @@ def test_a_stream_switched_off_by_command_is_no_longer_due():
         mm.MAV_CMD_SET_MESSAGE_INTERVAL, (mm.MSG_ID_ATTITUDE_TARGET, -1, 0, 0, 0, 0, 0)
     )
     assert of(core.handle(0.0, inbound(off)).messages, CommandAck)[0].result == MavResult.ACCEPTED
-    sent = [m for _ in range(400) for m in core.step().messages]
+    sent = [m for _ in range(round(core.p.physics_rate_hz)) for m in core.step().messages]
     assert not of(sent, AttitudeTarget) and len(of(sent, LocalPositionNed)) == 50
 
 
 def test_lockstep_emission_beats_on_sim_time_and_sends_no_streams():
     core, _ = make(emission=Emission(streams=False, heartbeat=True))
-    outs = [core.step() for _ in range(800)]
+    n = round(2 * core.p.physics_rate_hz)  # two seconds
+    per = round(core.p.physics_rate_hz / core.cfg.truth_log_rate_hz)
+    outs = [core.step() for _ in range(n)]
     sent = [m for o in outs for m in o.messages]
     assert not of(sent, LocalPositionNed) and not of(sent, Attitude)
     assert len(of(sent, Heartbeat)) == 1 + 2  # the first decision's, then 1 Hz for 2 s
     assert sum(o.counters_due for o in outs) == 2
-    due = core.emits_due(1, 800)
+    due = core.emits_due(1, n)
     assert [k + 1 for k, d in enumerate(due) if d] == [
-        k for k in range(1, 801) if k % 4 == 0
+        k for k in range(1, n + 1) if k % per == 0
     ]  # truth at 100 Hz covers the rest
 
 

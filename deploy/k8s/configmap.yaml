@@ -11,6 +11,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
 
     [model]                      # the paper's 8-state prediction model (z up)
     drag_x = 0.10
@@ -56,7 +57,7 @@ data:
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
@@ -158,7 +159,7 @@ data:
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
@@ -182,6 +183,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     target_system = 1
 
     [model]                      # the paper's 8-state prediction model (z up)
@@ -228,7 +230,7 @@ data:
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
@@ -252,6 +254,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     target_system = 2
 
     [model]                      # the paper's 8-state prediction model (z up)
