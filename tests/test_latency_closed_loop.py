@@ -57,7 +57,25 @@ def test_injected_delays_are_measured_back(tmp_path, mission):
     assert trip["p75"] - trip["p25"] > 3.0 and lat["d_down"]["p75"] - lat["d_down"]["p25"] < 1.0
     assert s["latency_identity_max_error_ms"] < 1.0
     assert lat["L_total"]["median"] > 50.0
+    # Stepped on each arriving state: the loop is the link's delays and a step, no wait for a
+    # tick (which would add up to a period).
+    assert s["schedule"] == "state"
+    assert lat["L_total"]["median"] <= 20.0 + 30.0 + 2.0
     assert s["completed"]
+
+
+def test_the_fallback_step_keeps_the_commands_coming_through_uplink_loss(tmp_path, mission):
+    """30 % of the states lost: the step runs on a fallback tick for each (counted), so the
+    command stream keeps its period and the vehicle's failsafe never holds. Stepping only on
+    states that arrive, three in ten intervals between commands would be two periods or more."""
+    s = fly(tmp_path / "run", mission, "--uplink-loss", "0.3", "--seed", "4")
+    assert s["completed"], s["reason"]
+    assert s["schedule"] == "state"
+    assert 0.2 * s["commands"] < s["fallback_steps"] < 0.4 * s["commands"]
+    assert not [t for t in s["failsafe"]["transitions"] if t["to"] == "HOLD"]
+    interval = s["latency_ms"]["inter_command"]
+    assert interval["median"] == pytest.approx(20.0, abs=1.0)
+    assert interval["p75"] < 1.5 * 20.0, interval
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +95,8 @@ def test_clean_link_adds_under_a_millisecond_to_d1(clean_run):
     # mean a state waits for a later tick, not a slow one.
     assert s["latency_ms"]["d1"]["median"] < 2 * 2.5, parts
     assert s["latency_ms"]["d_down"]["median"] < 1.0
+    # State to command applied: a step and two trips, no tick's wait (up to a period, 20 ms).
+    assert s["latency_ms"]["L_total"]["median"] < 5.0
     assert s["clock"]["source"] == "shared_monotonic"
     assert abs(s["clock"]["timesync_error_ms"]) < 1.0  # a clean loopback link is symmetric
     assert (clean_run[0] / "latency.csv").read_text().startswith("row,inter_command,d1")
