@@ -12,7 +12,8 @@ was prepared is used only if the step asks for exactly that (`Mpc.prepare`,
 A state that does not come (loss, jitter, a slow vehicle) is waited for one period after the
 last one was due plus `fallback_margin_s`; then the step runs on the latest state and the
 estimator's prediction to now (a fallback step, counted), and again each period until a state
-comes. The vehicle's failsafe rules do not change.
+comes. The state stood in for, if it comes after all, is fused but not stepped on (its period
+has had its command). The vehicle's failsafe rules do not change.
 
 Clocks: `*_ns` are CLOCK_MONOTONIC ns (`clock()`); `t_*_vehicle_s` and `*_stamp_ms` the vehicle's.
 """
@@ -29,6 +30,12 @@ from edge_controller.schedulers import RealtimeScheduler
 
 # How many recent states the expected d1 is the median of.
 D1_WINDOW = 25
+# Around a state's expected arrival the wait polls the socket instead of sleeping in it: a
+# process woken from a blocking wait takes a good part of a millisecond to run again (`python -m
+# bench.micro`, row hand-over), as much as the step. From this long before it (ns)...
+SPIN_BEFORE_NS = 400_000
+# ...to this long after (then a late or lost state is waited for asleep; ns).
+SPIN_AFTER_NS = 600_000
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,7 @@ class StateScheduler(RealtimeScheduler):
         self.recent_d1_s: collections.deque[float] = collections.deque(maxlen=D1_WINDOW)
         self.plan: Plan | None = None
         self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
+        self.expected_rx_ns: int | None = None  # when the next state should arrive (ours)
 
     def expected_d1_s(self, m: Measurement) -> float:
         """d1 expected of the next state: the median of the recent ones (this one's before)."""
@@ -81,6 +89,7 @@ class StateScheduler(RealtimeScheduler):
         next_sync = self.clock()
         last_stamp = -1
         expected_ms: int | None = None  # the stamp of the state expected next
+        fell_back_ms = -1  # the latest stamp a fallback step stood in for
         fallback_ns = self.clock() + period_ns
         while not self.stop.is_set():
             m = self._wait_state(last_stamp, min(fallback_ns, next_sync))
@@ -100,14 +109,21 @@ class StateScheduler(RealtimeScheduler):
                 t_x0, d_down_s = plan.t_x0_vehicle_s, plan.d_down_s
                 expected_ms = next_stamp_ms(last_stamp, rate_hz)
                 due_ns = self.sync.to_edge_ns(expected_ms / 1000.0)
-                fallback_ns = due_ns + int(self.expected_d1_s(m) * 1e9) + self.margin_ns
+                self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
+                fallback_ns = self.expected_rx_ns + self.margin_ns
+                if last_stamp <= fell_back_ms:
+                    # Its period has had its command (fused, it serves the next step): one
+                    # step per period, also while states come late, not two.
+                    continue
             else:
                 # No state in time: step on the latest one, its command's state predicted.
                 fallback_ns = max(fallback_ns + period_ns, now + period_ns // 2)
-                if expected_ms is not None:
-                    expected_ms = next_stamp_ms(expected_ms, rate_hz)
+                self.expected_rx_ns = fallback_ns - self.margin_ns
                 if gate is not None:
                     continue
+                if expected_ms is not None:
+                    fell_back_ms = expected_ms
+                    expected_ms = next_stamp_ms(expected_ms, rate_hz)
                 m = inbox.measurement
                 result.fallback_steps += 1
                 d2_s, d_down_s = self.expected_delays_s()
@@ -124,16 +140,23 @@ class StateScheduler(RealtimeScheduler):
 
     def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:
         """A state newer than `last_stamp` (position and attitude of one stamp) as soon as it
-        is here, or None at `wake_ns`."""
-        inbox = self.runner.inbox
+        is here, or None at `wake_ns`. Asleep in the socket, but polling it around the
+        expected arrival."""
+        inbox, clock = self.runner.inbox, self.clock
         while not self.stop.is_set():
             m = inbox.current()
             if m is not None and m.time_boot_ms > last_stamp:
                 return m
-            remaining_ns = wake_ns - self.clock()
-            if remaining_ns <= 0:
+            now = clock()
+            if now >= wake_ns:
                 return None
-            inbox.pump(remaining_ns / 1e9)
+            expected = self.expected_rx_ns
+            if expected is None or now >= expected + SPIN_AFTER_NS:
+                inbox.pump((wake_ns - now) / 1e9)
+            elif now < expected - SPIN_BEFORE_NS:
+                inbox.pump((min(wake_ns, expected - SPIN_BEFORE_NS) - now) / 1e9)
+            else:
+                inbox.pump(0.0)  # no log work in between: nothing stands between us and it
         return None
 
     def plan_for(self, stamp_ms: int, m: Measurement) -> Plan:

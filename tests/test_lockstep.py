@@ -104,7 +104,7 @@ def test_refly_with_another_config_shows_the_difference(first, tmp_path):
 
 def test_lockstep_refuses_a_rate_that_does_not_divide_the_physics_rate(tmp_path, mission):
     proc = subprocess.run(
-        [*PY, "fly", "--lockstep", "--rate", "60", "--mission", mission, "--out", str(tmp_path)],
+        [*PY, "fly", "--lockstep", "--rate", "70", "--mission", mission, "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert proc.returncode == 2 and "whole multiple of the control rate (60 Hz)" in proc.stderr
+    assert proc.returncode == 2 and "whole multiple of the control rate (70 Hz)" in proc.stderr
