@@ -149,7 +149,10 @@ class StateScheduler(RealtimeScheduler):
                 return m
             now = clock()
             if now >= wake_ns:
-                return None
+                # What is in the socket already came in time (a busy host reads it late).
+                inbox.pump(0.0)
+                m = inbox.current()
+                return m if m is not None and m.time_boot_ms > last_stamp else None
             expected = self.expected_rx_ns
             if expected is None or now >= expected + SPIN_AFTER_NS:
                 inbox.pump((wake_ns - now) / 1e9)
