@@ -108,13 +108,13 @@ class StateScheduler(RealtimeScheduler):
                     plan = self.plan_for(last_stamp, m)
                 t_x0, d_down_s = plan.t_x0_vehicle_s, plan.d_down_s
                 expected_ms = next_stamp_ms(last_stamp, rate_hz)
-                due_ns = self.sync.to_edge_ns(expected_ms / 1000.0)
-                self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
-                fallback_ns = self.expected_rx_ns + self.margin_ns
-                if last_stamp <= fell_back_ms:
-                    # Its period has had its command (fused, it serves the next step): one
-                    # step per period, also while states come late, not two.
+                if gate is not None or last_stamp <= fell_back_ms:
+                    # Not stepped on. A state whose period has had its (fallback) command is
+                    # fused and serves the next step: one step per period, also while states
+                    # come late, not two.
+                    fallback_ns = self._expect(expected_ms, m)
                     continue
+                fallback_ns = None  # set after the step: nothing on the path that can wait
             else:
                 # No state in time: step on the latest one, its command's state predicted.
                 fallback_ns = max(fallback_ns + period_ns, now + period_ns // 2)
@@ -128,15 +128,22 @@ class StateScheduler(RealtimeScheduler):
                 result.fallback_steps += 1
                 d2_s, d_down_s = self.expected_delays_s()
                 t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-            if gate is not None:
-                continue
             done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s)
             if done is not None:
                 return done
+            if fallback_ns is None:
+                fallback_ns = self._expect(expected_ms, m)
             if expected_ms is not None:
                 self.prepare(self.plan_for(expected_ms, m))
             next_sync = self._sync_if_due(self.clock(), next_sync)  # after the step, not before
         return False
+
+    def _expect(self, stamp_ms: int, m: Measurement) -> int:
+        """The state of `stamp_ms` is expected at its stamp plus the usual d1: the fallback
+        deadline, a margin later (CLOCK_MONOTONIC ns)."""
+        due_ns = self.sync.to_edge_ns(stamp_ms / 1000.0)
+        self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
+        return self.expected_rx_ns + self.margin_ns
 
     def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:
         """A state newer than `last_stamp` (position and attitude of one stamp) as soon as it

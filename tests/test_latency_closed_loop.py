@@ -127,6 +127,9 @@ def test_figures_hold_the_logged_data(clean_run):
 def test_inter_command_interval_is_the_period(tmp_path, mission, rate_hz):
     s = fly(tmp_path / "run", mission, "--rate", str(rate_hz), "--horizon", "20")
     assert s["latency_ms"]["inter_command"]["median"] == pytest.approx(1000.0 / rate_hz, rel=0.02)
+    # The vehicle streams its state at the control rate, as the edge asked (its default is
+    # 50 Hz): every step but the odd late one runs on a state of its own.
+    assert s["schedule"] == "state" and s["fallback_steps"] < 0.05 * s["commands"]
 
 
 def _start_pair(tmp_path, mission):

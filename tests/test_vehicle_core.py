@@ -196,3 +196,28 @@ def test_timesync_is_echoed_with_the_arrival_time_on_the_vehicle_clock():
     core, _ = make()
     out = core.handle(1.25, inbound(Timesync(tc1_ns=0, ts1_ns=77), STRANGER))
     assert [(m.tc1_ns, m.ts1_ns) for m in out.messages] == [(1_250_000_000, 77)]
+
+
+def test_the_state_stream_at_the_control_rate_on_request():
+    """SET_MESSAGE_INTERVAL, as the state schedule asks it (and PX4 takes it): acknowledged,
+    then LOCAL_POSITION_NED and ATTITUDE at 100 Hz, each pair of one stamp on one tick; a
+    rate above the physics rate is refused and changes nothing."""
+    core, _ = make()
+    for msg_id in (mm.MSG_ID_LOCAL_POSITION_NED, mm.MSG_ID_ATTITUDE):
+        ask = CommandLong(mm.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 10_000, 0, 0, 0, 0, 0))
+        acks = of(core.handle(0.0, inbound(ask)).messages, CommandAck)
+        assert [(a.command, a.result) for a in acks] == [
+            (mm.MAV_CMD_SET_MESSAGE_INTERVAL, MavResult.ACCEPTED)
+        ]
+    too_fast = CommandLong(
+        mm.MAV_CMD_SET_MESSAGE_INTERVAL, (mm.MSG_ID_ATTITUDE, 1e6 / 5000, 0, 0, 0, 0, 0)
+    )
+    assert of(core.handle(0.0, inbound(too_fast)).messages, CommandAck)[0].result == (
+        MavResult.DENIED
+    )
+    outs = [core.step() for _ in range(round(core.p.physics_rate_hz))]  # one second
+    sent = [m for o in outs for m in o.messages]
+    pos, att = of(sent, LocalPositionNed), of(sent, Attitude)
+    assert [p.time_boot_ms for p in pos] == [a.time_boot_ms for a in att]
+    assert [p.time_boot_ms for p in pos] == [10 * (i + 1) for i in range(100)]
+    assert len(of(sent, AttitudeTarget)) == core.cfg.telemetry_rate_hz  # the others unchanged
