@@ -139,11 +139,13 @@ class StateScheduler(RealtimeScheduler):
         return False
 
     def _expect(self, stamp_ms: int, m: Measurement) -> int:
-        """The state of `stamp_ms` is expected at its stamp plus the usual d1: the fallback
-        deadline, a margin later (CLOCK_MONOTONIC ns)."""
+        """The state of `stamp_ms` is expected at its stamp plus the usual d1; the fallback
+        deadline is a margin after its stamp plus a high d1 of late (the vehicle's own
+        lateness varies with its host's load: not each late state is a lost one). ns."""
         due_ns = self.sync.to_edge_ns(stamp_ms / 1000.0)
         self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
-        return self.expected_rx_ns + self.margin_ns
+        high_d1_s = float(np.percentile(self.recent_d1_s, 90)) if self.recent_d1_s else 0.0
+        return max(self.expected_rx_ns, due_ns + int(high_d1_s * 1e9)) + self.margin_ns
 
     def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:
         """A state newer than `last_stamp` (position and attitude of one stamp) as soon as it
