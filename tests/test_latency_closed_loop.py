@@ -58,9 +58,11 @@ def test_injected_delays_are_measured_back(tmp_path, mission):
     assert s["latency_identity_max_error_ms"] < 1.0
     assert lat["L_total"]["median"] > 50.0
     # Stepped on each arriving state: the loop is the link's delays and a step, no wait for a
-    # tick (which would add up to a period).
+    # tick (half a period, 10 ms, on average). `python -m bench.latency` holds L_total itself
+    # to 20 + 30 + 2 ms; here the margin is for a loaded host's slower step.
     assert s["schedule"] == "state"
-    assert lat["L_total"]["median"] <= 20.0 + 30.0 + 2.0
+    assert lat["d2"]["median"] < 5.0
+    assert lat["L_total"]["median"] < 20.0 + 30.0 + 5.0
     assert s["completed"]
 
 
