@@ -33,9 +33,11 @@ D1_WINDOW = 25
 # Around a state's expected arrival the wait polls the socket instead of sleeping in it: a
 # process woken from a blocking wait takes a good part of a millisecond to run again (`python -m
 # bench.micro`, row hand-over), as much as the step. From this long before it (ns)...
-SPIN_BEFORE_NS = 400_000
-# ...to this long after (then a late or lost state is waited for asleep; ns).
-SPIN_AFTER_NS = 600_000
+SPIN_BEFORE_NS = 250_000
+# ...to this long after (then a late or lost state is waited for asleep; ns). Only while the
+# states come inside that window: on a loaded host they do not, and a spin would only take a
+# core from the vehicle.
+SPIN_AFTER_NS = 350_000
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,7 @@ class StateScheduler(RealtimeScheduler):
         self.plan: Plan | None = None
         self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
         self.expected_rx_ns: int | None = None  # when the next state should arrive (ours)
+        self.spin = False  # the last state came inside its spin window: poll for the next
 
     def expected_d1_s(self, m: Measurement) -> float:
         """d1 expected of the next state: the median of the recent ones (this one's before)."""
@@ -103,6 +106,10 @@ class StateScheduler(RealtimeScheduler):
             if m is not None:
                 last_stamp = m.time_boot_ms
                 self.recent_d1_s.append(self._d1_s(m))
+                expected = self.expected_rx_ns
+                self.spin = expected is not None and (
+                    -SPIN_BEFORE_NS <= m.t_rx_ns - expected <= SPIN_AFTER_NS
+                )
                 plan = self.plan
                 if plan is None or plan.stamp_ms != last_stamp:  # not the state planned for
                     plan = self.plan_for(last_stamp, m)
@@ -163,7 +170,7 @@ class StateScheduler(RealtimeScheduler):
                 m = inbox.current()
                 return m if m is not None and m.time_boot_ms > last_stamp else None
             expected = self.expected_rx_ns
-            if expected is None or now >= expected + SPIN_AFTER_NS:
+            if not self.spin or now >= expected + SPIN_AFTER_NS:
                 inbox.pump((wake_ns - now) / 1e9)
             elif now < expected - SPIN_BEFORE_NS:
                 inbox.pump((min(wake_ns, expected - SPIN_BEFORE_NS) - now) / 1e9)
