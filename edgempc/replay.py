@@ -44,6 +44,18 @@ def edge_log(path: Path) -> RunLog:
     return log
 
 
+def _mission_of(c: dict, segments: list) -> Any:
+    """The mission command `c` was computed for: of those begun by its state's stamp, the one
+    its mission time was taken on (a step on a state a switch came in on, before the switch,
+    shares the stamp with the first step after it), else the latest."""
+    t_state_s = c["time_boot_ms"] / 1000.0
+    begun = [(m, t0) for t_begin, m, t0 in reversed(segments) if t_begin <= t_state_s]
+    for mission, t0 in begun:
+        if abs(t_state_s - t0 - c["t_mission_s"]) < 1e-6:
+            return mission
+    return begun[0][0]
+
+
 def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
     # Imported here: `edgempc vehicle` builds the same argument parser and needs none of it.
     from edge_controller.mpc import Mpc
@@ -63,8 +75,7 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
     offsets = cfg.mpc.reference_offsets_s()
     logged, new, fallbacks = [], [], 0
     for c in log.topic("/edge/command"):
-        t_state_s = c["time_boot_ms"] / 1000.0
-        mission = next(m for t_begin, m, _ in reversed(segments) if t_begin <= t_state_s)
+        mission = _mission_of(c, segments)
         x_ref = mission.state_reference(c["t_ref_s"] + offsets)
         x0 = np.asarray(c["x0"])
         if same and c.get("source") != "solve":
