@@ -122,11 +122,13 @@ class Handshake:
         what: str,
         tries: int = 5,
         armed_after: bool | None = None,
+        while_waiting: Callable[[], None] | None = None,
     ) -> None:
         """COMMAND_LONG until its ACK. With `armed_after`, a HEARTBEAT sent after the first try
         that shows that armed state counts as done too: on a lossy link every ACK can be lost
         while the command itself got through (at 30 % loss each way, a few arm/disarms in a
-        hundred lose all five ACKs)."""
+        hundred lose all five ACKs). `while_waiting` runs every 50 ms meanwhile (setpoints
+        that must keep streaming)."""
         inbox = self.inbox
         msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
         t_first_ns = self.clock()
@@ -136,6 +138,8 @@ class Handshake:
             deadline = self.clock() + 500_000_000
             while self.clock() < deadline and not self.stop.is_set():
                 inbox.pump(0.05)
+                if while_waiting is not None:
+                    while_waiting()
                 if (
                     armed_after is not None
                     and inbox.heartbeat_rx_ns > t_first_ns
@@ -185,7 +189,12 @@ class Handshake:
             0,
             0,
         )
-        self.command(MAV_CMD_DO_SET_MODE, params, "OFFBOARD mode")
+        # The setpoints go on until the ACK: with that ACK lost, a retry half a second later
+        # would find the vehicle timed out of its offboard setpoints, and be refused.
+        self.command(
+            MAV_CMD_DO_SET_MODE, params, "OFFBOARD mode",
+            while_waiting=lambda: self._idle(self.inbox.pos.msg.time_boot_ms),
+        )  # fmt: skip
         self.progress("edge: vehicle in OFFBOARD")
 
     def settle_and_disarm(self) -> None:
