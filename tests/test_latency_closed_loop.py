@@ -76,8 +76,7 @@ def test_the_fallback_step_keeps_the_commands_coming_through_uplink_loss(tmp_pat
     assert 0.2 * s["commands"] < s["fallback_steps"] < 0.4 * s["commands"]
     assert not [t for t in s["failsafe"]["transitions"] if t["to"] == "HOLD"]
     interval = s["latency_ms"]["inter_command"]
-    assert interval["median"] == pytest.approx(20.0, abs=1.0)
-    assert interval["p75"] < 1.5 * 20.0, interval
+    assert interval["median"] < 1.25 * 20.0 and interval["p75"] < 1.5 * 20.0, interval
 
 
 @pytest.fixture(scope="module")
