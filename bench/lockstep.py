@@ -12,7 +12,9 @@ load falls on both alike: `--lockstep-processes two`, vehicle and edge as two pr
 UDP (the default flies them in one, edgempc.inprocess). `--physics compiled,python` adds the
 truth model stepped in Python. Every cell is flown `--repeats` times; the table shows the
 median factor and the range, and the ratio of the medians to the two-process cell of the same
-rate, compensation and physics. Beside them, where
+rate, compensation and physics. Last, the floor under the targets, timed in the same run: a
+target of F x at R Hz leaves 1e6 / (F R) us for a whole period (edge, vehicle, codec, logs), and
+the RTI's QP alone (HPIPM at N = 20, `bench.micro`'s row) is one part of it. Beside them, where
 a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
 edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
 its next state at the edge), and the tail: the wall time spent beyond the median period.
@@ -31,10 +33,18 @@ import numpy as np
 from edgempc.runs import fly_cell
 from runlog.reader import read_log
 
-# Issue 13: in one process, >= 100x real time at 50 Hz and >= 200x at 20 Hz, N = 20.
+# In one process, >= 100x real time at 50 Hz and >= 200x at 20 Hz, N = 20.
 TARGETS, TARGET_N = {50.0: 100.0, 20.0: 200.0}, 20
 PARTS = ("period_p50_us", "period_mean_us", "edge_p50_us", "uplink_p50_us", "vehicle_p50_us",
          "tail")  # fmt: skip
+
+
+def qp_floor_us(n: int = 1000) -> tuple[float, float]:
+    """(p50, p99) us of the RTI's QP alone at N = 20 on a circle point (bench.micro's row)."""
+    from bench.micro import qp_rows
+
+    buffered, _ = qp_rows(n)
+    return float(np.median(buffered)), float(np.percentile(buffered, 99))
 
 
 def factor(run: Path) -> tuple[float, float, float]:
@@ -164,8 +174,20 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['rate_hz']:g} Hz, compensation {r['compensation']}, {r['physics']} physics: "
             f"median {r['factor_median']:.1f}x, {verdict}"
         )
+    floor = qp_floor_us() if any(r["processes"] == "one" for r in rows) else None
+    if floor is not None:
+        for rate, target in sorted(TARGETS.items()):
+            budget = 1e6 / (target * rate)
+            print(
+                f"floor: {target:g}x at {rate:g} Hz leaves {budget:.0f} us per period; the QP "
+                f"alone takes {floor[0]:.0f} us (p50, p99 {floor[1]:.0f}, N = {TARGET_N}), "
+                f"{floor[0] / budget:.0%} of it"
+            )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
+        out = {"rows": rows}
+        if floor is not None:
+            out["qp_floor_us"] = {"p50": floor[0], "p99": floor[1]}
+        Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
 
 

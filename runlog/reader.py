@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import io
 import json
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import orjson
-from mcap.records import Channel, DataEnd, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Message, Metadata
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -72,6 +76,32 @@ def _loads(data: bytes) -> dict:
         return json.loads(data)
 
 
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_records(chunk: Chunk) -> list[Channel | tuple[int, int, int, bytes]]:
+    """A chunk's channels (as mcap's records) and messages (as (channel id, log time, publish
+    time, data)), its CRC checked. mcap's own `breakup_chunk` builds a record object through
+    five stream reads per message, most of a log's read time; a message is one unpack here."""
+    stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream._stream.getvalue()  # the decompressed chunk (a BytesIO)
+    out: list = []
+    pos, end = 0, len(data)
+    while pos < end:
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        body = pos + _RECORD_HEAD.size
+        pos = body + length
+        if pos > end:
+            raise ValueError(f"a record of {length} bytes runs past its chunk's end")
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_ns, publish_ns = _MESSAGE_HEAD.unpack_from(data, body)
+            out.append((channel_id, log_ns, publish_ns, data[body + _MESSAGE_HEAD.size : pos]))
+        elif opcode == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(io.BytesIO(data[body:pos]))))
+    return out
+
+
 def read_log(path: str | Path) -> RunLog:
     """All messages by topic (payload dicts plus `_publish_ns` and `_log_ns`) and metadata.
 
@@ -99,9 +129,22 @@ def read_log(path: str | Path) -> RunLog:
         counted = _Counted(fh)
         summary_started = False
         try:
-            for record in StreamReader(counted, skip_magic=False, validate_crcs=True).records:
+            reader = StreamReader(counted, skip_magic=False, emit_chunks=True, validate_crcs=True)
+            for record in reader.records:
                 counted.boundary = counted.pos
-                if isinstance(record, DataEnd):
+                if isinstance(record, Chunk):
+                    for item in _chunk_records(record):
+                        if isinstance(item, Channel):
+                            channels[item.id] = item
+                            continue
+                        ch = channels.get(item[0])
+                        if ch is None or ch.message_encoding != "json":
+                            continue
+                        payload = _loads(item[3])
+                        payload["_publish_ns"] = item[2]
+                        payload["_log_ns"] = item[1]
+                        out.messages.setdefault(ch.topic, []).append(payload)
+                elif isinstance(record, DataEnd):
                     summary_started = True
                 if isinstance(record, Channel):
                     channels[record.id] = record
