@@ -102,6 +102,18 @@ def _chunk_records(chunk: Chunk) -> list[Channel | tuple[int, int, int, bytes]]:
     return out
 
 
+class _IndexSkippingReader(StreamReader):
+    """mcap's stream reader, skipping the message indexes after each chunk unread: they are
+    for seeking readers (two numbers per message), and we read every message in order. If a
+    later mcap renames the hook, the indexes are merely parsed again."""
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)  # still counted into the data section's CRC
+            return None
+        return super()._read_record(opcode, length)
+
+
 def read_log(path: str | Path) -> RunLog:
     """All messages by topic (payload dicts plus `_publish_ns` and `_log_ns`) and metadata.
 
@@ -129,7 +141,9 @@ def read_log(path: str | Path) -> RunLog:
         counted = _Counted(fh)
         summary_started = False
         try:
-            reader = StreamReader(counted, skip_magic=False, emit_chunks=True, validate_crcs=True)
+            reader = _IndexSkippingReader(
+                counted, skip_magic=False, emit_chunks=True, validate_crcs=True
+            )
             for record in reader.records:
                 counted.boundary = counted.pos
                 if isinstance(record, Chunk):
