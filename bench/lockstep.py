@@ -14,7 +14,9 @@ truth model stepped in Python. Every cell is flown `--repeats` times; the table 
 median factor and the range, and the ratio of the medians to the two-process cell of the same
 rate, compensation and physics. Last, the floor under the targets, timed in the same run: a
 target of F x at R Hz leaves 1e6 / (F R) us for a whole period (edge, vehicle, codec, logs), and
-the RTI's QP alone (HPIPM at N = 20, `bench.micro`'s row) is one part of it. Beside them, where
+two parts of it that every period pays whatever else is made faster: the RTI's QP alone (HPIPM
+at N = 20, `bench.micro`'s row) and the MAVLink codec's share (pymavlink: the command and the
+state encoded, the two datagrams decoded). Beside them, where
 a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
 edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
 its next state at the edge), and the tail: the wall time spent beyond the median period.
@@ -26,6 +28,7 @@ import argparse
 import json
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +48,27 @@ def qp_floor_us(n: int = 1000) -> tuple[float, float]:
 
     buffered, _ = qp_rows(n)
     return float(np.median(buffered)), float(np.percentile(buffered, 99))
+
+
+def codec_floor_us(n: int = 2000) -> tuple[float, float]:
+    """(p50, p99) us of one period's codec work: the edge's command and the vehicle's state
+    (LOCAL_POSITION_NED + ATTITUDE, one datagram) encoded, both datagrams decoded."""
+    from mavlink_bridge.codec import MavCodec
+    from mavlink_bridge.messages import Attitude, LocalPositionNed, SetAttitudeTarget
+
+    edge, vehicle = MavCodec(255, 190), MavCodec(1, 1)
+    times = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        stamp = 20 * i + 20
+        state = vehicle.encode(LocalPositionNed(stamp, (0.1, 0.2, -1.0), (0.3, 0.0, 0.0)))
+        state += vehicle.encode(Attitude(stamp, 0.01, -0.02, 0.0, (0.0, 0.0, 0.0)))
+        got = edge.decode_datagram(state, t0)
+        cmd = edge.encode(SetAttitudeTarget(stamp, (1.0, 0.0, 0.0, 0.0), 0.5))
+        got += vehicle.decode_datagram(cmd, t0)
+        times[i] = (time.perf_counter_ns() - t0) / 1e3
+        assert len(got) == 3
+    return float(np.median(times)), float(np.percentile(times, 99))
 
 
 def factor(run: Path) -> tuple[float, float, float]:
@@ -174,19 +198,22 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['rate_hz']:g} Hz, compensation {r['compensation']}, {r['physics']} physics: "
             f"median {r['factor_median']:.1f}x, {verdict}"
         )
-    floor = qp_floor_us() if any(r["processes"] == "one" for r in rows) else None
-    if floor is not None:
+    floor = None
+    if any(r["processes"] == "one" for r in rows):
+        floor = {"qp": qp_floor_us(), "codec": codec_floor_us()}
+        qp, codec = floor["qp"][0], floor["codec"][0]
         for rate, target in sorted(TARGETS.items()):
             budget = 1e6 / (target * rate)
             print(
                 f"floor: {target:g}x at {rate:g} Hz leaves {budget:.0f} us per period; the QP "
-                f"alone takes {floor[0]:.0f} us (p50, p99 {floor[1]:.0f}, N = {TARGET_N}), "
-                f"{floor[0] / budget:.0%} of it"
+                f"alone takes {qp:.0f} us (p50, N = {TARGET_N}) and the codec {codec:.0f} us: "
+                f"{(qp + codec) / budget:.0%} of it before the model, the estimator, the vehicle "
+                "and the logs"
             )
     if args.json:
         out = {"rows": rows}
         if floor is not None:
-            out["qp_floor_us"] = {"p50": floor[0], "p99": floor[1]}
+            out["floor_us"] = {k: {"p50": v[0], "p99": v[1]} for k, v in floor.items()}
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
 
