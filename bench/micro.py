@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     qc, thr = dynamics.unpack_cmd(((0.99, 0.05, -0.08, 0.02), 0.6))
     ig.cmds[:] = (*qc, thr)
     plain = ig._fn
-    args = (ig.x0, ig.cmds.T, ig.winds.T, ig.consts)
+    args = (ig.x0, ig.cmds.T, ig.winds.T, ig.consts.T)
 
     def python_period():
         s = ig.x0

@@ -26,6 +26,11 @@ the later measurements forward (with the buffered commands), so the result is ex
 in-order fusion would have produced; nothing is counted twice. The chain of posteriors is a
 pure function of the sorted set of accepted measurements and the command buffer, which is what
 makes shuffled and in-order fusion agree to rounding (in fact bit for bit).
+
+Disturbance states (edge_controller/disturbance.py): with a ``DisturbanceConfig`` the filter's
+state is [x (8), d (3)], d a random walk the prediction holds constant, observed through the
+8 measured states (H = [I 0]); ``disturbance()`` is the newest posterior's d. Without one, the
+filter is the 8-state one above, unchanged.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from configs.loader import check_range
-from edge_controller.model import NU, NX, ModelParams
+from edge_controller.disturbance import DisturbanceConfig
+from edge_controller.model import D_NOMINAL, NU, NX, ModelParams
 from edge_controller.propagation import Propagator
 
 # Two stamps closer than this are the same measurement (MAVLink stamps are 1 ms or 1 us).
@@ -133,15 +139,31 @@ class DelayedStateEstimator:
     ``predict`` raises RuntimeError before the first measurement (see ``ready``).
     """
 
-    def __init__(self, model: ModelParams, cfg: EstimatorConfig) -> None:
+    def __init__(
+        self,
+        model: ModelParams,
+        cfg: EstimatorConfig,
+        disturbance: DisturbanceConfig | None = None,
+    ) -> None:
         self.model = model
         self.cfg = cfg
         self._hover = model.hover_input()
         self._r = np.diag(
             [cfg.pos_std_m**2] * 3 + [cfg.vel_std_mps**2] * 3 + [cfg.att_std_rad**2] * 2
         )
-        self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
-        self._ekf = _ModelEKF(dim_x=NX, dim_z=NX)
+        # With disturbance states: the seed's (x, P) get them appended (`_seed`).
+        self._dist = disturbance if disturbance is not None and disturbance.enabled else None
+        if self._dist is None:
+            self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
+            self._h, self._hx = _identity_jacobian, _identity
+        else:
+            dpsd = (self._dist.scale_psd, self._dist.force_psd, self._dist.force_psd)
+            self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd, dpsd)
+            h = np.hstack([_EYE, np.zeros((NX, self._prop.nx - NX))])
+            self._h, self._hx = (lambda _x: h), _measured
+        self.nx = self._prop.nx
+        self._eye_nx = np.eye(self.nx)
+        self._ekf = _ModelEKF(dim_x=self.nx, dim_z=NX)
         self._ekf.R = self._r.copy()
         self.reset()
 
@@ -226,8 +248,8 @@ class DelayedStateEstimator:
             self.counters.out_of_order += 1
         mt.insert(i, t)
         self._mz.insert(i, z.copy())
-        self._px.insert(i, z.copy())  # placeholders, computed by _refit_from
-        self._pp.insert(i, self._r)
+        self._px.insert(i, None)  # placeholders, computed by _refit_from
+        self._pp.insert(i, None)
         self._refit_from(i)
         self.counters.fused += 1
         self._prune()
@@ -249,11 +271,24 @@ class DelayedStateEstimator:
             return self._mz[-1].copy()
         j = bisect.bisect_right(self._mt, t) - 1
         if j < 0:
-            return self._px[0].copy()
+            return self._px[0][:NX].copy()
         t0 = self._mt[j]
         t1 = min(t, t0 + self.cfg.max_predict_s)
         x, _, _ = self._propagate(self._px[j], t0, t1, with_cov=False)
-        return np.array(x)
+        return np.array(x[:NX])
+
+    def disturbance(self) -> np.ndarray:
+        """The newest posterior's disturbance estimate d = [s, f_x, f_y] (nominal [1, 0, 0]
+        without the disturbance model or before the first measurement)."""
+        if self._dist is None or not self._mt:
+            return np.array(D_NOMINAL)
+        return self._px[-1][NX:].copy()
+
+    def disturbance_std(self) -> np.ndarray:
+        """The standard deviations of ``disturbance()`` (zeros where it is not estimated)."""
+        if self._dist is None or not self._mt:
+            return np.zeros(len(D_NOMINAL))
+        return np.sqrt(np.diag(self._pp[-1])[NX:])
 
     def latest(self) -> tuple[float, np.ndarray, np.ndarray]:
         """(t_s, x, P) of the newest posterior (copies). Disabled: the raw measurement and R."""
@@ -273,12 +308,25 @@ class DelayedStateEstimator:
         # The first measurement, or one after a gap longer than history_s (link loss), seeds
         # the state: a prior integrated open loop that long is worth nothing.
         if not self.cfg.enabled or j == 0 or self._mt[j] - self._mt[j - 1] > self.cfg.history_s:
-            return z.copy(), self._r.copy()
+            return self._seed(z, j)
         x_prior, gain, p_post = self._gain(
             self._px[j - 1], self._pp[j - 1], self._mt[j - 1], self._mt[j]
         )
         # filterpy's update of the state (EKF.update: x + dot(K, residual(z, Hx(x)))).
-        return x_prior + np.dot(gain, np.subtract(z, x_prior)), p_post.copy()
+        return x_prior + np.dot(gain, np.subtract(z, self._hx(x_prior))), p_post.copy()
+
+    def _seed(self, z: np.ndarray, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x, P) seeded by measurement j alone; the disturbance states keep what the posterior
+        before (a link loss) knew of them, or start from the prior."""
+        if self._dist is None:
+            return z.copy(), self._r.copy()
+        if j > 0 and self._px[j - 1] is not None:
+            d, pd = self._px[j - 1][NX:], self._pp[j - 1][NX:, NX:]
+        else:
+            d, pd = self._dist.initial()
+        p = np.zeros((self.nx, self.nx))
+        p[:NX, :NX], p[NX:, NX:] = self._r, pd
+        return np.concatenate([z, d]), p
 
     def prepare(self, t_next_s: float) -> None:
         """Everything of the next fusion that its measurement does not enter, done now while
@@ -306,7 +354,8 @@ class DelayedStateEstimator:
         ekf.Q = qd
         ekf.predict()
         x_prior = ekf.x.copy()
-        ekf.update(x_prior, _identity_jacobian, _identity)  # K and P do not depend on z
+        # K and P do not depend on z: any z of the right shape.
+        ekf.update(x_prior[:NX], self._h, self._hx)
         out = (x_prior, ekf.K.copy(), ekf.P.copy())
         self._gain_memo = (key, out)
         return out
@@ -324,7 +373,7 @@ class DelayedStateEstimator:
         pr = self._prop
         pr.x[:] = x0
         if with_cov:
-            pr.phi[:] = _EYE
+            pr.phi[:] = self._eye_nx
             pr.qd[:] = 0.0
         if t1 > t0:
             ct, cu = self._ct, self._cu
@@ -375,3 +424,8 @@ def _identity_jacobian(x: np.ndarray) -> np.ndarray:
 
 def _identity(x: np.ndarray) -> np.ndarray:
     return x
+
+
+def _measured(x: np.ndarray) -> np.ndarray:
+    """The measured part of the augmented state: [x (8), d] -> x."""
+    return x[:NX]

@@ -27,6 +27,11 @@ from geometry.rotation import GRAVITY_MPS2
 
 NX = 8  # number of states
 NU = 3  # number of inputs
+# Disturbance states of the offset-free formulation (edge_controller/disturbance.py):
+# d = [thrust scale s, horizontal force f_x, f_y] (1, m/s^2, m/s^2), nominal [1, 0, 0]:
+#     v_dot = s T direction - [0, 0, g] - A v + [f_x, f_y, 0]
+ND = 3
+D_NOMINAL = (1.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -58,17 +63,20 @@ class ModelParams:
         return np.array([self.g, 0.0, 0.0])
 
 
-def f_numpy(x: np.ndarray, u: np.ndarray, p: ModelParams) -> np.ndarray:
-    """Continuous-time state derivative xdot = f(x, u), numpy, for one state (shape (8,))."""
+def f_numpy(
+    x: np.ndarray, u: np.ndarray, p: ModelParams, d: np.ndarray | None = None
+) -> np.ndarray:
+    """Continuous-time state derivative xdot = f(x, u[, d]), numpy, for one state (shape (8,))."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
+    scale, fx, fy = D_NOMINAL if d is None else (float(v) for v in d)
     vx, vy, vz, roll, pitch = x[3], x[4], x[5], x[6], x[7]
-    thrust, roll_d, pitch_d = u[0], u[1], u[2]
+    thrust, roll_d, pitch_d = u[0] * scale, u[1], u[2]
     cr = np.cos(roll)
     xdot = np.empty(NX)
     xdot[0:3] = x[3:6]
-    xdot[3] = thrust * cr * np.sin(pitch) - p.drag_x * vx
-    xdot[4] = -thrust * np.sin(roll) - p.drag_y * vy
+    xdot[3] = thrust * cr * np.sin(pitch) - p.drag_x * vx + fx
+    xdot[4] = -thrust * np.sin(roll) - p.drag_y * vy + fy
     xdot[5] = thrust * cr * np.cos(pitch) - p.g - p.drag_z * vz
     xdot[6] = (p.k_roll * roll_d - roll) / p.tau_roll_s
     xdot[7] = (p.k_pitch * pitch_d - pitch) / p.tau_pitch_s
@@ -91,12 +99,17 @@ def rk4_step_numpy(x: np.ndarray, u: np.ndarray, p: ModelParams, dt: float) -> n
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def f_casadi(p: ModelParams) -> casadi.Function:
-    """Continuous-time dynamics as a CasADi Function "f": (x[8], u[3]) -> xdot[8] (SX inside)."""
+def f_casadi(p: ModelParams, disturbance: bool = False) -> casadi.Function:
+    """Continuous-time dynamics as a CasADi Function "f": (x[8], u[3]) -> xdot[8] (SX inside).
+
+    With ``disturbance``: "f_d": (x[8], u[3], d[3]) -> xdot[8], the thrust scaled by d[0] and
+    the horizontal force d[1:3] added (module docstring's ND). Without, the paper's model as is.
+    """
     x = casadi.SX.sym("x", NX)
     u = casadi.SX.sym("u", NU)
+    d = casadi.SX.sym("d", ND)
     roll, pitch = x[6], x[7]
-    thrust = u[0]
+    thrust = u[0] * d[0] if disturbance else u[0]
     direction = casadi.vertcat(
         casadi.cos(roll) * casadi.sin(pitch),
         -casadi.sin(roll),
@@ -104,17 +117,27 @@ def f_casadi(p: ModelParams) -> casadi.Function:
     )
     drag = casadi.DM([p.drag_x, p.drag_y, p.drag_z])
     v_dot = thrust * direction - casadi.DM([0.0, 0.0, p.g]) - drag * x[3:6]
+    if disturbance:
+        v_dot = v_dot + casadi.vertcat(d[1], d[2], 0.0)
     roll_dot = (p.k_roll * u[1] - roll) / p.tau_roll_s
     pitch_dot = (p.k_pitch * u[2] - pitch) / p.tau_pitch_s
     xdot = casadi.vertcat(x[3:6], v_dot, roll_dot, pitch_dot)
+    if disturbance:
+        return casadi.Function("f_d", [x, u, d], [xdot], ["x", "u", "d"], ["xdot"])
     return casadi.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
 
 
-def euler_step_casadi(p: ModelParams, dt: float) -> casadi.Function:
-    """Forward-Euler discretisation "F": (x[8], u[3]) -> x+[8], the MPC's prediction model."""
-    f = f_casadi(p)
+def euler_step_casadi(p: ModelParams, dt: float, disturbance: bool = False) -> casadi.Function:
+    """Forward-Euler discretisation "F": (x[8], u[3]) -> x+[8], the MPC's prediction model
+    (with ``disturbance``: (x[8], u[3], d[3]) -> x+[8], see ``f_casadi``)."""
+    f = f_casadi(p, disturbance)
     x = casadi.SX.sym("x", NX)
     u = casadi.SX.sym("u", NU)
+    if disturbance:
+        d = casadi.SX.sym("d", ND)
+        return casadi.Function(
+            "F_d", [x, u, d], [x + dt * f(x, u, d)], ["x", "u", "d"], ["x_next"]
+        )
     return casadi.Function("F", [x, u], [x + dt * f(x, u)], ["x", "u"], ["x_next"])
 
 

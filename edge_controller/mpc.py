@@ -6,6 +6,10 @@ The problem and its settings are in `edge_controller.mpc_problem`; the solvers i
 Fallback: warm start from the shifted previous solution; if a solve fails or runs past its
 deadline, send the next input of the previous plan, never a NaN, and count it. When no plan is
 left, send hover u_d.
+
+Offset-free (``disturbance``): each step takes the estimator's disturbance d; the prediction
+uses it, and the hover input and the reference attitude become the steady state that holds the
+vehicle against it (`edge_controller.disturbance.targets`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge_controller.model import NU, NX, ModelParams
+from edge_controller import disturbance as dist
+from edge_controller.model import D_NOMINAL, NU, NX, ModelParams
 from edge_controller.mpc_problem import MpcSettings, SolveOut
 from edge_controller.opti_ipopt import OptiIpopt
 from edge_controller.rti_hpipm import RtiHpipm
@@ -62,10 +67,10 @@ def shift_plan(
     return _interp(x_plan, n), _interp(u_plan, n - 1)
 
 
-def _make_solver(model: ModelParams, settings: MpcSettings):
+def _make_solver(model: ModelParams, settings: MpcSettings, disturbance: bool):
     if settings.solver == "rti_hpipm":
-        return RtiHpipm(model, settings)
-    return OptiIpopt(model, settings)
+        return RtiHpipm(model, settings, disturbance)
+    return OptiIpopt(model, settings, disturbance)
 
 
 @dataclass
@@ -83,12 +88,14 @@ class Mpc:
 
     model: ModelParams
     settings: MpcSettings
+    disturbance: bool = False  # offset-free: step() takes the disturbance estimate d
     misses: int = field(default=0, init=False)  # solves discarded for passing the deadline
     failures: int = field(default=0, init=False)  # solves that failed or gave non-finite output
 
     def __post_init__(self) -> None:
-        self._solver = _make_solver(self.model, self.settings)
+        self._solver = _make_solver(self.model, self.settings, self.disturbance)
         self._u_hover = self.model.hover_input()
+        self._p = None  # [d, u_s] of the last step (disturbance model only)
         self._plan: _Plan | None = None
         self._next_guess: tuple | None = None  # (plan, its age, x_guess, u_guess) from prepare
 
@@ -112,15 +119,33 @@ class Mpc:
         control periods long."""
         n = self.settings.horizon
         x0 = np.zeros(NX)
+        x_ref, p = self._targets(np.zeros((n, NX)), None)
         self._solver.solve(
             x0,
-            np.zeros((n, NX)),
+            x_ref,
             self._u_hover,
             np.zeros((n + 1, NX)),
             np.tile(self._u_hover, (n, 1)),
+            *p,
         )
 
-    def prepare(self, x_ref: np.ndarray, u_prev: np.ndarray) -> bool:
+    def _targets(self, x_ref: np.ndarray, d: np.ndarray | None) -> tuple[np.ndarray, tuple]:
+        """The reference and the solver's extra argument for disturbance d: with the model,
+        the attitude rows shifted by the steady-state tilt and (p,) = ([d, u_s],); else as is
+        and ()."""
+        if not self.disturbance:
+            return x_ref, ()
+        d = dist.clipped(np.array(D_NOMINAL) if d is None else d)
+        u_s, roll, pitch = dist.targets(self.model, d)
+        x_ref = np.array(x_ref, dtype=float)
+        x_ref[:, 6] += roll
+        x_ref[:, 7] += pitch
+        self._u_hover = u_s
+        return x_ref, (np.concatenate([d, u_s]),)
+
+    def prepare(
+        self, x_ref: np.ndarray, u_prev: np.ndarray, d: np.ndarray | None = None
+    ) -> bool:
         """The preparation phase of the next step: its linearisation, built now from the plan
         (the next step's warm start), `x_ref` and `u_prev` it will be called with. The next
         `step` uses it if those match, so its result is the same as without; False if there
@@ -129,12 +154,8 @@ class Mpc:
             return False
         x_guess, u_guess = self._guess(None)
         self._next_guess = (self._plan, self._plan.age, x_guess, u_guess)
-        self._solver.prepare(
-            _checked("u_prev", u_prev, (NU,)),
-            _checked("x_ref", x_ref, (self.settings.horizon, NX)),
-            x_guess,
-            u_guess,
-        )
+        x_ref, p = self._targets(_checked("x_ref", x_ref, (self.settings.horizon, NX)), d)
+        self._solver.prepare(_checked("u_prev", u_prev, (NU,)), x_ref, x_guess, u_guess, *p)
         return True
 
     def _guess(self, x0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -144,17 +165,25 @@ class Mpc:
         stages = (self._plan.age + 1) * self.settings.period_s / self.settings.dt_pred_s
         return shift_plan(self._plan.x, self._plan.u, stages)
 
-    def step(self, x0: np.ndarray, x_ref: np.ndarray, u_prev: np.ndarray) -> MpcResult:
+    def step(
+        self,
+        x0: np.ndarray,
+        x_ref: np.ndarray,
+        u_prev: np.ndarray,
+        d: np.ndarray | None = None,
+    ) -> MpcResult:
         """Solve for the input to send now; on failure or deadline miss, fall back (see module).
 
         x0: measured state (8,); x_ref: (N, 8) references for x_1..x_N (one per dt_pred_s);
-        u_prev: the input applied last (3,). Non-finite or mis-shaped arguments are a caller bug
-        and raise ValueError before anything is solved.
+        u_prev: the input applied last (3,); d: the disturbance estimate (with the disturbance
+        model; None: nominal). Non-finite or mis-shaped arguments are a caller bug and raise
+        ValueError before anything is solved.
         """
         n = self.settings.horizon
         x0 = _checked("x0", x0, (NX,))
         x_ref = _checked("x_ref", x_ref, (n, NX))
         u_prev = _checked("u_prev", u_prev, (NU,))
+        x_ref, p = self._targets(x_ref, d)
 
         nxt, self._next_guess = self._next_guess, None
         if nxt is not None and nxt[0] is self._plan and nxt[1] == self._plan.age:
@@ -163,7 +192,7 @@ class Mpc:
             x_guess, u_guess = self._guess(x0)
         t0 = time.perf_counter()
         try:
-            out: SolveOut | None = self._solver.solve(x0, x_ref, u_prev, x_guess, u_guess)
+            out: SolveOut | None = self._solver.solve(x0, x_ref, u_prev, x_guess, u_guess, *p)
             error = ""
         except Exception as exc:  # any solver error means "use the fallback"
             out, error = None, f"exception: {exc!r}"

@@ -78,9 +78,11 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=None)
         elif mpc_settings.deadline_s is None:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
-        self.mpc = Mpc(cfg.model, mpc_settings)
+        self.mpc = Mpc(cfg.model, mpc_settings, cfg.offset_free)
         self.sync = ClockSync()
-        self.estimator = DelayedStateEstimator(cfg.model, cfg.estimator)
+        self.estimator = DelayedStateEstimator(
+            cfg.model, cfg.estimator, cfg.disturbance if cfg.offset_free else None
+        )
         self.control = ControlStep(cfg, self.mpc, self.estimator)
         self.telemetry = Telemetry(self.log, bus, bus_metadata)
         self.inbox = VehicleInbox(

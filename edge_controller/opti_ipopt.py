@@ -6,28 +6,36 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
-from edge_controller.model import NU, NX, ModelParams, euler_step_casadi
+from edge_controller.model import ND, NU, NX, ModelParams, euler_step_casadi
 from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
 
 
 class OptiIpopt:
-    """The reference: casadi.Opti + ipopt on the same problem, solved to convergence."""
+    """The reference: casadi.Opti + ipopt on the same problem, solved to convergence (with
+    ``disturbance``: p = [d, u_s] as in `edge_controller.rti_hpipm`)."""
 
-    def __init__(self, model: ModelParams, settings: MpcSettings) -> None:
+    def __init__(
+        self, model: ModelParams, settings: MpcSettings, disturbance: bool = False
+    ) -> None:
         n = settings.horizon
         qx, qu, qdu, qf = weight_matrices(settings)
-        f_step = euler_step_casadi(model, settings.dt_pred_s)
+        f_step = euler_step_casadi(model, settings.dt_pred_s, disturbance)
         opti = casadi.Opti()
         xs = opti.variable(NX, n + 1)
         us = opti.variable(NU, n)
         self.p_x0 = opti.parameter(NX)
         self.p_u_prev = opti.parameter(NU)
         self.p_x_ref = opti.parameter(NX, n)
-        u_d = casadi.DM(model.hover_input())
+        self.p_dist = opti.parameter(ND + NU) if disturbance else None
+        u_d = casadi.DM(model.hover_input()) if not disturbance else self.p_dist[ND:]
         opti.subject_to(xs[:, 0] == self.p_x0)
         cost = 0
         for k in range(n):
-            opti.subject_to(xs[:, k + 1] == f_step(xs[:, k], us[:, k]))
+            if disturbance:
+                x_next = f_step(xs[:, k], us[:, k], self.p_dist[:ND])
+            else:
+                x_next = f_step(xs[:, k], us[:, k])
+            opti.subject_to(xs[:, k + 1] == x_next)
             before = self.p_u_prev if k == 0 else us[:, k - 1]
             ex = self.p_x_ref[:, k] - xs[:, k + 1]
             eu = u_d - us[:, k]
@@ -48,8 +56,10 @@ class OptiIpopt:
         )
         self.opti, self.xs, self.us = opti, xs, us
 
-    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> SolveOut:
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess, p=None) -> SolveOut:
         opti = self.opti
+        if self.p_dist is not None:
+            opti.set_value(self.p_dist, p)
         opti.set_value(self.p_x0, x0)
         opti.set_value(self.p_u_prev, u_prev)
         opti.set_value(self.p_x_ref, x_ref.T)

@@ -6,6 +6,8 @@ Per step of length h (A = df/dx at the step's start, CasADi's exact derivative o
     F   = I + A h + (A h)^2 / 2        second order, so a tilt error reaches the position
     Phi = F Phi,  Qd = F Qd F' + Q(h)  white acceleration per axis, white roll/pitch rate
     x   = RK4(x, u, h)
+With the disturbance model (edge_controller/disturbance.py) the state is augmented with
+d = [s, f_x, f_y] (11 states), constant in the prediction and a random walk in Q.
 Runs of 16, 8, 4, 2 and 1 steps are unrolled into SX functions, any n a sum of them, each
 evaluated through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts
 every argument, which costs more than the steps themselves (`python -m bench.micro`, row
@@ -17,16 +19,21 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
-from edge_controller.model import NU, NX, ModelParams, f_casadi
+from edge_controller.model import ND, NU, NX, ModelParams, f_casadi
 
 
-def _q_step(h: casadi.SX, accel_psd: float, att_psd: float) -> casadi.SX:
-    q = casadi.SX.zeros(NX, NX)
+def _q_step(
+    h: casadi.SX, accel_psd: float, att_psd: float, dist_psd: tuple[float, ...] = ()
+) -> casadi.SX:
+    n = NX + len(dist_psd)
+    q = casadi.SX.zeros(n, n)
     for i in range(3):
         q[i, i] = accel_psd * h**3 / 3.0
         q[i, i + 3] = q[i + 3, i] = accel_psd * h**2 / 2.0
         q[i + 3, i + 3] = accel_psd * h
     q[6, 6] = q[7, 7] = att_psd * h
+    for i, psd in enumerate(dist_psd):
+        q[NX + i, NX + i] = psd * h
     return q
 
 
@@ -36,11 +43,25 @@ BLOCKS = (16, 8, 4, 2, 1)  # steps per compiled function: any n is a sum of thes
 class Propagator:
     """Fill `x`, `u`, `h` (and `phi`, `qd` for `with_cov`), call `advance(n, with_cov)`: they
     then hold the state n steps of h on (and the transition and noise accumulated over them).
-    Matrices are (8, 8) arrays in Fortran order."""
+    Matrices are (nx, nx) arrays in Fortran order; nx = 8, or 11 with `dist_psd` (the random
+    walk PSDs of the disturbance states)."""
 
-    def __init__(self, model: ModelParams, accel_psd: float, att_psd: float) -> None:
-        f = f_casadi(model)
-        xs, us, hs = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
+    def __init__(
+        self,
+        model: ModelParams,
+        accel_psd: float,
+        att_psd: float,
+        dist_psd: tuple[float, ...] | None = None,
+    ) -> None:
+        self.nx = nx = NX if dist_psd is None else NX + ND
+        if dist_psd is None:
+            f = f_casadi(model)
+        else:
+            f_d = f_casadi(model, disturbance=True)
+            xa, ua = casadi.SX.sym("x", nx), casadi.SX.sym("u", NU)
+            xdot = casadi.vertcat(f_d(xa[:NX], ua, xa[NX:]), casadi.SX.zeros(ND))
+            f = casadi.Function("f_aug", [xa, ua], [xdot])
+        xs, us, hs = casadi.SX.sym("x", nx), casadi.SX.sym("u", NU), casadi.SX.sym("h")
         k1 = f(xs, us)
         k2 = f(xs + 0.5 * hs * k1, us)
         k3 = f(xs + 0.5 * hs * k2, us)
@@ -50,23 +71,24 @@ class Propagator:
         )
         ah = casadi.jacobian(f(xs, us), xs) * hs
         self._trans = casadi.Function(
-            "transition", [xs, us, hs], [casadi.DM.eye(NX) + ah + 0.5 * ah @ ah]
+            "transition", [xs, us, hs], [casadi.DM.eye(nx) + ah + 0.5 * ah @ ah]
         )
-        self._psd = (accel_psd, att_psd)
-        self.x, self.u, self.h = np.zeros(NX), np.zeros(NU), np.zeros(1)
-        self.phi = np.zeros((NX, NX), order="F")
-        self.qd = np.zeros((NX, NX), order="F")
-        self._x_out = np.zeros(NX)
-        self._phi_out = np.zeros((NX, NX), order="F")
-        self._qd_out = np.zeros((NX, NX), order="F")
+        self._psd = (accel_psd, att_psd) + (() if dist_psd is None else tuple(dist_psd))
+        self.x, self.u, self.h = np.zeros(nx), np.zeros(NU), np.zeros(1)
+        self.phi = np.zeros((nx, nx), order="F")
+        self.qd = np.zeros((nx, nx), order="F")
+        self._x_out = np.zeros(nx)
+        self._phi_out = np.zeros((nx, nx), order="F")
+        self._qd_out = np.zeros((nx, nx), order="F")
         # All built now: building one (many control periods long) in flight would stall the loop.
         self._built = {(n, cov): self._bind(n, cov) for n in BLOCKS for cov in (False, True)}
 
     def _bind_function(self, n: int, with_cov: bool) -> casadi.Function:
         """The unrolled run of n steps: (x, u, h[, phi, qd]) -> (x[, phi, qd])."""
-        x0, u, h = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("h")
-        phi0, qd0 = casadi.SX.sym("phi", NX, NX), casadi.SX.sym("qd", NX, NX)
-        q = _q_step(h, *self._psd)
+        nx = self.nx
+        x0, u, h = casadi.SX.sym("x", nx), casadi.SX.sym("u", NU), casadi.SX.sym("h")
+        phi0, qd0 = casadi.SX.sym("phi", nx, nx), casadi.SX.sym("qd", nx, nx)
+        q = _q_step(h, self._psd[0], self._psd[1], self._psd[2:])
         x, phi, qd = x0, phi0, qd0
         for _ in range(n):
             if with_cov:

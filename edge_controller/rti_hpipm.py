@@ -8,6 +8,10 @@ Hessian; only the dynamics are linearised each step, around the shifted plan (it
 the measured x0 enters through the initial-value bounds only, as in Diehl's RTI). So the
 linearisation can be built before x0 arrives (`prepare`: the preparation phase); the step then
 only solves the QP (the feedback phase), and gives the same result either way.
+
+With ``disturbance`` (edge_controller/disturbance.py) the Function takes a third argument,
+p = [d (3), u_s (3)]: the disturbance estimate the prediction uses and the steady-state input
+that replaces u_d in the cost. Without, the paper's problem exactly.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
-from edge_controller.model import NU, NX, ModelParams, euler_step_casadi
+from edge_controller.model import ND, NU, NX, ModelParams, euler_step_casadi
 from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
 
 _NZ = NX + NU  # augmented state of the RTI: [x, u_{k-1}]
@@ -30,27 +34,39 @@ class RtiHpipm:
     bounds. No general constraints (ng = 0): the input limits are HPIPM boxes.
     """
 
-    def __init__(self, model: ModelParams, settings: MpcSettings) -> None:
+    def __init__(
+        self, model: ModelParams, settings: MpcSettings, disturbance: bool = False
+    ) -> None:
         n = settings.horizon
+        self.disturbance = disturbance
         self.n = n
         self.nw = (n + 1) * _NZ + n * NU
         self.iterations = settings.sqp_iterations
         self.prepared_used = 0  # steps that solved a QP prepared before their state came
         self._prepared: tuple | None = None
         qx, qu, qdu, qf = weight_matrices(settings)
-        f_step = euler_step_casadi(model, settings.dt_pred_s)
+        f_step = euler_step_casadi(model, settings.dt_pred_s, disturbance)
         z = casadi.SX.sym("z", _NZ)
         u = casadi.SX.sym("u", NU)
-        f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
+        par = casadi.SX.sym("p", ND + NU)  # [d, u_s], only with the disturbance model
+        if disturbance:
+            x_next = f_step(z[:NX], u, par[:ND])
+            f_aug = casadi.Function("F_aug", [z, u, par], [casadi.vertcat(x_next, u)])
+        else:
+            f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
 
         w = casadi.SX.sym("w", self.nw)
         x_ref = casadi.SX.sym("x_ref", NX, n)  # column j-1 is the reference for x_j
         stage = casadi.reshape(casadi.vertcat(w, casadi.SX.zeros(NU)), _NZ + NU, n + 1)
         zs = stage[:_NZ, :]  # (11, N+1)
         us = stage[_NZ:, :n]  # (3, N)
-        gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us) - zs[:, 1:])
-
-        u_d = casadi.DM(model.hover_input())
+        if disturbance:
+            pars = casadi.repmat(par, 1, n)
+            gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us, pars) - zs[:, 1:])
+            u_d = par[ND:]
+        else:
+            gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us) - zs[:, 1:])
+            u_d = casadi.DM(model.hover_input())
         cost = 0
         for j in range(1, n + 1):
             ex = x_ref[:, j - 1] - zs[:NX, j]
@@ -72,11 +88,14 @@ class RtiHpipm:
         # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, and the boxes of
         # `bounds` (numpy: x0 and u_prev only fix the first stage). Dense g and b: the QP's
         # inputs are, and the buffers below hold every number.
+        ins, names = (
+            ([w, x_ref, par], ["w", "x_ref", "p"]) if disturbance else ([w, x_ref], ["w", "x_ref"])
+        )
         self.qp_data = casadi.Function(
             "rti_qp_data",
-            [w, x_ref],
+            ins,
             [hess, casadi.densify(grad), jac, casadi.densify(-gaps)],
-            ["w", "x_ref"],
+            names,
             ["h", "g", "a", "b"],
         )
         self.qp = casadi.conic(
@@ -108,11 +127,13 @@ class RtiHpipm:
         lin = self.qp_data
         self._w = np.zeros(self.nw)  # the point the QP data were built at
         self._x_ref = np.zeros((self.n, NX))  # row-major (N, 8): the (8, N) symbol's nonzeros
+        self._p = np.zeros(ND + NU)  # [d, u_s] (bound only with the disturbance model)
         self._data = {name: np.zeros(lin.nnz_out(name)) for name in ("h", "g", "a")}
         self._data["lbx"], self._data["ubx"] = np.zeros(self.nw), np.zeros(self.nw)
         self._data["lba"] = self._data["uba"] = np.zeros(lin.nnz_out("b"))  # jac dw = b exactly
         self._lin_buf, self._lin_eval = lin.buffer()
-        for i, arr in enumerate((self._w, self._x_ref)):
+        args = (self._w, self._x_ref, self._p) if self.disturbance else (self._w, self._x_ref)
+        for i, arr in enumerate(args):
             self._lin_buf.set_arg(i, memoryview(arr))
         for i, name in enumerate(("h", "g", "a", "lba")):
             self._lin_buf.set_res(i, memoryview(self._data[name]))
@@ -167,40 +188,43 @@ class RtiHpipm:
         lbx[NX:_NZ] = ubx[NX:_NZ] = u_prev - w[NX:_NZ]
         return lbx, ubx
 
-    def _linearise(self, w: np.ndarray, x_ref: np.ndarray) -> None:
-        """The QP data (h, g, a, b) at w, into the bound arrays."""
+    def _linearise(self, w: np.ndarray, x_ref: np.ndarray, p: np.ndarray | None = None) -> None:
+        """The QP data (h, g, a, b) at w, into the bound arrays (p: [d, u_s], see the module)."""
         self._w[:] = w
         self._x_ref[:] = x_ref
+        if p is not None:
+            self._p[:] = p
         self._lin_eval()
         if self._lin_buf.ret() != 0:
             raise RuntimeError(f"rti_linearise failed (return code {self._lin_buf.ret()})")
 
-    def prepare(self, u_prev, x_ref, x_guess, u_guess) -> None:
+    def prepare(self, u_prev, x_ref, x_guess, u_guess, p=None) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
-        self._linearise(w, x_ref)
-        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy())
+        self._linearise(w, x_ref, p)
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), _copy(p))
 
-    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref) -> bool:
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None) -> bool:
         """True if the bound arrays hold the QP prepared for exactly these arguments (the
         guess: the same arrays)."""
         prep, self._prepared = self._prepared, None
         if prep is None:
             return False
-        px, pu, pp, pr = prep
+        px, pu, pp, pr, pd = prep
         same = px is x_guess and pu is u_guess
         same = same and np.array_equal(pp, u_prev) and np.array_equal(pr, x_ref)
+        same = same and (pd is None if p is None else np.array_equal(pd, p))
         self.prepared_used += same
         return same
 
-    def solve(self, x0, x_ref, u_prev, x_guess, u_guess) -> SolveOut:
-        prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref)
+    def solve(self, x0, x_ref, u_prev, x_guess, u_guess, p=None) -> SolveOut:
+        prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref, p)
         w = self._w.copy() if prepared else self.pack(x_guess, u_guess, u_prev)
         iters = 0
         status, success = "", True
         bound_out = (self._data["lbx"], self._data["ubx"])
         for _ in range(self.iterations):
             if not prepared:
-                self._linearise(w, x_ref)
+                self._linearise(w, x_ref, p)
             prepared = False
             self.bounds(w, x0, u_prev, out=bound_out)
             stats = self._run_qp()
@@ -210,3 +234,7 @@ class RtiHpipm:
             w = w + self._dw
         x_plan, u_plan = self.unpack(w)
         return SolveOut(x_plan, u_plan, status, success, iters)
+
+
+def _copy(p):
+    return None if p is None else np.array(p, dtype=float)

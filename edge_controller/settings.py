@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from configs.loader import check_range
+from edge_controller.disturbance import DisturbanceConfig
 from edge_controller.estimator import EstimatorConfig
 from edge_controller.model import ModelParams
 from edge_controller.mpc_problem import MpcSettings
@@ -39,6 +40,13 @@ class ControllerConfig:
     model: ModelParams = field(default_factory=ModelParams)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcSettings = field(default_factory=MpcSettings)
+    # Offset-free tracking (edge_controller/disturbance.py); it needs the estimator.
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+
+    @property
+    def offset_free(self) -> bool:
+        """The disturbance model is in use: on, and the estimator that carries it too."""
+        return self.disturbance.enabled and self.estimator.enabled
 
     def __post_init__(self) -> None:
         check_range("rate_hz", self.rate_hz, *RATE_RANGE_HZ, "Hz")

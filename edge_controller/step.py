@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from configs.loader import to_dict
+from edge_controller.disturbance import hover_thrust_estimate
 from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.measurement import Measurement
 from edge_controller.missions import Mission, MissionConfig
@@ -117,6 +118,9 @@ class ControlStep:
     def __init__(self, cfg: ControllerConfig, mpc: Mpc, estimator: DelayedStateEstimator) -> None:
         self.cfg, self.mpc, self.estimator = cfg, mpc, estimator
         self.u_prev = cfg.model.hover_input()
+        # The disturbance estimate the MPC takes (offset-free only): read when a command is
+        # committed, so the step and its preparation use the same one.
+        self.d: np.ndarray | None = estimator.disturbance() if cfg.offset_free else None
         self.phase: str | None = None
         self.recent_solve_s: collections.deque[float] = collections.deque(maxlen=25)
         self._offsets_s = mpc.settings.reference_offsets_s()
@@ -143,7 +147,7 @@ class ControlStep:
 
     def prepare(self, mission: Mission, t_ref_s: float) -> None:
         """The next step's linearisation, from the reference it will most likely ask for."""
-        self.mpc.prepare(self.reference_at(mission, t_ref_s), self.u_prev)
+        self.mpc.prepare(self.reference_at(mission, t_ref_s), self.u_prev, self.d)
 
     def expected_d2_s(self) -> float:
         """How long a step takes from state to send, by the recent solve times (before the first
@@ -181,7 +185,7 @@ class ControlStep:
         t_ref = t_x0 - t0_vehicle_s
         x_ref = self.reference_at(mission, t_ref)
         u_prev = self.u_prev
-        res = self.mpc.step(x0, x_ref, u_prev)
+        res = self.mpc.step(x0, x_ref, u_prev, self.d)
         q, thrust = frames.model_input_to_attitude_target(
             res.u, self.cfg.hover_thrust, self.cfg.yaw_ned_rad
         )
@@ -214,6 +218,9 @@ class ControlStep:
             "seq": None,
             "prev_step_ms": None,
         }
+        if self.d is not None:  # what replay needs to solve the same problem, and the estimate
+            out.command["d"] = self.d
+            out.command["hover_thrust_est"] = hover_thrust_estimate(self.cfg.hover_thrust, self.d)
         out.pose = pose_in_frame(
             t_state_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)
         )
@@ -241,6 +248,8 @@ class ControlStep:
         self.u_prev = out.u_sent
         self.recent_solve_s.append(out.solve_s)
         self.estimator.add_command(t_apply_vehicle_s, self.u_prev)
+        if self.d is not None:
+            self.d = self.estimator.disturbance()
         c = out.command
         c["d2_ms"] = (t_send_ns - c["t_state_rx_ns"]) / 1e6
         c["t_send_ns"] = t_send_ns

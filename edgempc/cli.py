@@ -73,6 +73,12 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
         help="delay compensation: the estimator predicts the state at the command's apply time",
     )
     p.add_argument(
+        "--disturbance-model",
+        choices=("on", "off"),
+        help="offset-free tracking: the estimator carries a thrust scale and a horizontal force "
+        "that the MPC predicts with (default on; off: the paper's formulation)",
+    )
+    p.add_argument(
         "--lockstep",
         action="store_true",
         help="sim time waits for the controller; link delays simulated (repeatable, fast)",

@@ -96,6 +96,7 @@ def resolve(
     rate_hz: float | None = None,
     solver: str | None = None,
     compensation: bool | None = None,
+    disturbance_model: bool | None = None,
     controller_file: str | Path | None = None,
     vehicle_file: str | Path | None = None,
     failsafe_file: str | Path | None = None,
@@ -130,7 +131,9 @@ def resolve(
             processes=lockstep_processes or step.processes,  # type: ignore[arg-type]
         )
         return RunSettings(
-            controller=controller_config(controller_file, horizon, rate_hz, solver, compensation),
+            controller=controller_config(
+                controller_file, horizon, rate_hz, solver, compensation, disturbance_model
+            ),
             vehicle=vehicle_config(vehicle_file, seed, sensor_noise),
             failsafe=failsafe_config(failsafe_file),
             link=link_faults(link_file, uplink, downlink, blackouts, seed, spikes),
@@ -155,7 +158,8 @@ def on_off(value: str | None) -> bool | None:
 _LINK_KEYS = ("delay_ms", "jitter_ms", "loss")
 # Every flag (argparse dest) that is a setting of the run: `--settings` holds them all.
 SETTINGS_DESTS = (
-    "mission", "horizon", "rate", "solver", "compensation", "controller_config",
+    "mission", "horizon", "rate", "solver", "compensation", "disturbance_model",
+    "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
     "lockstep_d2_ms", "lockstep_physics", "lockstep_processes", "lockstep_rate",
@@ -181,6 +185,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         rate_hz=rate,
         solver=get("solver"),
         compensation=on_off(get("compensation")),
+        disturbance_model=on_off(get("disturbance_model")),
         controller_file=get("controller_config"),
         vehicle_file=get("vehicle_config"),
         failsafe_file=get("failsafe_config"),

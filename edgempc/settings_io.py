@@ -39,10 +39,13 @@ def controller_config(
     rate_hz: float | None = None,
     solver: str | None = None,
     compensation: bool | None = None,
+    disturbance_model: bool | None = None,
 ) -> ControllerConfig:
     cfg = load(ControllerConfig, path or DEFAULT_CONTROLLER)
     cfg = dataclasses.replace(
-        cfg, estimator=_replace(cfg.estimator, "--compensation", enabled=compensation)
+        cfg,
+        estimator=_replace(cfg.estimator, "--compensation", enabled=compensation),
+        disturbance=_replace(cfg.disturbance, "--disturbance-model", enabled=disturbance_model),
     )
     mpc = _replace(cfg.mpc, "command line", horizon=horizon, solver=solver)
     cfg = _replace(cfg, "command line", rate_hz=rate_hz)
@@ -56,10 +59,28 @@ def controller_config(
 DEFAULT_SENSOR_NOISE = SensorNoiseConfig(pos_std_m=0.02, vel_std_mps=0.05, att_std_rad=0.01)
 
 
+VEHICLE_PRESETS = CONFIG_DIR / "vehicles"
+
+
+def vehicle_file(name_or_path: str | Path | None) -> Path:
+    """A vehicle TOML: a path, or the name of a preset in configs/vehicles (twin, mismatched,
+    windy, sagging, ...); None: configs/vehicle.toml."""
+    if name_or_path is None:
+        return DEFAULT_VEHICLE
+    text = str(name_or_path)
+    preset = VEHICLE_PRESETS / f"{text}.toml"
+    if "/" not in text and not text.endswith(".toml") and preset.is_file():
+        return preset
+    if "/" not in text and not text.endswith(".toml") and not Path(text).exists():
+        names = ", ".join(sorted(p.stem for p in VEHICLE_PRESETS.glob("*.toml")))
+        raise ConfigError(f"--vehicle-config {text}: no such file or preset ({names})")
+    return Path(text)
+
+
 def vehicle_config(
     path: str | Path | None = None, seed: int | None = None, sensor_noise: bool | None = None
 ) -> VehicleConfig:
-    cfg = _replace(load(VehicleConfig, path or DEFAULT_VEHICLE), "command line", seed=seed)
+    cfg = _replace(load(VehicleConfig, vehicle_file(path)), "command line", seed=seed)
     if sensor_noise is False:
         cfg = dataclasses.replace(cfg, noise=SensorNoiseConfig())
     elif sensor_noise and cfg.noise == SensorNoiseConfig():

@@ -1,7 +1,7 @@
 """Onboard failsafe: position hold and land, from the vehicle's own NED state. Pure functions.
 
 When the edge link drops, the vehicle must keep itself safe without the NMPC. This is a light
-PX4-style cascade that needs no model beyond hover thrust:
+PX4-style cascade that needs no model beyond hover thrust (the vehicle's own estimate of it):
 
     position error --P--> velocity setpoint (clipped) --P + gravity--> acceleration setpoint
     (tilt limited) --> (q_cmd, thrust_norm) at a held yaw.
@@ -49,8 +49,9 @@ class HoldParams:
     # Largest tilt of the thrust vector from vertical, rad (PX4 MPC_TILTMAX_AIR is 45 deg; a
     # failsafe stays well below it so that altitude keeps priority).
     max_tilt_rad: float = math.radians(25.0)
-    # Normalised thrust that hovers this vehicle (the vehicle knows its own, e.g. PX4's
-    # hover-thrust estimate). Must match the truth model's for zero steady-state error.
+    # Normalised thrust that hovers this vehicle, as the vehicle believes it (PX4's
+    # MPC_THR_HOVER): the onboard estimate starts here and learns the truth in flight
+    # (``hover_estimate_step``); the hold flies with the estimate.
     hover_thrust: float = 0.5
     # Thrust limits in flight, normalised. The floor keeps the motors spinning for attitude
     # authority; the ceiling leaves headroom for the attitude loop.
@@ -240,3 +241,35 @@ def land_command(
     )
     vz_sp = land_descent_speed_mps(height, params)
     return _velocity_to_command((vx_sp, vy_sp, vz_sp), state_v_ned, yaw, params)
+
+
+# The vehicle's own hover-thrust estimate (PX4's mc_hover_thrust_estimator in spirit): sampled
+# every HOVER_EST_EVERY physics steps from the vertical acceleration over the last window and
+# the thrust the rotors delivered, low-passed with HOVER_EST_TAU_S. Its value is what the hold
+# controller flies with (``HoldParams.hover_thrust`` is where it starts: MPC_THR_HOVER).
+HOVER_EST_EVERY = 8
+HOVER_EST_TAU_S = 1.5
+
+
+def hover_estimate_step(
+    belief: float,
+    thrust_norm: float,
+    tilt_cos: float,
+    accel_up_mps2: float,
+    dt_s: float,
+    params: HoldParams,
+) -> float:
+    """The next hover-thrust estimate after a window of dt_s with mean delivered thrust
+    ``thrust_norm``, the body z axis at ``tilt_cos`` from vertical and mean vertical (up)
+    acceleration ``accel_up_mps2``. Unchanged where the sample says little (near free fall,
+    steep tilt, idle rotors); kept strictly between the hold's thrust limits."""
+    g = params.gravity_mps2
+    lift = accel_up_mps2 + g
+    if not (tilt_cos > 0.8 and thrust_norm > params.min_thrust_norm and lift > 0.3 * g):
+        return belief
+    observed = thrust_norm * tilt_cos * g / lift
+    if not math.isfinite(observed):
+        return belief
+    new = belief + min(1.0, dt_s / HOVER_EST_TAU_S) * (observed - belief)
+    lo, hi = params.min_thrust_norm + 0.01, params.max_thrust_norm - 0.01
+    return min(hi, max(lo, new))

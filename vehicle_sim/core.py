@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from failsafe.hold_controller import HOVER_EST_EVERY, HoldParams, hover_estimate_step
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
 from failsafe.senders import SenderPolicy
 from geometry import rotation
@@ -106,6 +107,10 @@ class VehicleCore(InboundHandlers):
         self.noise = SensorNoise(cfg.noise, noise_rng)
         self.state = dynamics.make_state()
         self.landed = True
+        # The vehicle's belief of its hover thrust (what its hold flies with), learnt in flight.
+        self.hover_belief = cfg.hold.hover_thrust
+        self._hold = cfg.hold
+        self._hover_sample: tuple[int, float, float] | None = None  # (k, v_down, thrust)
         self.armed = False
         self.fs = FailsafeState()
         self.counters = telemetry.VehicleCounters()
@@ -182,7 +187,7 @@ class VehicleCore(InboundHandlers):
         if wind is None:
             wind = self.wind.step(self.dt_s)
         cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
-        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
+        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind, self.t_sim_s)
         if np.all(np.isfinite(new_state)):
             self.state, self.landed = new_state, landed
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
@@ -191,6 +196,34 @@ class VehicleCore(InboundHandlers):
     def end_step(self) -> None:
         self.step_index += 1
         self.counters.steps += 1
+        if self.step_index % HOVER_EST_EVERY == 0:
+            self.sample_hover(self.step_index, self.state, self.landed)
+
+    @property
+    def hold_params(self) -> HoldParams:
+        """The hold controller's parameters with the vehicle's own hover-thrust estimate."""
+        if self._hold.hover_thrust != self.hover_belief:
+            self._hold = dataclasses.replace(self.cfg.hold, hover_thrust=self.hover_belief)
+        return self._hold
+
+    def sample_hover(self, k: int, state: np.ndarray, landed: bool) -> None:
+        """The hover-thrust estimate's sample at tick k (every HOVER_EST_EVERY ticks, whichever
+        runner integrated them): the window since the previous one."""
+        s = state
+        v_down, thrust = float(s[dynamics.VZ]), float(s[dynamics.THRUST])
+        prev, self._hover_sample = self._hover_sample, (k, v_down, thrust)
+        if landed or prev is None or prev[0] != k - HOVER_EST_EVERY:
+            return
+        dt = HOVER_EST_EVERY * self.dt_s
+        w, x, y, z = (float(v) for v in s[dynamics.QUAT])
+        self.hover_belief = hover_estimate_step(
+            self.hover_belief,
+            0.5 * (thrust + prev[2]),
+            w * w - x * x - y * y + z * z,
+            -(v_down - prev[1]) / dt,
+            dt,
+            self.cfg.hold,
+        )
 
     def stand(self, state: np.ndarray, k: int) -> None:
         """The state after tick k as integrated elsewhere (lockstep's compiled period, which
@@ -315,7 +348,7 @@ class VehicleCore(InboundHandlers):
             self.state[dynamics.VEL],
             self.cmd_q,
             self.cmd_thrust,
-            self.cfg.hold.hover_thrust,
+            self.hover_belief,
             self.fs_cfg.fence_lookahead_s,
         )
 

@@ -15,6 +15,9 @@ the plant, not of the controller):
     a cross product per evaluation;
   * thrust: thrust_dot = (clip(thrust_cmd, 0, 1) - thrust) / tau_thrust.
 Translational: a = R(q) [0, 0, -T] + [0, 0, g] - diag(drag) (v - v_wind), T = g thrust / hover.
+A vehicle that is not the model (VehicleParams): hover thrust drifting with sim time (battery
+sag: ``consts(params, t_s)``, constant over a step), and an attitude gain that scales the
+commanded tilt (``unpack_cmd``).
 
 The derivative is written with plain Python floats: numpy's per-call overhead on 3- and 4-element
 arrays would dominate a 400 Hz loop that shares the interpreter with networking (an RK4 step
@@ -101,8 +104,9 @@ def hover_state(
     )
 
 
-def consts(params: VehicleParams) -> tuple[float, ...]:
-    """Per-step constants, so the four derivative evaluations skip attribute look-ups."""
+def consts(params: VehicleParams, t_s: float = 0.0) -> tuple[float, ...]:
+    """Per-step constants, so the four derivative evaluations skip attribute look-ups (the
+    thrust per command is the one of the step starting at sim time t_s)."""
     ax, ay, az = params.drag_per_s
     return (
         2.0 / params.tau_att_s,
@@ -111,7 +115,7 @@ def consts(params: VehicleParams) -> tuple[float, ...]:
         params.max_rate_roll_pitch_rad_s,
         params.max_rate_yaw_rad_s,
         1.0 / params.tau_thrust_s,
-        params.gravity_mps2 / params.hover_thrust,
+        params.gravity_mps2 / params.hover_thrust_at(t_s),
         params.gravity_mps2,
         ax,
         ay,
@@ -184,8 +188,12 @@ def _deriv(
     ]
 
 
-def unpack_cmd(cmd: AttitudeCmd | tuple) -> tuple[tuple[float, float, float, float], float]:
-    """Normalise the commanded quaternion and clip thrust to what the rotors can do."""
+def unpack_cmd(
+    cmd: AttitudeCmd | tuple, attitude_gain: float = 1.0
+) -> tuple[tuple[float, float, float, float], float]:
+    """Normalise the commanded quaternion and clip thrust to what the rotors can do; with an
+    attitude gain other than 1, the tilt the attitude loop goes for is the commanded one times
+    the gain (``scale_tilt``)."""
     q_cmd, thrust = cmd
     cw, cx, cy, cz = (float(v) for v in q_cmd)
     n = math.sqrt(cw * cw + cx * cx + cy * cy + cz * cz)
@@ -194,7 +202,31 @@ def unpack_cmd(cmd: AttitudeCmd | tuple) -> tuple[tuple[float, float, float, flo
     thrust = float(thrust)
     if not math.isfinite(thrust):
         raise ValueError("thrust_norm must be finite")
-    return (cw / n, cx / n, cy / n, cz / n), min(1.0, max(0.0, thrust))
+    q = (cw / n, cx / n, cy / n, cz / n)
+    if attitude_gain != 1.0:
+        q = scale_tilt(q, attitude_gain)
+    return q, min(1.0, max(0.0, thrust))
+
+
+def scale_tilt(q: Sequence[float], gain: float) -> tuple[float, float, float, float]:
+    """The unit quaternion q with its tilt (the swing of body z away from vertical) scaled by
+    ``gain`` and its heading (the twist about z) kept: q = swing (x) twist."""
+    w, x, y, z = q
+    tn = math.hypot(w, z)
+    if tn < 1e-9:  # upside down: no heading to keep; leave it
+        return (w, x, y, z)
+    tw, tz = w / tn, z / tn  # twist (tw, 0, 0, tz); swing = q (x) conj(twist)
+    sw = w * tw + z * tz
+    sx = x * tw - y * tz
+    sy = x * tz + y * tw
+    half = math.atan2(math.hypot(sx, sy), sw)  # swing angle / 2 (its z part is zero)
+    s_norm = math.hypot(sx, sy)
+    if s_norm < 1e-15:
+        return (w, x, y, z)
+    k = math.sin(gain * half) / s_norm
+    sw, sx, sy = math.cos(gain * half), sx * k, sy * k
+    # swing (x) twist, both z-free / xy-free as above
+    return (sw * tw, sx * tw + sy * tz, sy * tw - sx * tz, sw * tz)
 
 
 def derivatives(
@@ -207,7 +239,7 @@ def derivatives(
     s = np.asarray(state, dtype=float)
     if s.shape != (STATE_DIM,):
         raise ValueError(f"state must have shape ({STATE_DIM},), got {s.shape}")
-    qc, thr = unpack_cmd(cmd)
+    qc, thr = unpack_cmd(cmd, params.attitude_gain)
     wind = [float(v) for v in wind_ned]
     return np.array(_deriv(s.tolist(), qc, thr, consts(params), wind))
 
@@ -255,8 +287,9 @@ def step_detailed(
     params: VehicleParams,
     dt: float,
     wind_ned: Sequence[float] = _NO_WIND,
+    t_s: float = 0.0,
 ) -> StepResult:
-    """One RK4 step of ``dt`` seconds with ground contact.
+    """One RK4 step of ``dt`` seconds with ground contact, starting at sim time ``t_s``.
 
     Contact rules (the ground is z_ned = 0):
       * on the ground (z >= 0, not moving up) with thrust <= weight: the vehicle rests - z = 0,
@@ -272,8 +305,8 @@ def step_detailed(
         raise ValueError(f"state must have {STATE_DIM} elements, got {len(s)}")
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt}")
-    qc, thr_cmd = unpack_cmd(cmd)
-    c = consts(params)
+    qc, thr_cmd = unpack_cmd(cmd, params.attitude_gain)
+    c = consts(params, t_s)
     wind = wind_ned if wind_ned is _NO_WIND else [float(v) for v in wind_ned]
 
     if s[PZ] >= 0.0 and s[VZ] >= 0.0 and _rests_on_ground(s[THRUST], c, wind[2]):
@@ -298,9 +331,11 @@ def step(
     params: VehicleParams,
     dt: float,
     wind_ned: Sequence[float] = _NO_WIND,
+    t_s: float = 0.0,
 ) -> tuple[np.ndarray, bool]:
-    """One physics step: (new_state, landed). Pure; the input state is not modified."""
-    new_state, landed, _ = step_detailed(state, cmd, params, dt, wind_ned)
+    """One physics step from sim time t_s: (new_state, landed). Pure; the input state is not
+    modified."""
+    new_state, landed, _ = step_detailed(state, cmd, params, dt, wind_ned, t_s)
     return new_state, landed
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from failsafe.commands import unit_quaternion
+from failsafe.hold_controller import HOVER_EST_EVERY
 from failsafe.monitor import Mode, edge_steady
 from vehicle_sim import dynamics
 from vehicle_sim.px4 import Requested
@@ -42,9 +43,10 @@ class CompiledPeriods:
         n = self.steps_per_period
         dt = core.dt_s
         j0 = 0
+        p = core.p
         for j in range(1, n + 1):  # one row per run of steps flying the same command
             if j == n or plan[j] is not plan[j0]:
-                qc, thrust = dynamics.unpack_cmd(plan[j0])
+                qc, thrust = dynamics.unpack_cmd(plan[j0], p.attitude_gain)
                 ig.cmds[j0:j] = (*qc, thrust)
                 j0 = j
         wind_model = core.wind
@@ -56,6 +58,8 @@ class CompiledPeriods:
                 wind = wind_model.step(dt)
                 self._winds_ahead.append(wind)
                 ig.winds[j] = wind
+        if p.hover_thrust_drift_per_s != 0.0:  # battery sag: each step's own thrust per command
+            ig.consts[:] = [dynamics.consts(p, (k0 + j) * dt) for j in range(n)]
         ig.x0[:] = core.state
         states = ig.run().copy()
         if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
@@ -114,6 +118,8 @@ class CompiledPeriods:
         for j in range(a, b):
             winds.popleft()
             k = k0 + j + 1
+            if k % HOVER_EST_EVERY == 0:  # as end_step samples it (in the air: not landed)
+                core.sample_hover(k, states[j], False)
             if emits[j]:  # what emit reads, as it was after this step
                 core.stand(states[j], k)
                 self._send(core.emit(k))

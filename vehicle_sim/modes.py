@@ -74,13 +74,13 @@ def _yaw(v: ModeHost) -> float:
 
 def _hold(v: ModeHost, target_ned: np.ndarray) -> Cmd:
     s = v.state
-    q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), target_ned, v.cfg.hold)
+    q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), target_ned, v.hold_params)
     return tuple(q), float(thr)
 
 
 def _land(v: ModeHost) -> Cmd:
     s, xy = v.state, v.modes.hold_pos_ned[:2]
-    q, thr = land_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), xy, v.cfg.hold)
+    q, thr = land_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), xy, v.hold_params)
     return tuple(q), float(thr)
 
 
@@ -129,7 +129,7 @@ def command_for_mode(v: ModeHost) -> Cmd:
         return handback(v, v.t_sim_s)
     if mode is Mode.HOLD:
         s = v.state
-        q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, v.cfg.hold)
+        q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, v.hold_params)
         m.hold_q, m.hold_thrust = tuple(q), float(thr)
         return m.hold_q, m.hold_thrust
     if mode is Mode.LAND:

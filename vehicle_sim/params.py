@@ -46,6 +46,8 @@ MAX_PHYSICS_RATE_HZ = 2000.0
 # 1.054 at 0.110/0.022 s, 1.057 at 0.114/0.023 s (fitted K 1.011-1.012; the true DC gain is 1).
 # The ratio depends on tau_rate/tau_att only, so keep that ratio when retuning.
 FIRST_ORDER_FIT_RATIO = 1.057
+# Where battery sag stops moving the hover thrust (above it the vehicle could not climb).
+MIN_HOVER_THRUST, MAX_HOVER_THRUST = 0.05, 0.9
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,13 @@ class VehicleParams:
     drag_per_s: tuple[float, float, float] = (0.10, 0.10, 0.20)
     # Gravity, m/s^2; the same constant the bridge uses.
     gravity_mps2: float = GRAVITY_MPS2
+    # Static gain of the roll/pitch response: the tilt the attitude loop settles to per radian
+    # commanded (1 = it tracks the command; a vehicle that is not the model may not).
+    attitude_gain: float = 1.0
+    # Battery sag: the hover thrust drifts by this fraction of itself per second of sim time
+    # (0.001 = +10 % over 100 s), as a sagging battery needs ever more command for the same
+    # thrust. Capped at MAX_HOVER_THRUST.
+    hover_thrust_drift_per_s: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject configurations the integrator or the physics cannot honour."""
@@ -99,8 +108,17 @@ class VehicleParams:
             raise ValueError(f"drag_per_s must be three values >= 0, got {self.drag_per_s}")
         if not self.gravity_mps2 > 0.0:
             raise ValueError("gravity_mps2 must be > 0")
+        check_range("attitude_gain", self.attitude_gain, 0.5, 1.5)
+        check_range("hover_thrust_drift_per_s", self.hover_thrust_drift_per_s, -0.01, 0.01, "1/s")
         # Normalise to floats so a list passed in cannot make the frozen object mutable.
         object.__setattr__(self, "drag_per_s", tuple(float(d) for d in self.drag_per_s))
+
+    def hover_thrust_at(self, t_s: float) -> float:
+        """The normalised thrust that hovers the vehicle at sim time t_s (battery sag)."""
+        if self.hover_thrust_drift_per_s == 0.0:
+            return self.hover_thrust
+        h = self.hover_thrust * (1.0 + self.hover_thrust_drift_per_s * max(0.0, t_s))
+        return min(MAX_HOVER_THRUST, max(MIN_HOVER_THRUST, h))
 
     @property
     def dt_s(self) -> float:

@@ -49,8 +49,9 @@ class PeriodIntegrator:
     """`n_steps` flight steps of `params.dt_s` in one call.
 
     Fill `x0`, `cmds` (n_steps, 5: per step the unit q_cmd and the clipped thrust, as
-    `dynamics.unpack_cmd` gives them) and `winds` (n_steps, 3: NED wind during each step, m/s)
-    in place, call `run()`, read `states` (n_steps, STATE_DIM; row j is the state after step
+    `dynamics.unpack_cmd` gives them), `winds` (n_steps, 3: NED wind during each step, m/s)
+    and, for a vehicle whose hover thrust drifts, `consts` (n_steps, N_CONSTS: each step's
+    `dynamics.consts`; filled for t = 0 here) in place, call `run()`, read `states` (n_steps, STATE_DIM; row j is the state after step
     j). The arrays are bound to the compiled function once (CasADi's FunctionBuffer): a plain
     call converts every argument, which costs more than the steps themselves (`python -m
     bench.micro`, row period, buffer vs call).
@@ -65,17 +66,18 @@ class PeriodIntegrator:
         x0 = casadi.SX.sym("x0", dynamics.STATE_DIM)
         cmds = casadi.SX.sym("cmds", N_CMD, n_steps)
         winds = casadi.SX.sym("winds", 3, n_steps)
-        c = casadi.SX.sym("c", N_CONSTS)  # an input, so a parameter change needs no rebuild
+        # An input per step, so a parameter change (or a drift) needs no rebuild.
+        c = casadi.SX.sym("c", N_CONSTS, n_steps)
         x, out = x0, []
         for j in range(n_steps):  # unrolled: one flat SX function of ~650 n_steps operations
-            x = step(x, cmds[:, j], winds[:, j], c)
+            x = step(x, cmds[:, j], winds[:, j], c[:, j])
             out.append(x)
         self._fn = casadi.Function("truth_period", [x0, cmds, winds, c], [casadi.horzcat(*out)])
         # Row-major (n, k) arrays hold the column-major nonzeros of the (k, n) symbols.
         self.x0 = np.zeros(dynamics.STATE_DIM)
         self.cmds = np.zeros((n_steps, N_CMD))
         self.winds = np.zeros((n_steps, 3))
-        self.consts = np.array(dynamics.consts(params))
+        self.consts = np.tile(dynamics.consts(params), (n_steps, 1))
         self.states = np.zeros((n_steps, dynamics.STATE_DIM))
         self._buf, self._eval = self._fn.buffer()
         for i, arr in enumerate((self.x0, self.cmds, self.winds, self.consts)):

@@ -70,8 +70,3 @@ class VehicleConfig:
         for pair in self.vehicle_clock_senders:
             if pair not in self.command_senders:
                 raise ValueError(f"vehicle_clock_senders {list(pair)} is not in command_senders")
-        if abs(self.hold.hover_thrust - self.params.hover_thrust) > 1e-9:
-            raise ValueError(
-                f"hold.hover_thrust ({self.hold.hover_thrust}) must equal params.hover_thrust "
-                f"({self.params.hover_thrust}): the vehicle knows its own hover thrust"
-            )
