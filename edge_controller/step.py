@@ -120,7 +120,7 @@ class ControlStep:
         self.u_prev = cfg.model.hover_input()
         # The disturbance estimate the MPC takes (offset-free only): read when a command is
         # committed, so the step and its preparation use the same one.
-        self.d: np.ndarray | None = estimator.disturbance() if cfg.offset_free else None
+        self.d: np.ndarray | None = estimator.disturbance() if mpc.disturbance else None
         self.phase: str | None = None
         self.recent_solve_s: collections.deque[float] = collections.deque(maxlen=25)
         self._offsets_s = mpc.settings.reference_offsets_s()

@@ -290,7 +290,11 @@ class VehicleCore(InboundHandlers):
     # ---- records ---------------------------------------------------------------------------
     def truth_snapshot(self) -> telemetry.TruthSnapshot:
         """What a truth record holds, taken now (it may be logged later)."""
-        return self.t_sim_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value
+        t_s = self.t_sim_s
+        return (
+            t_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value,
+            self.p.hover_thrust_at(t_s), self.hover_belief,
+        )  # fmt: skip
 
     def log_truth(self, snapshot: telemetry.TruthSnapshot) -> None:
         for topic, payload, t_ns, schema in telemetry.truth_records(snapshot):

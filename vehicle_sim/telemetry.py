@@ -100,7 +100,8 @@ def counters_record(t_s: float, c: VehicleCounters, link: dict[str, Any]) -> dic
 
 # What a truth record holds, taken when it falls due (it may be logged later):
 # (t_vehicle_s, state, thrust command, landed, failsafe mode name).
-TruthSnapshot = tuple[float, np.ndarray, float, bool, str]
+# (t_s, state, thrust_cmd, landed, mode, true hover thrust, the vehicle's own estimate of it)
+TruthSnapshot = tuple[float, np.ndarray, float, bool, str, float, float]
 
 
 def rate_due(k: int, rate_hz: float, physics_rate_hz: float) -> bool:
@@ -220,7 +221,7 @@ def home_position(home_ned: np.ndarray, t_s: float) -> HomePosition:
 
 def truth_records(snapshot: TruthSnapshot) -> list[tuple[str, dict, int, object]]:
     """The true state (and its pose for Foxglove) as (topic, payload, publish ns, schema)."""
-    t_s, s, thrust_cmd, landed, mode = snapshot
+    t_s, s, thrust_cmd, landed, mode, hover_true, hover_belief = snapshot
     roll, pitch, yaw = rotation.quat_to_euler(s[dynamics.QUAT])
     t_ns = int(round(t_s * 1e9))
     truth = {
@@ -234,6 +235,8 @@ def truth_records(snapshot: TruthSnapshot) -> list[tuple[str, dict, int, object]
         "thrust_cmd_norm": thrust_cmd,
         "landed": landed,
         "mode": mode,
+        "hover_thrust": hover_true,  # the truth (it drifts with battery sag)
+        "hover_thrust_belief": hover_belief,  # what the vehicle's own hold flies with
     }
     pose = pose_in_frame(t_s, "ned", s[dynamics.POS], s[dynamics.QUAT])
     return [("/vehicle/truth", truth, t_ns, None), ("/vehicle/pose", pose, t_ns, POSE_IN_FRAME)]

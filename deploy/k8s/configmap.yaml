@@ -34,6 +34,11 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
   vehicle.toml: |
     # The simulated vehicle (vehicle_sim). Units are in the key names; see vehicle_sim/settings.py,
     # vehicle_sim/params.py and failsafe/hold_controller.py for what every key means.
@@ -62,9 +67,11 @@ data:
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [wind]                        # off by default: zero mean, zero gusts
@@ -164,9 +171,11 @@ data:
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [wind]                        # off by default: zero mean, zero gusts
@@ -206,6 +215,11 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
   vehicle-2.toml: |
     # The simulated vehicle (vehicle_sim). Units are in the key names; see vehicle_sim/settings.py,
     # vehicle_sim/params.py and failsafe/hold_controller.py for what every key means.
@@ -234,9 +248,11 @@ data:
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [wind]                        # off by default: zero mean, zero gusts
@@ -276,3 +292,8 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
