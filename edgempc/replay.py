@@ -1,7 +1,7 @@
 """`edgempc replay FILE.mcap`: a recorded flight as a regression check and a what-if tool.
 
---resolve feeds the logged MPC inputs (state handed to the MPC, reference time, previous input)
-back into a fresh NMPC, in order, so warm starts evolve as they did, and reports how the new
+--resolve feeds the logged MPC inputs (state handed to the MPC, reference time, previous input,
+and with the disturbance model the disturbance estimate it predicted with) back into a fresh NMPC, in order, so warm starts evolve as they did, and reports how the new
 commands differ from the logged ones (max and RMS per input). With the controller config of the
 run this reproduces the logged commands (exactly, for a lockstep run, where no solve missed its
 deadline); with another config (`--controller-config`) it shows what that change would have
@@ -57,7 +57,7 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
     cfg = cfg or logged_cfg
     segments = mission_segments(log)  # the flight's mission, then any switched to on the bus
     # Timing is not replayable: no deadline, so every step is the solver's own answer.
-    mpc = Mpc(cfg.model, dataclasses.replace(cfg.mpc, deadline_s=None))
+    mpc = Mpc(cfg.model, dataclasses.replace(cfg.mpc, deadline_s=None), cfg.offset_free)
     same = cfg == logged_cfg
     mpc.warmup()
     offsets = cfg.mpc.reference_offsets_s()
@@ -73,7 +73,9 @@ def resolve(log: RunLog, cfg: ControllerConfig | None = None) -> dict[str, Any]:
             res = mpc.replay_fallback(x0)
             fallbacks += 1
         else:
-            res = mpc.step(x0, x_ref, np.asarray(c["u_prev"]))
+            # The disturbance estimate the run's MPC took (offset-free runs log it; nominal else).
+            d = np.asarray(c["d"]) if "d" in c else None
+            res = mpc.step(x0, x_ref, np.asarray(c["u_prev"]), d)
         logged.append(c["u"])
         new.append(res.u)
     d = np.asarray(new) - np.asarray(logged)
