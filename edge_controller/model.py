@@ -135,9 +135,7 @@ def euler_step_casadi(p: ModelParams, dt: float, disturbance: bool = False) -> c
     u = casadi.SX.sym("u", NU)
     if disturbance:
         d = casadi.SX.sym("d", ND)
-        return casadi.Function(
-            "F_d", [x, u, d], [x + dt * f(x, u, d)], ["x", "u", "d"], ["x_next"]
-        )
+        return casadi.Function("F_d", [x, u, d], [x + dt * f(x, u, d)], ["x", "u", "d"], ["x_next"])
     return casadi.Function("F", [x, u], [x + dt * f(x, u)], ["x", "u"], ["x_next"])
 
 

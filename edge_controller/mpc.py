@@ -143,9 +143,7 @@ class Mpc:
         self._u_hover = u_s
         return x_ref, (np.concatenate([d, u_s]),)
 
-    def prepare(
-        self, x_ref: np.ndarray, u_prev: np.ndarray, d: np.ndarray | None = None
-    ) -> bool:
+    def prepare(self, x_ref: np.ndarray, u_prev: np.ndarray, d: np.ndarray | None = None) -> bool:
         """The preparation phase of the next step: its linearisation, built now from the plan
         (the next step's warm start), `x_ref` and `u_prev` it will be called with. The next
         `step` uses it if those match, so its result is the same as without; False if there

@@ -1,7 +1,8 @@
 """`edgempc replay FILE.mcap`: a recorded flight as a regression check and a what-if tool.
 
 --resolve feeds the logged MPC inputs (state handed to the MPC, reference time, previous input,
-and with the disturbance model the disturbance estimate it predicted with) back into a fresh NMPC, in order, so warm starts evolve as they did, and reports how the new
+and with the disturbance model the disturbance estimate it predicted with) back into a fresh
+NMPC, in order, so warm starts evolve as they did, and reports how the new
 commands differ from the logged ones (max and RMS per input). With the controller config of the
 run this reproduces the logged commands (exactly, for a lockstep run, where no solve missed its
 deadline); with another config (`--controller-config`) it shows what that change would have

@@ -13,7 +13,8 @@ import pytest
 
 from configs.loader import ConfigError
 from edgempc.inprocess import fly_in_process
-from edgempc.replay import edge_log, resolve as replay_resolve
+from edgempc.replay import edge_log
+from edgempc.replay import resolve as replay_resolve
 from edgempc.report import tracking
 from edgempc.run_settings import resolve
 from edgempc.settings_io import vehicle_config
@@ -154,8 +155,10 @@ def test_replay_resolves_the_commands_exactly_with_the_disturbance_states(windy_
 def test_compiled_physics_models_the_mismatched_vehicle(tmp):
     """Battery sag and an attitude gain are modelled by the compiled periods as by the Python
     steps: the same flight to rounding."""
-    mission = write_mission(tmp / "short.toml", name="short", kind="circle", duration_s=6.0,
-                            takeoff_s=2.0, hover_s=1.0, brake_s=0.5, land_speed_mps=0.8)  # fmt: skip
+    mission = write_mission(
+        tmp / "short.toml", name="short", kind="circle", duration_s=6.0, takeoff_s=2.0,
+        hover_s=1.0, brake_s=0.5, land_speed_mps=0.8,
+    )  # fmt: skip
     veh = vehicle_file(tmp / "odd.toml", 0.52, attitude_gain=0.9, hover_thrust_drift_per_s=0.002)
     a = fly(tmp / "odd_c", mission, veh)
     b = fly(tmp / "odd_py", mission, veh, lockstep_physics="python")

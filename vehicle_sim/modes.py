@@ -129,7 +129,8 @@ def command_for_mode(v: ModeHost) -> Cmd:
         return handback(v, v.t_sim_s)
     if mode is Mode.HOLD:
         s = v.state
-        q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, v.hold_params)
+        hold = v.hold_params
+        q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, hold)
         m.hold_q, m.hold_thrust = tuple(q), float(thr)
         return m.hold_q, m.hold_thrust
     if mode is Mode.LAND:

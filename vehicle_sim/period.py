@@ -51,10 +51,10 @@ class PeriodIntegrator:
     Fill `x0`, `cmds` (n_steps, 5: per step the unit q_cmd and the clipped thrust, as
     `dynamics.unpack_cmd` gives them), `winds` (n_steps, 3: NED wind during each step, m/s)
     and, for a vehicle whose hover thrust drifts, `consts` (n_steps, N_CONSTS: each step's
-    `dynamics.consts`; filled for t = 0 here) in place, call `run()`, read `states` (n_steps, STATE_DIM; row j is the state after step
-    j). The arrays are bound to the compiled function once (CasADi's FunctionBuffer): a plain
-    call converts every argument, which costs more than the steps themselves (`python -m
-    bench.micro`, row period, buffer vs call).
+    `dynamics.consts`; filled for t = 0 here) in place, call `run()`, read `states` (n_steps,
+    STATE_DIM; row j is the state after step j). The arrays are bound to the compiled
+    function once (CasADi's FunctionBuffer): a plain call converts every argument, which
+    costs more than the steps themselves (`python -m bench.micro`, row period, buffer vs call).
     """
 
     def __init__(self, params: VehicleParams, n_steps: int) -> None:
