@@ -78,6 +78,20 @@ def latency_distribution(lat: LatencySeries) -> Figure:
     return fig
 
 
+def hover_thrust(h: dict) -> Figure:
+    """The edge's estimate of the hover thrust against the truth (and the vehicle's own)."""
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    if "truth" in h:
+        ax.plot(h["t_truth_s"], h["truth"], "r-", label="true")
+        ax.plot(h["t_truth_s"], h["belief"], "g--", lw=0.8, label="vehicle's own estimate")
+    ax.plot(h["t_est_s"], h["est"], "b-", lw=0.8, label="edge's estimate (disturbance model)")
+    ax.set_xlabel("vehicle time [s]")
+    ax.set_ylabel("hover thrust [0..1]")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
 def build(series: dict) -> dict[str, Figure]:
     """Every figure the series has data for, by file name."""
     out: dict[str, Figure] = {}
@@ -90,6 +104,8 @@ def build(series: dict) -> dict[str, Figure]:
         t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
         out["trajectory_3d.png"] = trajectory_3d(t, p, r)
         out["axes_and_error.png"] = axes_and_error(t, p, r)
+    if series.get("hover_thrust") is not None:
+        out["hover_thrust.png"] = hover_thrust(series["hover_thrust"])
     # A rerun clears the figures edgempc.runs knows of: a new one must be listed there.
     assert set(out) <= set(FIGURES), set(out) - set(FIGURES)
     return out

@@ -27,6 +27,7 @@ import numpy as np
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
+from edgempc.hover_report import hover_thrust_lines, hover_thrust_series, hover_thrust_summary
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
@@ -277,6 +278,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)
     series["latency"] = lat
+    series["hover_thrust"] = hover = hover_thrust_series(vehicle, edge)
+    summary["hover_thrust"] = hover_thrust_summary(hover)  # None: no disturbance model
     return summary, series
 
 
@@ -363,6 +366,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
+    lines += hover_thrust_lines(summary["hover_thrust"])
     fs = summary["failsafe"]
     if fs["transitions"]:
         lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]

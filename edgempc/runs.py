@@ -20,6 +20,7 @@ FIGURES = (
     "latency_distribution.png",
     "trajectory_3d.png",
     "axes_and_error.png",
+    "hover_thrust.png",
 )
 # Everything a run writes: cleared before a run of ours is written again, so nothing of the
 # old run (a figure the new one does not draw, a report of a run that then crashed) stays.

@@ -15,7 +15,7 @@ from configs.loader import ConfigError
 from edgempc.inprocess import fly_in_process
 from edgempc.replay import edge_log
 from edgempc.replay import resolve as replay_resolve
-from edgempc.report import tracking
+from edgempc.report import tracking, write_report
 from edgempc.run_settings import resolve
 from edgempc.settings_io import vehicle_config
 from runlog.reader import read_log
@@ -128,6 +128,11 @@ def test_the_estimate_follows_a_sagging_battery(tmp):
     est = np.array([c["hover_thrust_est"] for c in flying])
     truth = np.interp(t_cmd, t_truth, h_truth)
     assert np.abs(est / truth - 1.0).max() <= 0.02
+    # The report says so, and draws the estimate against the truth.
+    summary = write_report(f.out)
+    assert summary["hover_thrust"]["max_error_pct"] <= 2.0
+    assert summary["hover_thrust"]["true_final"] == pytest.approx(h_truth[-1])
+    assert (f.out / "hover_thrust.png").stat().st_size > 10_000
 
 
 def test_the_twin_is_not_worse(tmp, lap):
