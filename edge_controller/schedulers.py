@@ -119,6 +119,7 @@ class StepRunner:
                 "armed": bool(hb and hb.armed),
                 "custom_mode": hb.custom_mode if hb else None,
                 "mpc_misses": self.control.mpc.misses,
+                "hover_thrust_est": self.control.hover_thrust_est(),
             }
 
         telemetry.bus_tick(self.clock(), status, hb)

@@ -149,6 +149,10 @@ class ControlStep:
         """The next step's linearisation, from the reference it will most likely ask for."""
         self.mpc.prepare(self.reference_at(mission, t_ref_s), self.u_prev, self.d)
 
+    def hover_thrust_est(self) -> float | None:
+        """The hover thrust the disturbance estimate implies (None: the model is off)."""
+        return None if self.d is None else hover_thrust_estimate(self.cfg.hover_thrust, self.d)
+
     def expected_d2_s(self) -> float:
         """How long a step takes from state to send, by the recent solve times (before the first
         solve is timed: PRIOR_D2_S)."""
@@ -220,7 +224,7 @@ class ControlStep:
         }
         if self.d is not None:  # what replay needs to solve the same problem, and the estimate
             out.command["d"] = self.d
-            out.command["hover_thrust_est"] = hover_thrust_estimate(self.cfg.hover_thrust, self.d)
+            out.command["hover_thrust_est"] = self.hover_thrust_est()
         out.pose = pose_in_frame(
             t_state_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)
         )

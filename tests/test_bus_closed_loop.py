@@ -77,6 +77,9 @@ def test_record_watch_and_steer_a_flight_over_the_bus(tmp_path):
     rec, proc_log = read_log(rec_path), read_log(run / "edge.mcap")
     n_rec, n_log = len(rec.topic("/edge/command")), len(proc_log.topic("/edge/command"))
     assert n_rec >= 0.6 * n_log and "controller_config" in rec.metadata
+    # The hover-thrust estimate (disturbance model, on by default) went out on the bus.
+    est = [c["hover_thrust_est"] for c in rec.topic("/edge/command")]
+    assert est and all(abs(h - 0.5) < 0.02 for h in est[len(est) // 2 :])
     switch = [m for m in rec.topic("/edge/mission") if m.get("event") == "switch"]
     assert switch and switch[0]["mission"]["name"] == "bus_circle"
     assert max(resolve(edge_log(rec_path))["max_abs"].values()) <= 1e-6
