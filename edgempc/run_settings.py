@@ -97,6 +97,7 @@ def resolve(
     solver: str | None = None,
     compensation: bool | None = None,
     schedule: str | None = None,
+    disturbance_model: bool | None = None,
     controller_file: str | Path | None = None,
     vehicle_file: str | Path | None = None,
     failsafe_file: str | Path | None = None,
@@ -132,7 +133,7 @@ def resolve(
         )
         return RunSettings(
             controller=controller_config(
-                controller_file, horizon, rate_hz, solver, compensation, schedule
+                controller_file, horizon, rate_hz, solver, compensation, schedule, disturbance_model
             ),
             vehicle=vehicle_config(vehicle_file, seed, sensor_noise),
             failsafe=failsafe_config(failsafe_file),
@@ -158,7 +159,8 @@ def on_off(value: str | None) -> bool | None:
 _LINK_KEYS = ("delay_ms", "jitter_ms", "loss")
 # Every flag (argparse dest) that is a setting of the run: `--settings` holds them all.
 SETTINGS_DESTS = (
-    "mission", "horizon", "rate", "solver", "compensation", "schedule", "controller_config",
+    "mission", "horizon", "rate", "solver", "compensation", "schedule", "disturbance_model",
+    "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
     "lockstep_d2_ms", "lockstep_physics", "lockstep_processes", "lockstep_rate",
@@ -185,6 +187,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         solver=get("solver"),
         compensation=on_off(get("compensation")),
         schedule=get("schedule"),
+        disturbance_model=on_off(get("disturbance_model")),
         controller_file=get("controller_config"),
         vehicle_file=get("vehicle_config"),
         failsafe_file=get("failsafe_config"),
