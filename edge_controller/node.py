@@ -26,6 +26,7 @@ from edge_controller.handshake import EdgeError, Handshake
 from edge_controller.measurement import VehicleInbox
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
+from edge_controller.mpc_problem import MpcSettings
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
 from edge_controller.state_scheduler import StateScheduler
@@ -50,6 +51,14 @@ class EdgeResult:
     schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None
+
+
+def build_control(cfg: ControllerConfig, mpc_settings: MpcSettings) -> ControlStep:
+    """The control step of these settings: its MPC and its estimator, with the disturbance
+    states when the settings fly offset-free."""
+    mpc = Mpc(cfg.model, mpc_settings, cfg.offset_free)
+    disturbance = cfg.disturbance if cfg.offset_free else None
+    return ControlStep(cfg, mpc, DelayedStateEstimator(cfg.model, cfg.estimator, disturbance))
 
 
 class EdgeNode:
@@ -81,12 +90,9 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=None)
         elif mpc_settings.deadline_s is None:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
-        self.mpc = Mpc(cfg.model, mpc_settings, cfg.offset_free)
+        self.control = build_control(cfg, mpc_settings)
+        self.mpc, self.estimator = self.control.mpc, self.control.estimator
         self.sync = ClockSync()
-        self.estimator = DelayedStateEstimator(
-            cfg.model, cfg.estimator, cfg.disturbance if cfg.offset_free else None
-        )
-        self.control = ControlStep(cfg, self.mpc, self.estimator)
         self.telemetry = Telemetry(self.log, bus, bus_metadata)
         self.inbox = VehicleInbox(
             endpoint, cfg.target_system, self.sync, self.telemetry, self.control.observe,

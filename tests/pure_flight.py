@@ -38,11 +38,10 @@ from typing import Any
 import numpy as np
 import orjson
 
-from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.handshake import SETTLE_S
 from edge_controller.measurement import Measurement, measurement_of
 from edge_controller.missions import Mission
-from edge_controller.mpc import Mpc
+from edge_controller.node import build_control
 from edge_controller.step import ControlStep
 from edgempc.run_settings import RunSettings
 from geometry import rotation
@@ -132,8 +131,7 @@ def fly_pure(settings: RunSettings, max_periods: int = 100_000) -> PureFlight:
     ns = lambda t_s: int(round(t_s * 1e9))  # noqa: E731  (the injected clock: sim time)
 
     # The edge: as EdgeNode builds it for lockstep (no deadline on the wall clock).
-    mpc = Mpc(ctrl.model, dataclasses.replace(ctrl.mpc, deadline_s=None))
-    control = ControlStep(ctrl, mpc, DelayedStateEstimator(ctrl.model, ctrl.estimator))
+    control = build_control(ctrl, dataclasses.replace(ctrl.mpc, deadline_s=None))
     d1_e = settings.link.uplink.delay_ms / 1000.0  # what the edge expects: the means
     d2_s = settings.lockstep.d2_ms / 1000.0
     d_down_e = settings.link.downlink.delay_ms / 1000.0
