@@ -151,7 +151,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     fly.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
-    from edgempc.fleet import add_fleet_arguments
+    from edgempc.fleet import add_fleet_arguments, check_vehicle_count
 
     add_fleet_arguments(fly)
 
@@ -169,6 +169,14 @@ def _parser() -> argparse.ArgumentParser:
         "--max-sim-s",
         type=flag(float, in_range("max-sim-s", 0.01, 1e6, "s")),
         help="stop after this much sim time",
+    )
+    veh.add_argument(
+        "--vehicles",
+        type=flag(int, check_vehicle_count),
+        default=1,
+        metavar="K",
+        help="fly K vehicles in this process: sysids 1..K on --connect's port and the K - 1 "
+        "after it; logs in OUT/vehicle_<i>",
     )
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")

@@ -14,7 +14,69 @@ from edgempc.settings_io import as_metadata, versions
 
 
 def main(args: argparse.Namespace) -> int:
+    k = getattr(args, "vehicles", 1) or 1
+    if k > 1:
+        return run_vehicles(settings_of(args), k, args.connect, args.out, args.max_sim_s)
     return run_vehicle(settings_of(args), args.connect, args.out, args.max_sim_s, args.settings)
+
+
+def run_vehicles(
+    settings: RunSettings,
+    k: int,
+    connect: str,
+    out: str | Path | None = None,
+    max_sim_s: float | None = None,
+) -> int:
+    """K vehicles in this process (vehicle_sim.realtime.VehicleFleet): vehicle i (1-based)
+    flies `edgempc.fleet.pair_settings(settings, i)` (system id i, its own seeds) on the i-th
+    port from `connect`'s (PX4's convention), logging to OUT/vehicle_<i>/vehicle.mcap."""
+    from edgempc.fleet import pair_settings
+    from edgempc.runs import ensure_dir
+    from mavlink_bridge.endpoint import MavEndpoint
+    from mavlink_bridge.link import nth_connection, open_link
+    from runlog.writer import McapLog
+    from vehicle_sim.realtime import VehicleFleet, VehicleServer, serve
+
+    if settings.lockstep.enabled:
+        raise ConfigError("--vehicles with lockstep is not supported: fly the fleet in real time")
+    servers = []
+    for i in range(k):
+        sysid = i + 1
+        mine = pair_settings(settings, sysid)
+        conn = nth_connection(connect, i)
+        link = open_link(conn, max_batch=64)
+        ep = MavEndpoint(link, sysid, mine.vehicle.component_id, vehicle_signing(mine))
+        run_log = None
+        if out:
+            folder = Path(out) / f"vehicle_{sysid}"
+            ensure_dir(folder)
+            metadata = vehicle_metadata(mine, conn, None)
+            run_log = McapLog(folder / "vehicle.mcap", metadata=metadata)
+        server = VehicleServer(mine.vehicle, mine.failsafe, ep, run_log)
+        servers.append(server)
+    stagger_streams([s.core for s in servers])
+    print(
+        f"vehicle: {k} vehicles, sysids 1..{k} on {connect} and the {k - 1} ports after it",
+        file=sys.stderr,
+        flush=True,
+    )
+    freeze_heap()
+    serve(VehicleFleet(servers), max_sim_s=max_sim_s)
+    for s in servers:
+        s.ep.close()
+    return 0
+
+
+def stagger_streams(cores) -> None:
+    """Spread K vehicles' telemetry over the ticks of one stream period, so that one process
+    does not send (and the edge does not receive) all K states on the same tick."""
+    from mavlink_bridge.messages import MSG_ID_LOCAL_POSITION_NED
+
+    k = len(cores)
+    for i, core in enumerate(cores):
+        rate = core.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)
+        ticks = max(1, round(core.p.physics_rate_hz / rate)) if rate > 0 else 1
+        core.stream_phase = (i * ticks) // k
 
 
 def run_vehicle(

@@ -90,6 +90,17 @@ def parse_connection(conn: str) -> Endpoint:
     return Endpoint(scheme, host or "0.0.0.0", port)
 
 
+def nth_connection(conn: str, i: int) -> str:
+    """The connection of vehicle i (0-based) of a fleet on consecutive ports, PX4's
+    multi-vehicle convention: 'udpout:127.0.0.1:14540', 2 -> 'udpout:127.0.0.1:14542'."""
+    ep = parse_connection(conn)
+    if ep.port == 0 and i:
+        raise ConnectionStringError(f"connection string {conn!r}: port 0 cannot be numbered on")
+    if ep.port + i > 65535:
+        raise ConnectionStringError(f"connection string {conn!r}: port {ep.port + i} out of range")
+    return f"{ep.scheme}:{ep.host}:{ep.port + i}"
+
+
 def _mono_from_realtime_ns(t_real_ns: int) -> int:
     return t_real_ns - (time.time_ns() - time.monotonic_ns())
 

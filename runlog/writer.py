@@ -20,6 +20,9 @@ Every message is a JSON object on a JSON-schema channel. `publish_time` is the s
 two processes' files line up on one time axis. Chunks are closed at least every `flush_s`, so a
 process killed mid-flight leaves a file whose complete chunks hold all but the last moments.
 
+An owner of several logs (the edge flying K vehicles) gives them one writer thread, a
+`LogGroup`, rather than one each.
+
 A write that fails (a full disk, an I/O error) ends the log, not the flight: the first error is
 kept in `error`, one line says so on stderr, the file is closed where it stands (readable up to
 its last complete chunk: `runlog.reader` reads a file without its footer) and whatever is logged
@@ -93,12 +96,15 @@ class McapLog:
         # that fills it: a lockstep owner's spin. A close takes longer the bigger the chunk;
         # 64 kB keeps it a small part of a period (`python -m bench.micro`, row chunk).
         chunk_size: int = 64 * 1024,
+        group: LogGroup | None = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._queue: collections.deque = collections.deque()  # appends are thread-safe
         self._max_queue = max_queue
-        self._idle = threading.Event()  # the owner is waiting for input: write now
+        # The owner is waiting for input: write now. One for a group (its owner's).
+        self._idle = group.idle if group is not None else threading.Event()
+        self._finished = threading.Event()  # the summary and footer are written (or failed)
         self._lock = threading.Lock()  # the writer thread or the owner (write_some) writes
         self._next_flush = time.monotonic() + flush_s
         self.dropped = 0  # messages refused because the queue was full
@@ -121,10 +127,14 @@ class McapLog:
                 self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
         except OSError as exc:
             self._fail(exc)
-        self._thread = threading.Thread(
-            target=self._run, name=f"mcap:{self.path.name}", daemon=True
-        )
-        self._thread.start()
+        self._group = group
+        if group is not None:
+            group.add(self)
+        else:
+            self._thread = threading.Thread(
+                target=self._run, name=f"mcap:{self.path.name}", daemon=True
+            )
+            self._thread.start()
 
     def log(
         self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema: dict | None = None
@@ -174,31 +184,41 @@ class McapLog:
         self._closed = True
         self._queue.append(_STOP)
         self._idle.set()
-        self._thread.join(timeout_s)
+        self._finished.wait(timeout_s)
         if self.error is not None:
             self._say(f"{self.dropped_after_error} messages were not logged after the error")
 
     # ---- writer thread ------------------------------------------------------------------
     def _run(self) -> None:
+        try:
+            while self.error is None:
+                # Idle owner: write now. Busy for flush_s: write anyway (bounded lag).
+                idle = self._idle.wait(timeout=max(0.0, self._next_flush - time.monotonic()))
+                if not idle and time.monotonic() < self._next_flush:
+                    continue  # the owner flushed meanwhile (write_some): it keeps up itself
+                if self._service(idle):
+                    return
+                if idle and not self._queue:
+                    time.sleep(0.005)  # idle and nothing to write: do not spin on the event
+        finally:
+            self._finished.set()
+
+    def _service(self, idle: bool) -> bool:
+        """Write what is queued (while the owner stays idle, if it was), and flush when due.
+        True once the log is finished: closed and drained, or failed."""
         queue = self._queue
-        while self.error is None:
-            # Idle owner: write now. Busy for flush_s: write anyway, so the lag stays bounded.
-            idle = self._idle.wait(timeout=max(0.0, self._next_flush - time.monotonic()))
-            if not idle and time.monotonic() < self._next_flush:
-                continue  # the owner flushed meanwhile (write_some): it keeps up by itself
-            while queue and (not idle or self._idle.is_set()) and self.error is None:
-                with self._lock:
-                    item = queue.popleft() if queue else None
-                    if item is _STOP:
-                        self._drain()
-                        return
-                    if item is not None:
-                        self._write(item)
+        while queue and (not idle or self._idle.is_set()) and self.error is None:
             with self._lock:
-                if time.monotonic() >= self._next_flush:
-                    self._flush()
-            if idle and not queue:
-                time.sleep(0.005)  # idle and nothing to write: do not spin on the event
+                item = queue.popleft() if queue else None
+                if item is _STOP:
+                    self._drain()
+                    return True
+                if item is not None:
+                    self._write(item)
+        with self._lock:
+            if time.monotonic() >= self._next_flush:
+                self._flush()
+        return self.error is not None
 
     def _drain(self) -> None:
         while self._queue and self.error is None:
@@ -285,6 +305,50 @@ class McapLog:
         if finalize is not None:
             finalize()
         self._fh.flush()
+
+
+class LogGroup:
+    """One writer thread for several logs of one owner (an edge process flying K vehicles):
+    K threads would take turns with the owner's loop K times as often. The owner's idle flag
+    is shared: `set_idle` on any member (or on the group) lets the thread write them all."""
+
+    def __init__(self, name: str = "logs") -> None:
+        self.idle = threading.Event()
+        self._logs: list[McapLog] = []
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._name = name
+
+    def add(self, log: McapLog) -> None:
+        with self._lock:
+            self._logs.append(log)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+                self._thread.start()
+
+    def set_idle(self, idle: bool) -> None:
+        if idle:
+            self.idle.set()
+        else:
+            self.idle.clear()
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                logs = list(self._logs)
+            if not logs:
+                time.sleep(0.01)  # members come and go (all closed: the thread waits on)
+                continue
+            next_flush = min(log._next_flush for log in logs)
+            idle = self.idle.wait(timeout=max(0.0, next_flush - time.monotonic()))
+            for log in logs:
+                if log.error is None and not log._service(idle):
+                    continue
+                log._finished.set()
+                with self._lock:
+                    self._logs.remove(log)
+            if idle and not any(log._queue for log in logs):
+                time.sleep(0.005)
 
 
 class NullLog:

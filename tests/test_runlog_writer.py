@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from runlog.reader import read_log
-from runlog.writer import McapLog
+from runlog.writer import LogGroup, McapLog
 from tests.full_disk import small_tmpfs
 
 
@@ -128,3 +128,24 @@ def test_a_full_disk_ends_the_log_not_its_owner(tmp_path, capsys, monkeypatch, o
         assert seen and seen == list(range(len(seen)))
         # Every message is either in the file or counted as lost.
         assert len(seen) + log.dropped_after_error == logged_before + 100
+
+
+def test_a_group_writes_its_logs_on_one_thread(tmp_path):
+    """K logs of one owner, one writer thread: every message of each in its own file."""
+    before = threading.active_count()
+    group = LogGroup()
+    logs = [McapLog(tmp_path / f"v{i}.mcap", flush_s=0.05, group=group) for i in range(5)]
+    assert threading.active_count() == before + 1
+    for k in range(300):
+        for i, log in enumerate(logs):
+            log.log("/x", {"i": i, "k": k}, publish_time_ns=k)
+        if k % 50 == 0:
+            group.set_idle(True)
+            time.sleep(0.01)
+            group.set_idle(False)
+    for log in logs:
+        log.close()
+    for i in range(5):
+        got = read_log(tmp_path / f"v{i}.mcap").topic("/x")
+        assert [m["k"] for m in got] == list(range(300))
+        assert {m["i"] for m in got} == {i}

@@ -125,6 +125,10 @@ class VehicleCore(InboundHandlers):
         self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
         self.hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self.step_index = 0
+        # Telemetry streams fall due this many ticks later than on tick 0's grid: vehicles
+        # flown by one process send on different ticks, not all at once (a real fleet's
+        # clocks are not aligned either).
+        self.stream_phase = 0
         # Wall time the runner spent stepping (SYS_STATUS load): the runner's measurement.
         self.busy_ns = 0
         self._out: list[Message] = []
@@ -153,8 +157,21 @@ class VehicleCore(InboundHandlers):
         due on the new tick."""
         for t_rx_s, msg in inbound:
             self.handle_inbound(t_rx_s, msg)
+        applied, wind = self.begin_step(wind)
+        return self.finish_step(applied, wind)
+
+    def begin_step(self, wind: np.ndarray | None = None) -> tuple[Cmd, np.ndarray]:
+        """The first half of `step`: the onboard decisions and the step's wind (drawn now if
+        not given). A runner stepping several vehicles at once integrates in between."""
         applied = self.decide()
-        self.integrate(wind)
+        return applied, self.wind.step(self.dt_s) if wind is None else wind
+
+    def finish_step(
+        self, applied: Cmd, wind: np.ndarray, flown: np.ndarray | None = None
+    ) -> StepOutput:
+        """The second half of `step`: the physics step (see `integrate` for `flown`), the
+        tick, and what is due on it."""
+        self.integrate(wind, flown)
         self.end_step()
         out = self.emit(self.step_index)
         out.applied = applied
@@ -177,10 +194,20 @@ class VehicleCore(InboundHandlers):
         self.applied_q, self.applied_thrust = tuple(q_cmd), float(thrust)
         return self.applied_q, self.applied_thrust
 
-    def integrate(self, wind: np.ndarray | None = None) -> None:
-        """One physics step of the applied command, with the ground contact rules."""
+    def integrate(self, wind: np.ndarray | None = None, flown: np.ndarray | None = None) -> None:
+        """One physics step of the applied command, with the ground contact rules. `flown`:
+        this step as a batched flight step computed it (vehicle_sim/batch_step.py), taken
+        when the step starts and ends in the air, where the contact rules do not apply."""
         if wind is None:
             wind = self.wind.step(self.dt_s)
+        if (
+            flown is not None
+            and self.state[dynamics.PZ] < 0.0
+            and flown[dynamics.PZ] <= 0.0
+            and np.isfinite(flown).all()
+        ):
+            self.state, self.landed = flown.copy(), False
+            return
         cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
         new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
         if np.all(np.isfinite(new_state)):
@@ -235,6 +262,7 @@ class VehicleCore(InboundHandlers):
         return telemetry.rate_due(k, rate_hz, self.p.physics_rate_hz)
 
     def _streams_due(self, k: int) -> int | None:
+        k += self.stream_phase
         due, rate = self.rate_due, self.stream_rate_hz
         stamp = None
         if due(k, rate(MSG_ID_LOCAL_POSITION_NED)):

@@ -31,7 +31,7 @@ N_CONSTS = len(dynamics.consts(VehicleParams()))
 N_CMD = 5  # unit q_cmd (4) and thrust clipped to 0..1: what dynamics.unpack_cmd returns
 
 
-def _step_function(dt_s: float) -> casadi.Function:
+def step_function(dt_s: float) -> casadi.Function:
     x = casadi.SX.sym("x", dynamics.STATE_DIM)
     u = casadi.SX.sym("u", N_CMD)
     wind = casadi.SX.sym("wind", 3)
@@ -61,7 +61,7 @@ class PeriodIntegrator:
             raise ValueError(f"n_steps must be >= 1, got {n_steps}")
         self.n_steps = n_steps
         self.dt_s = params.dt_s
-        step = _step_function(params.dt_s)
+        step = step_function(params.dt_s)
         x0 = casadi.SX.sym("x0", dynamics.STATE_DIM)
         cmds = casadi.SX.sym("cmds", N_CMD, n_steps)
         winds = casadi.SX.sym("winds", 3, n_steps)

@@ -10,18 +10,27 @@ HEARTBEAT goes out at 1 Hz on the wall clock (not on physics ticks, so a loop th
 not slow it) and at once whenever the mode, armed state or status changes (the core's part).
 SIGUSR1 (`edgempc fly` saw the edge process end) tells the loop no edge will answer: the
 failsafe flies on, and the loop ends once the vehicle is disarmed on the ground.
+
+One process may fly several vehicles (`VehicleFleet`, `edgempc vehicle --vehicles K`): one
+loop paces them all on one physics tick, waits on all their sockets at once, and integrates
+their physics in one compiled call (vehicle_sim/batch_step.py); each keeps its own endpoint,
+system id, failsafe, seeded wind and noise, and log. A single vehicle is the fleet of one.
 """
 
 from __future__ import annotations
 
+import selectors
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any
 
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
 from runlog.writer import McapLog, NullLog
+from vehicle_sim import dynamics
+from vehicle_sim.batch_step import BatchStep
 from vehicle_sim.core import StepOutput, VehicleCore
 from vehicle_sim.runner import Runner
 from vehicle_sim.settings import VehicleConfig
@@ -76,46 +85,7 @@ class VehicleServer(Runner):
         )
 
     def run(self, max_sim_s: float | None = None) -> None:
-        core = self.core
-        period_ns = int(round(core.dt_s * 1e9))
-        max_behind_ns = int(core.cfg.max_catchup_s * 1e9)
-        self.boot_ns = time.monotonic_ns()
-        next_tick_ns = self.boot_ns + period_ns
-        self._hb_period_ns = int(round(1e9 / core.cfg.heartbeat_rate_hz))
-        self._next_hb_ns = self.boot_ns + self._hb_period_ns
-        self._log_clock("boot")
-        self.ep.send(core.beat())
-        while not self.done():
-            now = self._heartbeat_if_due()
-            wait_s = (min(next_tick_ns, self._next_hb_ns) - now) / 1e9
-            for inbound in self.ep.poll(max(0.0, wait_s)):
-                self._send(core.handle(self.to_vehicle_s(inbound.t_rx_ns), inbound))
-                self._heartbeat_if_due()  # a flood of requests must not delay it
-            now = time.monotonic_ns()
-            if now < next_tick_ns:
-                continue
-            if now - next_tick_ns > max_behind_ns:
-                # Too far behind: let sim time slip rather than burst (the clock mapping moves).
-                core.counters.overruns += 1
-                slip = now - next_tick_ns
-                self.boot_ns += slip
-                next_tick_ns += slip
-                self._log_clock("slip")
-            busy_start = time.monotonic_ns()
-            out = core.step()
-            self._send(out)
-            if out.counters_due:
-                core.log_counters(link_counts(self.ep))
-            core.busy_ns += time.monotonic_ns() - busy_start
-            next_tick_ns += period_ns
-            if max_sim_s is not None and core.t_sim_s >= max_sim_s:
-                break
-        if core.step_index and not core.rate_due(core.step_index, core.cfg.truth_log_rate_hz):
-            # The state the run ended in (on the ground after an onboard landing, say), not
-            # the last one the truth rate happened to fall on.
-            core.log_truth(core.truth_snapshot())
-        core.log_counters(link_counts(self.ep))
-        self.log.close()
+        run_paced([self], max_sim_s)
 
     def _send(self, out: StepOutput) -> None:
         t_send_ns = time.monotonic_ns()
@@ -147,6 +117,167 @@ class VehicleServer(Runner):
         return now
 
 
+class VehicleFleet:
+    """Several vehicles flown by one process in real time (see the module doc). `run()` blocks
+    until every vehicle is done or `stop()`; SIGUSR1 (`serve`) tells them all the edge is gone."""
+
+    def __init__(self, servers: Sequence[VehicleServer]) -> None:
+        if not servers:
+            raise ValueError("a fleet needs at least one vehicle")
+        self.servers = list(servers)
+        self.edge_gone = _Broadcast([s.edge_gone for s in self.servers])
+
+    def run(self, max_sim_s: float | None = None) -> None:
+        run_paced(self.servers, max_sim_s)
+
+    def stop(self) -> None:
+        for s in self.servers:
+            s.stop()
+
+    @property
+    def stopped(self) -> bool:
+        return all(s.stopped for s in self.servers)
+
+    @property
+    def armed(self) -> bool:
+        return any(s.core.armed for s in self.servers)
+
+
+class _Broadcast:
+    """One `threading.Event`-like flag over several: set sets them all."""
+
+    def __init__(self, events) -> None:
+        self._events = list(events)
+
+    def set(self) -> None:
+        for e in self._events:
+            e.set()
+
+    def is_set(self) -> bool:
+        return all(e.is_set() for e in self._events)
+
+
+class _Waiter:
+    """Waits for the first datagram on any of the vehicles' links. One link: its endpoint's
+    own poll (any transport). Several: one select over their sockets (UDP links)."""
+
+    def __init__(self, servers: Sequence[VehicleServer]) -> None:
+        self.servers = servers
+        self._selector: selectors.BaseSelector | None = None
+        if len(servers) > 1:
+            self._selector = selectors.DefaultSelector()
+            for s in servers:
+                sock = getattr(s.ep.link, "sock", None)
+                if sock is None:
+                    raise ValueError("a fleet of vehicles in one process needs UDP links")
+                self._selector.register(sock, selectors.EVENT_READ, s)
+
+    def drop(self, server: VehicleServer) -> None:
+        if self._selector is not None:
+            self._selector.unregister(server.ep.link.sock)
+
+    def poll(self, timeout_s: float) -> list[tuple[VehicleServer, Any]]:
+        if self._selector is None:
+            s = self.servers[0]
+            return [(s, inbound) for inbound in s.ep.poll(timeout_s)]
+        for s in self.servers:  # the logs are written while we wait
+            s.log.set_idle(True)
+        try:
+            ready = self._selector.select(timeout_s) if timeout_s > 0 else []
+        finally:
+            for s in self.servers:
+                s.log.set_idle(False)
+        # Without a wait, every link is read: select(0) would cost as much as reading.
+        members = [key.data for key, _ in ready] if timeout_s > 0 else self.servers
+        return [(s, inbound) for s in members for inbound in s.ep.poll(0.0)]
+
+
+def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) -> None:
+    """Fly `servers` on the wall clock until each is done (or `max_sim_s` of sim time)."""
+    active = list(servers)
+    first = active[0].core
+    period_ns = int(round(first.dt_s * 1e9))
+    if any(int(round(s.core.dt_s * 1e9)) != period_ns for s in active):
+        raise ValueError("vehicles flown by one process need one physics rate")
+    max_behind_ns = int(first.cfg.max_catchup_s * 1e9)
+    batch = BatchStep([s.core.p for s in active])
+    waiter = _Waiter(active)
+    boot_ns = time.monotonic_ns()
+    next_tick_ns = boot_ns + period_ns
+    for s in active:
+        s.boot_ns = boot_ns
+        s._hb_period_ns = int(round(1e9 / s.core.cfg.heartbeat_rate_hz))
+        s._next_hb_ns = boot_ns + s._hb_period_ns
+        s._log_clock("boot")
+        s.ep.send(s.core.beat())
+    while active:
+        now = min(s._heartbeat_if_due() for s in active)
+        wait_s = (min(next_tick_ns, *(s._next_hb_ns for s in active)) - now) / 1e9
+        for s, inbound in waiter.poll(max(0.0, wait_s)):
+            s._send(s.core.handle(s.to_vehicle_s(inbound.t_rx_ns), inbound))
+            s._heartbeat_if_due()  # a flood of requests must not delay it
+        now = time.monotonic_ns()
+        if now < next_tick_ns:
+            continue
+        if now - next_tick_ns > max_behind_ns:
+            # Too far behind: let sim time slip rather than burst (the clock mapping moves).
+            slip = now - next_tick_ns
+            next_tick_ns += slip
+            for s in active:
+                s.core.counters.overruns += 1
+                s.boot_ns += slip
+                s._log_clock("slip")
+        busy_start = time.monotonic_ns()
+        _step_all(active, batch)
+        busy_ns = (time.monotonic_ns() - busy_start) // len(active)
+        next_tick_ns += period_ns
+        ended = max_sim_s is not None and first.t_sim_s >= max_sim_s
+        for s in list(active):
+            s.core.busy_ns += busy_ns
+            if ended or s.done():
+                _finish(s)
+                active.remove(s)
+                waiter.drop(s)
+                # A smaller batch for the rest (a vehicle done early is rare: rebuild).
+                if active:
+                    batch = BatchStep([m.core.p for m in active])
+        if ended:
+            for s in active:
+                _finish(s)
+            return
+
+
+def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
+    """One physics tick of every vehicle: decide each, integrate the K in one compiled call,
+    then each one's tick (vehicle_sim/core.py `begin_step` / `finish_step`)."""
+    begun = []
+    for i, s in enumerate(servers):
+        applied, wind = s.core.begin_step()
+        begun.append((applied, wind))
+        batch.x[i] = s.core.state
+        qc, thrust = dynamics.unpack_cmd(applied)
+        batch.cmds[i, :4] = qc
+        batch.cmds[i, 4] = thrust
+        batch.winds[i] = wind
+    flown = batch.run()
+    for i, s in enumerate(servers):
+        applied, wind = begun[i]
+        out = s.core.finish_step(applied, wind, flown[i])
+        s._send(out)
+        if out.counters_due:
+            s.core.log_counters(link_counts(s.ep))
+
+
+def _finish(s: VehicleServer) -> None:
+    core = s.core
+    if core.step_index and not core.rate_due(core.step_index, core.cfg.truth_log_rate_hz):
+        # The state the run ended in (on the ground after an onboard landing, say), not
+        # the last one the truth rate happened to fall on.
+        core.log_truth(core.truth_snapshot())
+    core.log_counters(link_counts(s.ep))
+    s.log.close()
+
+
 def serve(server: Any, max_sim_s: float | None = None) -> None:
     """Run a runner (VehicleServer or LockstepVehicle) until SIGINT/SIGTERM; the log is closed
     cleanly on either. SIGUSR1: the edge is gone."""
@@ -158,7 +289,8 @@ def serve(server: Any, max_sim_s: float | None = None) -> None:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGUSR1, lambda _signum, _frame: server.edge_gone.set())
     server.run(max_sim_s=max_sim_s)
-    if server.edge_gone.is_set() and not server.core.armed and not server.stopped:
+    armed = server.armed if isinstance(server, VehicleFleet) else server.core.armed
+    if server.edge_gone.is_set() and not armed and not server.stopped:
         # `edgempc fly` waits for this line's process to end; the line says why it did.
         print(
             f"vehicle: disarmed at t={server.core.t_sim_s:.3f} s (vehicle clock) with the edge "
