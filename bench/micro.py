@@ -17,6 +17,11 @@
               prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
               with numpy bounds (numpy -> DM -> dict -> numpy on every call)
 
+  fleet step  one physics tick of 25 vehicles (vehicle_sim.batch_step, what a process flying
+              a fleet does): the compiled step mapped over the 25 vs 25 dynamics.step calls
+  fleet lin   the RTI's linearisation of 25 vehicles at N = 20: 25 calls through each one's
+              buffers (chosen) vs one call of the function mapped over the 25 (`Function.map`)
+
 Medians (p99 beside), microseconds, and the ratio alternative / chosen. The propagate and
 mpc qp rows call the two in turn, so that the machine's changes of speed fall on both.
 """
@@ -46,6 +51,7 @@ from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
 from mavlink_bridge.messages import Heartbeat
 from vehicle_sim import dynamics
+from vehicle_sim.batch_step import BatchStep
 from vehicle_sim.params import VehicleParams
 from vehicle_sim.period import PeriodIntegrator
 
@@ -163,6 +169,42 @@ def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     return _paired_times_us(buffered, plain, n // 2)
 
 
+def fleet_rows(n: int, k: int = 25) -> list[tuple]:
+    """A fleet's physics tick and its edge's linearisations, batched against one by one."""
+    params = VehicleParams()
+    batch = BatchStep([params] * k)
+    state = dynamics.hover_state(params)
+    state[dynamics.PZ] = -1.0
+    qc, thr = dynamics.unpack_cmd(((0.99, 0.05, -0.08, 0.02), 0.6))
+    batch.x[:] = state
+    batch.cmds[:] = (*qc, thr)
+
+    def python_tick():
+        for _ in range(k):
+            dynamics.step(state, (qc, thr), params, params.dt_s)
+
+    step_map, step_python = _paired_times_us(batch.run, python_tick, n)
+    rtis = [RtiHpipm(ModelParams(), MpcSettings(horizon=20)) for _ in range(k)]
+    mapped = rtis[0].qp_data.map(k)
+    w, x_ref = np.zeros((k, rtis[0].nw)), np.zeros((k, rtis[0].n * 8))
+    outs = [np.zeros((k, mapped.nnz_out(i))) for i in range(mapped.n_out())]
+    buf, evaluate = mapped.buffer()
+    buf.set_arg(0, memoryview(w))
+    buf.set_arg(1, memoryview(x_ref))
+    for i, out in enumerate(outs):
+        buf.set_res(i, memoryview(out))
+
+    def separate():
+        for r in rtis:
+            r._lin_eval()
+
+    lin_separate, lin_map = _paired_times_us(separate, evaluate, n)
+    return [
+        ("fleet step", "map", step_map, "python", step_python),
+        ("fleet lin", "separate", lin_separate, "map", lin_map),
+    ]
+
+
 def stranger_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     """A stranger's 20-byte datagram at a udpin link locked on to its peer: read and dropped
     undecoded (what the link does), against read and given to the codec (what it did before
@@ -266,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
+    rows.extend(fleet_rows(n // 4))
     drop, decode = stranger_rows(n)
     rows.append(("stranger", "dropped", drop, "decoded", decode))
 
