@@ -127,24 +127,48 @@ class EdgeNode:
 
     def run(self) -> EdgeResult:
         try:
-            self._fly()
+            self.guarded(self._fly)
+        finally:
+            self.write_result()
+        return self.result
+
+    def guarded(self, part: Callable[[], object]) -> bool:
+        """Run a part of the flight; an EdgeError ends the flight with its words as the
+        reason. False if it did."""
+        try:
+            part()
         except EdgeError as exc:
             self.result.reason = str(exc)
             self.progress(f"edge: {exc}")
-        finally:
-            self.telemetry.flush_states()
-            self.log.log(
-                "/edge/result",
-                dataclasses.asdict(self.result)
-                | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
-                | self._link_counters(),
-                publish_time_ns=self.clock(),
-            )
-        return self.result
+            return False
+        return True
+
+    def write_result(self) -> None:
+        self.telemetry.flush_states()
+        self.log.log(
+            "/edge/result",
+            dataclasses.asdict(self.result)
+            | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+            | self._link_counters(),
+            publish_time_ns=self.clock(),
+        )
 
     def _fly(self) -> None:
+        self.warm_up()
+        self.take_off()
+        if self.lockstep_delays_s is not None:
+            scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
+        else:
+            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
+        self.conclude(scheduler.run())
+
+    def warm_up(self) -> None:
         self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
         self.mpc.warmup()
+
+    def take_off(self) -> None:
+        """Connect, arm, switch to offboard, and start the mission from where the vehicle is:
+        after it the runner has its flight and a scheduler may step."""
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
         self.handshake.arm_and_offboard()
@@ -169,11 +193,9 @@ class EdgeNode:
         }
         self.telemetry.record("/edge/mission", self.telemetry.start_event, self.clock())
         self.runner.flight = Flight(mission, t0)
-        if self.lockstep_delays_s is not None:
-            scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
-        else:
-            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
-        landed = scheduler.run()
+
+    def conclude(self, landed: bool) -> None:
+        """After the scheduler: disarm once landed, and say how the flight ended."""
         if self._stop.is_set():
             self.result.reason = "stopped by signal"
             return
