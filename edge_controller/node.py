@@ -28,6 +28,7 @@ from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
+from edge_controller.state_scheduler import StateScheduler
 from edge_controller.step import ControlStep
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import MavEndpoint
@@ -45,6 +46,8 @@ class EdgeResult:
     commands_sent: int = 0
     stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
     overruns: int = 0  # periods that started late by more than one period
+    fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
+    schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None
 
@@ -149,6 +152,7 @@ class EdgeNode:
             "/edge/result",
             dataclasses.asdict(self.result)
             | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+            | {"mpc_prepared_used": self.mpc.prepared_used}
             | self._link_counters(),
             publish_time_ns=self.clock(),
         )
@@ -156,11 +160,23 @@ class EdgeNode:
     def _fly(self) -> None:
         self.warm_up()
         self.take_off()
+        self.conclude(self.scheduler().run())
+
+    @property
+    def state_schedule(self) -> bool:
+        """Real time on the state schedule (lockstep steps on each state anyway)."""
+        return self.cfg.schedule == "state" and self.lockstep_delays_s is None
+
+    def scheduler(self):
+        """The scheduler that steps this flight (after take_off)."""
+        # Lockstep steps on each state the vehicle sends whatever the schedule: the vehicle sends
+        # one per period and waits for its answer, so no state waits for a tick there.
         if self.lockstep_delays_s is not None:
-            scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
-        else:
-            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
-        self.conclude(scheduler.run())
+            self.result.schedule = "state"
+            return LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
+        kind = StateScheduler if self.state_schedule else RealtimeScheduler
+        self.result.schedule = self.cfg.schedule
+        return kind(self.runner, self.handshake, self.sync, self._stop)
 
     def warm_up(self) -> None:
         self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
@@ -171,6 +187,8 @@ class EdgeNode:
         after it the runner has its flight and a scheduler may step."""
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
+        if self.state_schedule:
+            self.handshake.request_state_stream(self.cfg.rate_hz)
         self.handshake.arm_and_offboard()
         self.progress("edge: armed; taking off")
         # Take-off from the latest full state: the mission's start and its t0.
