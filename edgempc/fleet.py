@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import math
 import signal
 import socket
@@ -37,24 +36,11 @@ from edgempc.run_settings import (
     RunSettings,
     check_flyable,
     from_args,
+    pair_settings,
     write_settings,
 )
 
 MAX_VEHICLES = 64
-
-
-def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
-    """Vehicle `sysid`'s copy of the fleet's settings: its MAVLink ids, and its seeds moved on
-    by sysid - 1 so that the fleet's wind, noise and link faults differ between vehicles."""
-    step = sysid - 1
-    return dataclasses.replace(
-        settings,
-        vehicle=dataclasses.replace(
-            settings.vehicle, system_id=sysid, seed=settings.vehicle.seed + step
-        ),
-        controller=dataclasses.replace(settings.controller, target_system=sysid),
-        link=dataclasses.replace(settings.link, seed=settings.link.seed + step),
-    )
 
 
 # ---- processes --------------------------------------------------------------------------------

@@ -219,6 +219,20 @@ def settings_of(args: argparse.Namespace) -> RunSettings:
     return read_settings(path)
 
 
+def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
+    """Vehicle `sysid`'s copy of the fleet's settings: its MAVLink ids, and its seeds moved on
+    by sysid - 1 so that the fleet's wind, noise and link faults differ between vehicles."""
+    step = sysid - 1
+    return dataclasses.replace(
+        settings,
+        vehicle=dataclasses.replace(
+            settings.vehicle, system_id=sysid, seed=settings.vehicle.seed + step
+        ),
+        controller=dataclasses.replace(settings.controller, target_system=sysid),
+        link=dataclasses.replace(settings.link, seed=settings.link.seed + step),
+    )
+
+
 # ---- the file ------------------------------------------------------------------------------
 def settings_text(settings: RunSettings) -> str:
     return dumps(to_dict(settings), indent=True) + "\n"

@@ -28,9 +28,9 @@ def run_vehicles(
     max_sim_s: float | None = None,
 ) -> int:
     """K vehicles in this process (vehicle_sim.realtime.VehicleFleet): vehicle i (1-based)
-    flies `edgempc.fleet.pair_settings(settings, i)` (system id i, its own seeds) on the i-th
+    flies `edgempc.run_settings.pair_settings(settings, i)` (system id i, its own seeds) on the i-th
     port from `connect`'s (PX4's convention), logging to OUT/vehicle_<i>/vehicle.mcap."""
-    from edgempc.fleet import pair_settings
+    from edgempc.run_settings import pair_settings
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.link import nth_connection, open_link
