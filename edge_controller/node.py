@@ -47,6 +47,8 @@ class EdgeResult:
     stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
     overruns: int = 0  # periods that started late by more than one period
     fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
+    # One edge flying K vehicles: commands sent more than a period after their state arrived.
+    deadline_misses: int = 0
     schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None

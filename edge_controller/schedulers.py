@@ -158,29 +158,49 @@ class RealtimeScheduler:
         d_down = min(s.rtt_ns for s in kept) / 2e9 if kept else 0.0
         return self.runner.control.expected_d2_s(), d_down
 
+    # A real-time scheduler is its decisions (`start`, `wake_ns`, `due`, `handle`) and a wait:
+    # `run` waits on its one vehicle's socket; edge_controller/fleet.py waits on K at once and
+    # hands each vehicle's scheduler the same calls.
+    def start(self) -> None:
+        self.next_tick = self.next_sync = self.clock()
+
+    @property
+    def wake_ns(self) -> int:
+        """When `handle` is due without a new state (the next tick)."""
+        return self.next_tick
+
+    def due(self, now: int) -> bool:
+        return now >= self.next_tick
+
     def run(self) -> bool:
-        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
-        next_tick = self.clock()
-        next_sync = next_tick
+        self.start()
         while not self.stop.is_set():
-            inbox.pump_until(next_tick, self.stop.is_set)
-            now = self.clock()
-            if now - next_tick > self.period_ns:  # we fell behind: skip, do not burst
-                result.overruns += 1
-                next_tick = now
-            next_tick += self.period_ns
-            next_sync = self._sync_if_due(now, next_sync)
-            gate = self.gate(now)
-            if gate is not None:
-                if gate == "stop":
-                    return False
-                continue
-            d2_s, d_down_s = self.expected_delays_s()
-            t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-            done = runner.run_step(inbox.measurement, t_x0, d_down_s, self.sync.to_vehicle_s)
+            self.runner.inbox.pump_until(self.next_tick, self.stop.is_set)
+            done = self.handle(self.clock())
             if done is not None:
                 return done
         return False
+
+    def handle(self, now: int) -> bool | None:
+        """The tick at `now`: step on the latest measurement unless the gate says otherwise.
+        True when landed, False to give up, None to go on."""
+        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
+        if now - self.next_tick > self.period_ns:  # we fell behind: skip, do not burst
+            result.overruns += 1
+            self.next_tick = now
+        self.next_tick += self.period_ns
+        self.next_sync = self._sync_if_due(now, self.next_sync)
+        gate = self.gate(now)
+        if gate is not None:
+            return False if gate == "stop" else None
+        d2_s, d_down_s = self.expected_delays_s()
+        t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+        return runner.run_step(inbox.measurement, t_x0, d_down_s, self.sync.to_vehicle_s)
+
+    def preparation(self):
+        """Work for the next step that can wait until no vehicle waits for its step (the tick
+        schedule prepares nothing)."""
+        return None
 
     def _sync_if_due(self, now: int, next_sync: int) -> int:
         """A TIMESYNC request when one is due; when the next one is."""

@@ -75,52 +75,91 @@ class StateScheduler(RealtimeScheduler):
     def _d1_s(self, m: Measurement) -> float:
         return self.sync.to_vehicle_s(m.t_rx_ns) - m.t_vehicle_s
 
+    def start(self) -> None:
+        self.next_sync = self.clock()
+        self.last_stamp = -1
+        self.expected_ms: int | None = None  # the stamp of the state expected next
+        self.fallback_ns = self.clock() + self.period_ns
+        self._to_prepare: tuple[int, Measurement] | None = None
+
+    @property
+    def wake_ns(self) -> int:
+        """When `handle` is due without a new state: the fallback step or a clock sync."""
+        return min(self.fallback_ns, self.next_sync)
+
+    def new_state(self) -> Measurement | None:
+        """The newest state (position and attitude of one stamp), if not yet stepped on."""
+        m = self.runner.inbox.current()
+        return m if m is not None and m.time_boot_ms > self.last_stamp else None
+
+    def due(self, now: int) -> bool:
+        return now >= self.wake_ns or self.new_state() is not None
+
     def run(self) -> bool:
-        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
-        period_ns, rate_hz = self.period_ns, self.cfg.rate_hz
-        next_sync = self.clock()
-        last_stamp = -1
-        expected_ms: int | None = None  # the stamp of the state expected next
-        fallback_ns = self.clock() + period_ns
+        self.start()
         while not self.stop.is_set():
-            m = self._wait_state(last_stamp, min(fallback_ns, next_sync))
-            now = self.clock()
-            if m is None and now < fallback_ns:
-                next_sync = self._sync_if_due(now, next_sync)
-                continue  # woken for the clock sync
-            gate = self.gate(now)
-            if gate == "stop":
-                return False
-            if m is not None:
-                last_stamp = m.time_boot_ms
-                self.recent_d1_s.append(self._d1_s(m))
-                plan = self.plan
-                if plan is None or plan.stamp_ms != last_stamp:  # not the state planned for
-                    plan = self.plan_for(last_stamp, m)
-                t_x0, d_down_s = plan.t_x0_vehicle_s, plan.d_down_s
-                expected_ms = next_stamp_ms(last_stamp, rate_hz)
-                due_ns = self.sync.to_edge_ns(expected_ms / 1000.0)
-                fallback_ns = due_ns + int(self.expected_d1_s(m) * 1e9) + self.margin_ns
-            else:
-                # No state in time: step on the latest one, its command's state predicted.
-                fallback_ns = max(fallback_ns + period_ns, now + period_ns // 2)
-                if expected_ms is not None:
-                    expected_ms = next_stamp_ms(expected_ms, rate_hz)
-                if gate is not None:
-                    continue
-                m = inbox.measurement
-                result.fallback_steps += 1
-                d2_s, d_down_s = self.expected_delays_s()
-                t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-            if gate is not None:
-                continue
-            done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s)
+            self._wait_state(self.last_stamp, self.wake_ns)
+            done = self.handle(self.clock())
             if done is not None:
                 return done
-            if expected_ms is not None:
-                self.prepare(self.plan_for(expected_ms, m))
-            next_sync = self._sync_if_due(self.clock(), next_sync)  # after the step, not before
+            prepare = self.preparation()
+            if prepare is not None:
+                prepare()
         return False
+
+    def handle(self, now: int) -> bool | None:
+        """A new state, a missing one or a clock sync at `now`: step on it, step on the
+        prediction, or send the sync. True when landed, False to give up, None to go on."""
+        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
+        period_ns, rate_hz = self.period_ns, self.cfg.rate_hz
+        m = self.new_state()
+        if m is None and now < self.fallback_ns:
+            if now >= self.next_sync:
+                self.next_sync = self._sync_if_due(now, self.next_sync)
+            return None  # woken for the clock sync (or early)
+        gate = self.gate(now)
+        if gate == "stop":
+            return False
+        if m is not None:
+            self.last_stamp = m.time_boot_ms
+            self.recent_d1_s.append(self._d1_s(m))
+            plan = self.plan
+            if plan is None or plan.stamp_ms != self.last_stamp:  # not the state planned for
+                plan = self.plan_for(self.last_stamp, m)
+            t_x0, d_down_s = plan.t_x0_vehicle_s, plan.d_down_s
+            self.expected_ms = next_stamp_ms(self.last_stamp, rate_hz)
+            due_ns = self.sync.to_edge_ns(self.expected_ms / 1000.0)
+            self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
+            self.fallback_ns = self.expected_rx_ns + self.margin_ns
+        else:
+            # No state in time: step on the latest one, its command's state predicted.
+            self.fallback_ns = max(self.fallback_ns + period_ns, now + period_ns // 2)
+            self.expected_rx_ns = self.fallback_ns - self.margin_ns
+            if self.expected_ms is not None:
+                self.expected_ms = next_stamp_ms(self.expected_ms, rate_hz)
+            if gate is not None:
+                return None
+            m = inbox.measurement
+            result.fallback_steps += 1
+            d2_s, d_down_s = self.expected_delays_s()
+            t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+        if gate is not None:
+            return None
+        done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s)
+        if done is not None:
+            return done
+        if self.expected_ms is not None:
+            self._to_prepare = (self.expected_ms, m)
+        self.next_sync = self._sync_if_due(self.clock(), self.next_sync)  # after the step
+        return None
+
+    def preparation(self):
+        """The next step's preparation (`prepare`), to be done before its state is due; the
+        single-vehicle loop does it at once, a fleet once no vehicle waits for its step."""
+        todo, self._to_prepare = self._to_prepare, None
+        if todo is None:
+            return None
+        return lambda: self.prepare(self.plan_for(*todo))
 
     def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:
         """A state newer than `last_stamp` (position and attitude of one stamp) as soon as it

@@ -198,6 +198,14 @@ def _parser() -> argparse.ArgumentParser:
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
     edge.add_argument("--peer", help="udpin: talk only to this HOST:PORT (default: first sender)")
+    edge.add_argument(
+        "--vehicles",
+        type=flag(int, check_vehicle_count),
+        default=1,
+        metavar="K",
+        help="fly K vehicles from this process: target systems 1..K on --connect's port and the "
+        "K - 1 after it; logs in OUT/vehicle_<i>",
+    )
     _add_edge_args(edge)
     edge.add_argument(
         "--out", help="folder for edge.mcap (default: no log); edge.mcap is overwritten"

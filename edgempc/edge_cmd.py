@@ -17,6 +17,11 @@ from edgempc.settings_io import as_metadata, versions
 
 def main(args: argparse.Namespace) -> int:
     settings = settings_of(args)
+    k = getattr(args, "vehicles", 1) or 1
+    if k > 1:
+        if args.peer is not None:
+            raise ConfigError("--peer names one vehicle's address: not with --vehicles")
+        return run_edges(settings, k, args.connect, args.out)
     return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
 
 
@@ -86,6 +91,76 @@ def run_edge(
         run_log.close()
     ep.close()
     return 0 if result.completed else EXIT_FLIGHT
+
+
+def run_edges(settings: RunSettings, k: int, connect: str, out: str | Path | None = None) -> int:
+    """K vehicles from this process (edge_controller.fleet.FleetEdge): vehicle i (1-based)
+    flies `pair_settings(settings, i)` (target system i, its own seeds) on the i-th port from
+    `connect`'s (PX4's multi-vehicle convention), logging to OUT/vehicle_<i>/edge.mcap, all
+    logs on one writer thread. Exit 0 when every vehicle completed its mission."""
+    from edge_controller.fleet import FleetEdge
+    from edge_controller.node import EdgeNode
+    from edgempc.run_settings import pair_settings
+    from edgempc.runs import ensure_dir
+    from mavlink_bridge.endpoint import MavEndpoint
+    from mavlink_bridge.faulty_link import FaultyLink
+    from mavlink_bridge.link import nth_connection, open_link
+    from runlog.writer import LogGroup, McapLog
+
+    if settings.lockstep.enabled:
+        raise ConfigError("--vehicles with lockstep is not supported: fly the fleet in real time")
+    group = LogGroup("edge logs")
+    nodes, buses, logs, endpoints = [], [], [], []
+    for i in range(k):
+        sysid = i + 1
+        mine = pair_settings(settings, sysid)
+        conn = nth_connection(connect, i)
+        link = open_link(conn)
+        if mine.link.enabled:
+            link = FaultyLink(link, mine.link)
+        ep = MavEndpoint(link, mine.controller.system_id, mine.controller.component_id,
+                         edge_signing(mine))  # fmt: skip
+        endpoints.append(ep)
+        metadata = edge_metadata(mine, conn, None)
+        run_log = None
+        if out:
+            folder = Path(out) / f"vehicle_{sysid}"
+            ensure_dir(folder)
+            run_log = McapLog(folder / "edge.mcap", metadata=metadata, group=group)
+            logs.append(run_log)
+        bus = _open_bus(mine)
+        buses.append(bus)
+        nodes.append(
+            EdgeNode(
+                mine.controller,
+                mine.mission,
+                ep,
+                run_log,
+                cut_s=mine.duration_cut_s,
+                bus=bus,
+                bus_metadata=metadata,
+                progress=lambda text, i=sysid: print(f"[{i}] {text}", file=sys.stderr, flush=True),
+            )  # fmt: skip
+        )
+    fleet = FleetEdge(nodes)
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        fleet.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    freeze_heap()
+    try:
+        results = fleet.run()
+    finally:
+        for bus in buses:
+            if bus is not None:
+                bus.close()
+    for log in logs:
+        log.close()
+    for ep in endpoints:
+        ep.close()
+    return 0 if all(r.completed for r in results) else EXIT_FLIGHT
 
 
 def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | None:

@@ -1,11 +1,18 @@
-"""A fleet on one edge host: K vehicles, K edge controllers, one UDP port and one sysid per pair.
+"""A fleet on one edge host: K vehicles, one UDP port and one sysid per vehicle.
 
-Each pair is exactly what `edgempc fly` starts (an `edgempc edge` and an `edgempc vehicle` child
-process over real UDP on loopback), with its own MAVLink system id: vehicle i (1-based) runs with
-`system_id = i` and its edge with `target_system = i`. The settings are resolved once; each pair
-flies its own copy of them (`pair_settings`), written into its run folder. Layout of a fleet run:
+Vehicle i (1-based) runs with `system_id = i` and its edge with `target_system = i`, on the i-th
+of K consecutive UDP ports on loopback (PX4's multi-vehicle convention). The settings are
+resolved once; each vehicle flies its own copy of them (`run_settings.pair_settings`), written
+into its run folder. Two ways to run it (`--fleet-processes`):
+- `shared` (the default): one `edgempc edge --vehicles K` process serving all K and one
+  `edgempc vehicle --vehicles K` process simulating them (edge_controller/fleet.py,
+  vehicle_sim/realtime.py VehicleFleet);
+- `pairs`: K pairs, each exactly what `edgempc fly` starts (an `edgempc edge` and an
+  `edgempc vehicle` child process).
+Layout of a fleet run:
 
     OUT/fleet.json                 the K summaries and the fleet's verdict
+    OUT/settings.json, edge.log, vehicle.log   (shared) the fleet's two processes
     OUT/vehicle_<i>/settings.json  the run's settings with system_id = target_system = i
     OUT/vehicle_<i>/{vehicle,edge}.mcap, edge.log, vehicle.log, summary.json, report.md, ...
 
@@ -41,9 +48,31 @@ from edgempc.run_settings import (
 )
 
 MAX_VEHICLES = 64
+FLEET_PROCESSES = ("shared", "pairs")
 
 
 # ---- processes --------------------------------------------------------------------------------
+def free_consecutive_udp_ports(k: int, tries: int = 50) -> list[int]:
+    """K consecutive free UDP ports on loopback (all held open together while choosing)."""
+    import random
+
+    for _ in range(tries):
+        base = random.randrange(20000, 60000 - k)
+        socks = []
+        try:
+            for port in range(base, base + k):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return list(range(base, base + k))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError(f"no {k} consecutive free UDP ports found on loopback")
+
+
 def free_udp_ports(k: int) -> list[int]:
     """K distinct free UDP ports on loopback (all held open together while choosing)."""
     socks = []
@@ -87,6 +116,7 @@ def fly_fleet(
     base_port: int = 0,
     timeout_s: float | None = None,
     quiet: bool = False,
+    processes: str = "shared",
 ) -> list[dict[str, Any]]:
     """Fly K vehicles at once from this host; the K summaries (vehicle i at index i - 1).
 
@@ -99,9 +129,16 @@ def fly_fleet(
     """
     if not 1 <= k <= MAX_VEHICLES:
         raise ValueError(f"k must be in [1, {MAX_VEHICLES}], got {k}")
+    if processes not in FLEET_PROCESSES:
+        raise ValueError(f"processes must be one of {FLEET_PROCESSES}, got {processes!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ports = [base_port + i for i in range(k)] if base_port else free_udp_ports(k)
+    if base_port:
+        ports = [base_port + i for i in range(k)]
+    elif processes == "shared":
+        ports = free_consecutive_udp_ports(k)
+    else:
+        ports = free_udp_ports(k)
     pairs = []
     for i in range(k):
         sysid = i + 1
@@ -113,8 +150,17 @@ def fly_fleet(
         pairs.append((sysid, ports[i], run_dir, edge_cmd, veh_cmd))
 
     _progress(
-        f"edgempc fleet: {k} vehicle(s) in {out}, UDP ports {', '.join(map(str, ports))}", quiet
+        f"edgempc fleet: {k} vehicle(s) in {out}, UDP ports {', '.join(map(str, ports))}, "
+        f"{'one edge and one vehicle process' if processes == 'shared' else 'a pair each'}",
+        quiet,
     )
+    if processes == "shared":
+        path = write_settings(settings, out)
+        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[0]}", out)
+        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[0]}", out)
+        edge_cmd += ["--vehicles", str(k)]
+        veh_cmd += ["--vehicles", str(k)]
+        pairs = [(0, ports[0], out, edge_cmd, veh_cmd)]  # one "pair": the two processes
     edges: list[subprocess.Popen] = []
     vehicles: list[subprocess.Popen] = []
     logs = []
@@ -158,12 +204,20 @@ def fly_fleet(
 
     from edgempc.report import write_report
 
+    if processes == "shared":  # the K run folders of the two processes
+        edge_rc = edges[0].returncode if edges else None
+        pairs = [(i + 1, ports[i], out / f"vehicle_{i + 1}", None, None) for i in range(k)]
+        edges = [edges[0]] * k if edges else []
+        if 0 in vehicle_died:
+            vehicle_died = {i + 1: vehicle_died[0] for i in range(k)}
+        del edge_rc
     summaries = []
     for (sysid, port, run_dir, _, _), e in zip(pairs, edges, strict=False):
         try:
             s = write_report(run_dir)
         except Exception as exc:  # a pair that died early has no (or a truncated) log
-            tail = (run_dir / "edge.log").read_text(errors="replace")[-1500:]
+            log_file = run_dir / "edge.log" if processes == "pairs" else out / "edge.log"
+            tail = log_file.read_text(errors="replace")[-1500:] if log_file.exists() else ""
             s = {"completed": False, "error": f"{type(exc).__name__}: {exc}", "edge_log": tail}
         s.update(vehicle=sysid, port=port, run_dir=str(run_dir), edge_rc=e.returncode)
         if sysid in vehicle_died:
@@ -173,6 +227,7 @@ def fly_fleet(
         summaries.append(s)
     fleet = {
         "vehicles": k,
+        "processes": processes,
         "mission": settings.mission.name,
         "wall_s": wall_s,
         "interrupted": interrupted,
@@ -261,14 +316,20 @@ def check_vehicle_count(k: int) -> None:
 
 
 def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
-    """Add `--vehicles K` to the `fly` parser."""
+    """Add `--vehicles K` and `--fleet-processes` to the `fly` parser."""
     p.add_argument(
         "--vehicles",
         type=flag(int, check_vehicle_count),
         default=1,
         metavar="K",
-        help="fly K vehicles at once (sysids 1..K, one edge process and UDP port each); "
-        "run folders OUT/vehicle_<i>",
+        help="fly K vehicles at once (sysids 1..K, one UDP port each); run folders OUT/vehicle_<i>",
+    )
+    p.add_argument(
+        "--fleet-processes",
+        choices=FLEET_PROCESSES,
+        default="shared",
+        help="with --vehicles: one edge and one vehicle process for all K (shared), or an edge "
+        "and a vehicle process per vehicle (pairs)",
     )
 
 
@@ -297,7 +358,10 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
         out = single.with_name(f"{single.name}_x{k}")
     prepare_run_dir(out, force=getattr(args, "force", False))  # last: it clears an old run
     try:
-        summaries = fly_fleet(k, out, settings, base_port=getattr(args, "port", 0) or 0)
+        summaries = fly_fleet(
+            k, out, settings, base_port=getattr(args, "port", 0) or 0,
+            processes=getattr(args, "fleet_processes", "shared"),
+        )  # fmt: skip
     except KeyboardInterrupt:
         return 130
     print(f"fleet: {out / 'fleet.json'}")

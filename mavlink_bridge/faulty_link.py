@@ -184,6 +184,16 @@ class FaultyLink:
                 return out
             timeout_s = remaining / NS_PER_S
 
+    @property
+    def sock(self):
+        """The socket a wait on several links selects on (the inner link's)."""
+        return self.inner.sock
+
+    def next_release_ns(self) -> int | None:
+        """When the first delayed datagram is due (CLOCK_MONOTONIC ns), None if none is held:
+        a wait on several links must wake for it, as no socket will say so."""
+        return self._held[0][0] if self._held else None
+
     def close(self) -> None:
         """Stop the downlink thread, discarding anything still held, then close the inner link."""
         with self._cond:

@@ -1,0 +1,158 @@
+"""K vehicles from one edge process: each its own EdgeNode (estimator, mission, MPC state,
+handshake, clock sync, log), all stepped by one loop.
+
+The parts of a flight that wait on one vehicle (the handshake before take-off, the settle and
+disarm after landing) run on a thread per vehicle: they sleep in their own socket. The flight
+itself is one loop on this thread: it waits on all K sockets at once (one select), hands each
+vehicle's scheduler (edge_controller/schedulers.py, state_scheduler.py) the calls its own loop
+would make, serves the vehicles whose state came in the order their states arrived (so no
+vehicle is always last), and does their preparations (the next step's linearisation) only
+while no vehicle waits for its step. A vehicle that lands, gives up or goes silent leaves the
+loop; the others fly on: one vehicle's loss, blackout or flood moves no other's step.
+
+A vehicle's command is due one period after its state arrived; a later one is a deadline miss,
+counted per vehicle (`EdgeResult.deadline_misses`), and its MPC falls back on its previous plan
+when the solve itself runs past the period, as one vehicle's edge does.
+
+Clocks: `*_ns` are this process's CLOCK_MONOTONIC.
+"""
+
+from __future__ import annotations
+
+import selectors
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+from edge_controller.node import EdgeNode, EdgeResult
+
+
+class FleetEdge:
+    def __init__(
+        self, nodes: Sequence[EdgeNode], clock: Callable[[], int] = time.monotonic_ns
+    ) -> None:
+        if not nodes:
+            raise ValueError("a fleet needs at least one vehicle")
+        if any(n.lockstep_delays_s is not None for n in nodes):
+            raise ValueError("a fleet flies in real time (lockstep pairs one edge, one vehicle)")
+        self.nodes = list(nodes)
+        self.clock = clock
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for n in self.nodes:
+            n.stop()
+
+    def run(self) -> list[EdgeResult]:
+        try:
+            for n in self.nodes:  # one after another: each takes the CPU for a while
+                n.guarded(n.warm_up)
+            flying = _in_threads(self.nodes, lambda n: n.guarded(n.take_off))
+            self._fly([n for n, ok in zip(self.nodes, flying, strict=True) if ok])
+        finally:
+            for n in self.nodes:
+                n.write_result()
+        return [n.result for n in self.nodes]
+
+    def _fly(self, nodes: list[EdgeNode]) -> None:
+        schedulers = {n: n.scheduler() for n in nodes}
+        for s in schedulers.values():
+            s.start()
+        waiter = _Waiter(nodes)
+        landings: list[threading.Thread] = []
+        # The newest preparation of each vehicle, oldest first (a newer one replaces it).
+        preparations: dict[EdgeNode, Callable[[], object]] = {}
+        active = list(nodes)
+        period_ns = {n: schedulers[n].period_ns for n in nodes}
+        while active and not self._stop.is_set():
+            now = self.clock()
+            wake = min(schedulers[n].wake_ns for n in active)
+            timeout_s = 0.0 if preparations else max(0, wake - now) / 1e9
+            waiter.wait(timeout_s, active, self.clock)
+            now = self.clock()
+            due = [n for n in active if schedulers[n].due(now)]
+            due.sort(key=lambda n: n.inbox.pos.t_rx_ns if n.inbox.pos else 0)
+            for n in due:
+                sent_before = n.result.commands_sent
+                done = schedulers[n].handle(self.clock())
+                if n.result.commands_sent > sent_before and n.inbox.pos is not None:
+                    late_ns = self.clock() - n.inbox.pos.t_rx_ns
+                    n.result.deadline_misses += late_ns > period_ns[n]
+                prepare = schedulers[n].preparation()
+                preparations.pop(n, None)
+                if prepare is not None:
+                    preparations[n] = prepare
+                if done is None:
+                    continue
+                active.remove(n)
+                waiter.drop(n)
+                preparations.pop(n, None)
+                if done:  # landed: settle and disarm on its own thread, while the rest fly
+                    t = threading.Thread(target=n.guarded, args=(lambda n=n: n.conclude(True),))
+                    t.start()
+                    landings.append(t)
+                else:
+                    n.conclude(False)
+            if not due and preparations:
+                preparations.pop(next(iter(preparations)))()
+        for n in active:  # stopped
+            n.conclude(False)
+        for t in landings:
+            t.join()
+
+
+class _Waiter:
+    """Waits for the first datagram on any of the vehicles' links, then reads each link that
+    has one (their estimators see the states at once). The logs are written while it waits."""
+
+    def __init__(self, nodes: Sequence[EdgeNode]) -> None:
+        self._selector = selectors.DefaultSelector()
+        for n in nodes:
+            sock = getattr(n.ep.link, "sock", None)
+            if sock is None:
+                raise ValueError("a fleet's edge needs UDP links to its vehicles")
+            self._selector.register(sock, selectors.EVENT_READ, n)
+        self._logs = {id(n.log): n.log for n in nodes}.values()
+
+    def drop(self, node: EdgeNode) -> None:
+        self._selector.unregister(node.ep.link.sock)
+
+    def wait(self, timeout_s: float, nodes: Sequence[EdgeNode], clock) -> None:
+        # A link holding delayed datagrams (fault injection) releases them at their time.
+        releases = [r for n in nodes if (r := _next_release_ns(n)) is not None]
+        if releases:
+            timeout_s = min(timeout_s, max(0, min(releases) - clock()) / 1e9)
+        if timeout_s > 0:
+            for log in self._logs:
+                log.set_idle(True)
+        try:
+            ready = self._selector.select(timeout_s)
+        finally:
+            if timeout_s > 0:
+                for log in self._logs:
+                    log.set_idle(False)
+        readers = {key.data for key, _ in ready}
+        readers.update(n for n in nodes if _next_release_ns(n) is not None)
+        for n in readers:
+            n.inbox.pump(0.0)
+
+
+def _next_release_ns(node: EdgeNode) -> int | None:
+    release = getattr(node.ep.link, "next_release_ns", None)
+    return release() if release is not None else None
+
+
+def _in_threads(nodes: Sequence[EdgeNode], part: Callable[[EdgeNode], bool]) -> list[bool]:
+    """`part(node)` for every node at once, each on its own thread; their results."""
+    results = [False] * len(nodes)
+
+    def run(i: int) -> None:
+        results[i] = part(nodes[i])
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(nodes))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return results
