@@ -1,18 +1,22 @@
-"""How many vehicles one edge host serves: fleets of K = 1, 2, 3... flown for real, to a miss.
+"""How many vehicles one edge host serves: fleets of growing K flown for real, to the first miss.
 
-    python -m bench.fleet [--max-k 6] [--seconds S] [--rate 50] [--horizon 20]
-                          [--mission circle] [--out DIR] [--json FILE]
+    python -m bench.fleet [--ks 1,5,10,15,20,25,30,40] [--configs 50:20,100:40]
+                          [--seconds 20] [--processes shared|pairs] [--out DIR] [--json FILE]
 
-Each K is one `edgempc.fleet.fly_fleet`: K vehicle processes and K edge processes on this host,
-each pair over its own UDP port on loopback, all in real time (take-off, hover, S seconds of the
-trajectory, land). A K *holds its deadlines* when every vehicle completed its mission and no solve
-passed its deadline (the control period: `solve_ms.misses` of every summary is 0). The sweep
-stops at the first K that does not hold and prints the largest K that did.
+Each K is one `edgempc.fleet.fly_fleet` in real time (take-off, hover, S seconds of the
+trajectory, land): by default one `edgempc edge --vehicles K` process and one `edgempc vehicle
+--vehicles K` process (`--processes pairs`: an edge and a vehicle process per vehicle, the
+baseline). Each configuration RATE:N is swept on its own, stopping at its first K that misses.
 
-Solve percentiles are over all the fleet's solves pooled (every vehicle's `/edge/command`);
-`p99/period` is that p99 over the control period. Progress goes to stderr, the table to stdout.
-Each row is one real-time flight, so it is as noisy as the host: `load before` is the 1-minute
-load average when the K started; anything else running on the machine moves the result.
+A K *holds* when every vehicle completed its mission within the core tracking bounds (max
+0.25 m, RMS 0.10 m) and no command missed its deadline: sent more than one control period after
+its state arrived (`/edge/command` t_send - t_state_rx), or fallen back because its solve ran
+past the period (`solve_ms.misses`). Per K the table shows those misses, the step latency
+(state in -> command out at the edge) pooled over the fleet and the spread of the vehicles' own
+medians (worst over best: no vehicle is always served last), L_total's p99 pooled, the worst
+vehicle's tracking, and the CPU seconds the fleet's processes used per vehicle-second flown.
+Each row is one real-time flight, as noisy as the host: `load` is the 1-minute load average
+when the K started; anything else running moves the result.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -27,94 +32,89 @@ from typing import Any
 
 import numpy as np
 
-from edgempc.fleet import all_completed, fly_fleet, markdown_table, total_misses
+from edgempc.fleet import all_completed, fly_fleet, markdown_table
+from edgempc.report import summarise
 from edgempc.run_settings import resolve
 from runlog.reader import read_log
 
-HEADER = (
-    "K",
-    "completed all",
-    "solve p50 ms",
-    "p99 ms",
-    "max ms",
-    "misses",
-    "holds",
-    "max track m",
-    "p99/period",
-    "load before",
-)
+MAX_M, RMS_M = 0.25, 0.10  # the core tracking bounds
+HEADER = ("rate", "N", "K", "completed", "misses", "step p50 ms", "p99", "max", "spread",
+          "L_total p99", "worst rms m", "worst max m", "cpu s/veh-s", "holds", "load")  # fmt: skip
 
 
-def pooled_solve_ms(summaries: list[dict[str, Any]]) -> np.ndarray:
-    """Every solve time of the fleet (ms), from each vehicle's edge log."""
-    parts = []
-    for s in summaries:
-        path = Path(s["run_dir"]) / "edge.mcap"
-        if path.exists():
-            try:
-                parts.append([c["solve_ms"] for c in read_log(path).topic("/edge/command")])
-            except Exception:  # a truncated log of a killed edge: its summary says so
-                continue
-    return np.asarray([v for p in parts for v in p], dtype=float)
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
-def fleet_row(k: int, summaries: list[dict[str, Any]], rate_hz: float, load: float) -> dict:
-    solves = pooled_solve_ms(summaries)
+def vehicle_numbers(run_dir: Path, period_ms: float) -> dict[str, Any]:
+    """One vehicle's step latencies (ms), deadline misses and L_total (ms) from its logs."""
+    out: dict[str, Any] = {"step_ms": np.array([]), "misses": 1, "L_total_ms": np.array([])}
+    try:
+        edge = read_log(run_dir / "edge.mcap")
+        _, series = summarise(run_dir)
+    except Exception:  # a vehicle that left no logs: its summary says why
+        return out
+    step = np.array(
+        [(c["t_send_ns"] - c["t_state_rx_ns"]) / 1e6 for c in edge.topic("/edge/command")
+         if c.get("t_state_rx_ns") and c.get("t_send_ns")]
+    )  # fmt: skip
+    result = (edge.topic("/edge/result") or [{}])[-1]
+    out["step_ms"] = step
+    out["misses"] = int((step > period_ms).sum()) + int(result.get("mpc_misses", 0) or 0)
+    lat = series.get("latency")
+    out["L_total_ms"] = np.asarray(lat.L_total) if lat is not None else np.array([])
+    return out
+
+
+def fleet_row(
+    rate_hz: float, horizon: int, k: int, summaries: list[dict], cpu_s: float, wall_s: float,
+    load: float,
+) -> dict[str, Any]:  # fmt: skip
     period_ms = 1000.0 / rate_hz
-    if solves.size:
-        p50, p99, mx = (float(np.median(solves)), float(np.percentile(solves, 99)), solves.max())
-    else:
-        p50 = p99 = mx = float("nan")
-    holds = sum(
-        sum(1 for t in s.get("failsafe", {}).get("transitions", []) if t.get("to") == "HOLD")
-        for s in summaries
-    )
-    track = [s.get("tracking", {}).get("max_m", float("nan")) for s in summaries]
-    misses = total_misses(summaries)
+    per = [vehicle_numbers(Path(s["run_dir"]), period_ms) for s in summaries]
+    steps = np.concatenate([p["step_ms"] for p in per]) if per else np.array([])
+    lt = np.concatenate([p["L_total_ms"] for p in per]) if per else np.array([])
+    medians = [float(np.median(p["step_ms"])) for p in per if p["step_ms"].size]
+    track = [s.get("tracking", {}) for s in summaries]
+    worst_rms = max((t.get("rms_m", np.inf) for t in track), default=np.inf)
+    worst_max = max((t.get("max_m", np.inf) for t in track), default=np.inf)
+    misses = sum(p["misses"] for p in per)
     completed = all_completed(summaries)
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return float(np.percentile(a, q)) if a.size else float("nan")
+
     return {
-        "k": k,
-        "completed_all": completed,
-        "solves": int(solves.size),
-        "p50_ms": p50,
-        "p99_ms": p99,
-        "max_ms": float(mx),
-        "misses": misses,
-        "holds": holds,
-        "max_track_m": float(np.nanmax(track)) if track and not np.all(np.isnan(track)) else None,
-        "p99_over_period": p99 / period_ms,
-        "period_ms": period_ms,
-        "loadavg_before": load,
-        "held": completed and misses == 0,
+        "rate_hz": rate_hz, "horizon": horizon, "k": k, "completed_all": completed,
+        "misses": misses, "step_p50_ms": pct(steps, 50), "step_p99_ms": pct(steps, 99),
+        "step_max_ms": float(steps.max()) if steps.size else float("nan"),
+        "spread": max(medians) / min(medians) if medians and min(medians) > 0 else float("nan"),
+        "vehicle_step_medians_ms": medians, "L_total_p99_ms": pct(lt, 99),
+        "worst_rms_m": worst_rms, "worst_max_m": worst_max,
+        "cpu_s_per_vehicle_s": cpu_s / (k * wall_s) if wall_s > 0 else float("nan"),
+        "held": completed and misses == 0 and worst_max <= MAX_M and worst_rms <= RMS_M,
+        "loadavg_before": load, "wall_s": wall_s,
         "per_vehicle": [
-            {
-                "vehicle": s.get("vehicle"),
-                "completed": s.get("completed"),
-                "reason": s.get("reason", s.get("error")),
-                "tracking": s.get("tracking"),
-                "solve_ms": s.get("solve_ms"),
-            }
+            {"vehicle": s.get("vehicle"), "completed": s.get("completed"),
+             "reason": s.get("reason", s.get("error")), "tracking": s.get("tracking")}
             for s in summaries
         ],
-    }
+    }  # fmt: skip
 
 
 def _cells(r: dict) -> list[str]:
     def f(v: Any, fmt: str) -> str:
-        return "-" if v is None or v != v else format(v, fmt)
+        return "-" if v is None or v != v or v == np.inf else format(v, fmt)
 
     return [
-        str(r["k"]),
-        "yes" if r["completed_all"] else "NO",
-        f(r["p50_ms"], ".2f"),
-        f(r["p99_ms"], ".2f"),
-        f(r["max_ms"], ".2f"),
-        str(r["misses"]),
-        str(r["holds"]),
-        f(r["max_track_m"], ".3f"),
-        f(r["p99_over_period"], ".3f"),
+        f"{r['rate_hz']:g}", str(r["horizon"]), str(r["k"]), "yes" if r["completed_all"] else "NO",
+        str(r["misses"]), f(r["step_p50_ms"], ".2f"), f(r["step_p99_ms"], ".2f"),
+        f(r["step_max_ms"], ".2f"), f(r["spread"], ".2f"), f(r["L_total_p99_ms"], ".2f"),
+        f(r["worst_rms_m"], ".3f"), f(r["worst_max_m"], ".3f"),
+        f(r["cpu_s_per_vehicle_s"], ".3f"), "yes" if r["held"] else "NO",
         f(r["loadavg_before"], ".2f"),
-    ]
+    ]  # fmt: skip
 
 
 def table(rows: list[dict]) -> str:
@@ -123,72 +123,67 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.fleet", description=__doc__.split("\n")[0])
-    ap.add_argument("--max-k", type=int, default=6)
-    ap.add_argument("--min-k", type=int, default=1)
+    ap.add_argument("--ks", default="1,5,10,15,20,25,30,40")
+    ap.add_argument("--configs", default="50:20,100:40", help="RATE_HZ:HORIZON, comma separated")
     ap.add_argument("--seconds", type=float, default=20.0, help="trajectory phase per flight")
-    ap.add_argument("--rate", type=float, default=50.0)
-    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--processes", choices=("shared", "pairs"), default="shared")
     ap.add_argument("--mission", default="circle")
     ap.add_argument("--out", default="runs/bench_fleet")
     ap.add_argument("--json", metavar="FILE")
-    ap.add_argument(
-        "--keep-going", action="store_true", help="fly every K up to --max-k, even after a miss"
-    )
+    ap.add_argument("--keep-going", action="store_true", help="fly every K, even after a miss")
     args = ap.parse_args(argv)
+    ks = [int(k) for k in args.ks.split(",")]
+    configs = [(float(c.split(":")[0]), int(c.split(":")[1])) for c in args.configs.split(",")]
     rows: list[dict] = []
-    largest = args.min_k - 1  # K held from min_k up to here
+    largest: dict[str, int | None] = {}
     t_start = time.monotonic()
-    for k in range(args.min_k, args.max_k + 1):
-        load = os.getloadavg()[0]
-        print(
-            f"[K={k}] {args.mission} {args.seconds:g} s, N={args.horizon}, {args.rate:g} Hz "
-            f"(load {load:.2f}, {time.monotonic() - t_start:.0f} s so far)",
-            file=sys.stderr,
-            flush=True,
-        )
-        summaries = fly_fleet(
-            k,
-            Path(args.out) / f"K{k}",
-            resolve(
-                mission=args.mission,
-                horizon=args.horizon,
-                rate_hz=args.rate,
-                duration_cut_s=args.seconds,
-            ),
-            timeout_s=args.seconds + 120.0,  # a hung fleet is stopped, and counts as failed
-            quiet=True,
-        )
-        row = fleet_row(k, summaries, args.rate, load)
-        rows.append(row)
-        print(table([row]).splitlines()[-1], file=sys.stderr, flush=True)
-        for v in row["per_vehicle"]:
-            if not v["completed"]:
-                print(f"  vehicle {v['vehicle']}: {v['reason']}", file=sys.stderr, flush=True)
-        if row["held"]:
-            largest = k if largest == k - 1 else largest
-        elif not args.keep_going:
-            break
+    for rate, horizon in configs:
+        best = None
+        for k in ks:
+            load = os.getloadavg()[0]
+            print(
+                f"[{rate:g} Hz N={horizon} K={k}] {args.mission} {args.seconds:g} s, "
+                f"{args.processes} processes (load {load:.2f}, {time.monotonic() - t_start:.0f} s"
+                " so far)",
+                file=sys.stderr,
+                flush=True,
+            )
+            settings = resolve(mission=args.mission, horizon=horizon, rate_hz=rate,
+                               duration_cut_s=args.seconds)  # fmt: skip
+            cpu0, t0 = _children_cpu_s(), time.monotonic()
+            summaries = fly_fleet(
+                k, Path(args.out) / f"{rate:g}hz_N{horizon}_K{k}", settings,
+                timeout_s=args.seconds + 120.0, quiet=True, processes=args.processes,
+            )  # fmt: skip
+            cpu_s, wall_s = _children_cpu_s() - cpu0, time.monotonic() - t0
+            row = fleet_row(rate, horizon, k, summaries, cpu_s, wall_s, load)
+            rows.append(row)
+            print(table([row]).splitlines()[-1], file=sys.stderr, flush=True)
+            for v in row["per_vehicle"]:
+                if not v["completed"]:
+                    print(f"  vehicle {v['vehicle']}: {v['reason']}", file=sys.stderr, flush=True)
+            if row["held"]:
+                best = k
+            elif not args.keep_going:
+                break
+        largest[f"{rate:g}Hz_N{horizon}"] = best
     print(table(rows))
-    if largest < args.min_k:
-        print(f"largest K that held its deadlines: none (K = {args.min_k} did not)")
-    else:
-        note = " (the limit is higher: raise --max-k)" if largest == args.max_k else ""
-        print(f"largest K that held its deadlines: {largest}{note}")
+    for name, best in largest.items():
+        print(f"{name}: largest K that held every deadline: {best if best else 'none'}")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
                 {
                     "rows": rows,
-                    "largest_k": largest if largest >= args.min_k else None,
-                    "rate_hz": args.rate,
-                    "horizon": args.horizon,
+                    "largest_k": largest,
                     "seconds": args.seconds,
+                    "processes": args.processes,
                     "mission": args.mission,
                     "cpus": os.cpu_count(),
                 },
                 indent=2,
                 default=float,
-            )
+            )  # fmt: skip
         )
     return 0
 

@@ -21,7 +21,7 @@ def main(args: argparse.Namespace) -> int:
     if k > 1:
         if args.peer is not None:
             raise ConfigError("--peer names one vehicle's address: not with --vehicles")
-        return run_edges(settings, k, args.connect, args.out)
+        return run_edges(settings, k, args.connect, args.out, args.settings)
     return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
 
 
@@ -93,14 +93,20 @@ def run_edge(
     return 0 if result.completed else EXIT_FLIGHT
 
 
-def run_edges(settings: RunSettings, k: int, connect: str, out: str | Path | None = None) -> int:
+def run_edges(
+    settings: RunSettings,
+    k: int,
+    connect: str,
+    out: str | Path | None = None,
+    settings_file: str | Path | None = None,
+) -> int:
     """K vehicles from this process (edge_controller.fleet.FleetEdge): vehicle i (1-based)
-    flies `pair_settings(settings, i)` (target system i, its own seeds) on the i-th port from
+    flies `run_settings.member_settings` (target system i, its own seeds) on the i-th port from
     `connect`'s (PX4's multi-vehicle convention), logging to OUT/vehicle_<i>/edge.mcap, all
     logs on one writer thread. Exit 0 when every vehicle completed its mission."""
     from edge_controller.fleet import FleetEdge
     from edge_controller.node import EdgeNode
-    from edgempc.run_settings import pair_settings
+    from edgempc.run_settings import member_settings
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faulty_link import FaultyLink
@@ -113,7 +119,7 @@ def run_edges(settings: RunSettings, k: int, connect: str, out: str | Path | Non
     nodes, buses, logs, endpoints = [], [], [], []
     for i in range(k):
         sysid = i + 1
-        mine = pair_settings(settings, sysid)
+        mine = member_settings(settings, sysid, settings_file)
         conn = nth_connection(connect, i)
         link = open_link(conn)
         if mine.link.enabled:
@@ -121,7 +127,7 @@ def run_edges(settings: RunSettings, k: int, connect: str, out: str | Path | Non
         ep = MavEndpoint(link, mine.controller.system_id, mine.controller.component_id,
                          edge_signing(mine))  # fmt: skip
         endpoints.append(ep)
-        metadata = edge_metadata(mine, conn, None)
+        metadata = edge_metadata(mine, conn, settings_file)
         run_log = None
         if out:
             folder = Path(out) / f"vehicle_{sysid}"

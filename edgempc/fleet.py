@@ -30,7 +30,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -117,13 +117,15 @@ def fly_fleet(
     timeout_s: float | None = None,
     quiet: bool = False,
     processes: str = "shared",
+    tweak: Callable[[int, RunSettings], RunSettings] | None = None,
 ) -> list[dict[str, Any]]:
     """Fly K vehicles at once from this host; the K summaries (vehicle i at index i - 1).
 
     Every summary is `edgempc.report.write_report`'s for OUT/vehicle_<i>, plus `vehicle` (the
     sysid), `port`, `run_dir` and `edge_rc`; a pair that left no logs gets
     `{"completed": False, "error": ...}`. `base_port` 0 picks free ports, else vehicle i uses
-    `base_port + i - 1`. Vehicle i flies `pair_settings(settings, i)`. Ctrl-C stops every
+    `base_port + i - 1`. Vehicle i flies `pair_settings(settings, i)`, changed by `tweak(i, it)`
+    if given (a test's fault on one vehicle), written to its run folder. Ctrl-C stops every
     child (edges first) and still reports. Writes OUT/fleet.json and prints the fleet table to
     stderr unless `quiet`.
     """
@@ -144,7 +146,8 @@ def fly_fleet(
         sysid = i + 1
         run_dir = out / f"vehicle_{sysid}"
         run_dir.mkdir(parents=True, exist_ok=True)
-        path = write_settings(pair_settings(settings, sysid), run_dir)
+        mine = pair_settings(settings, sysid)
+        path = write_settings(tweak(sysid, mine) if tweak else mine, run_dir)
         edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir)
         veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir)
         pairs.append((sysid, ports[i], run_dir, edge_cmd, veh_cmd))

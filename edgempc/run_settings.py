@@ -234,6 +234,19 @@ def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
 
 
 # ---- the file ------------------------------------------------------------------------------
+def member_settings(
+    settings: RunSettings, sysid: int, settings_file: str | Path | None = None
+) -> RunSettings:
+    """Vehicle `sysid`'s settings in a fleet flown by one process: the
+    `vehicle_<sysid>/settings.json` beside the fleet's `settings_file` when there is one (what
+    `fly --vehicles` resolved for it), else `pair_settings`."""
+    if settings_file is not None:
+        path = Path(settings_file).parent / f"vehicle_{sysid}" / SETTINGS_FILE
+        if path.exists():
+            return read_settings(path)
+    return pair_settings(settings, sysid)
+
+
 def settings_text(settings: RunSettings) -> str:
     return dumps(to_dict(settings), indent=True) + "\n"
 

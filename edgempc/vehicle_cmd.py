@@ -16,7 +16,9 @@ from edgempc.settings_io import as_metadata, versions
 def main(args: argparse.Namespace) -> int:
     k = getattr(args, "vehicles", 1) or 1
     if k > 1:
-        return run_vehicles(settings_of(args), k, args.connect, args.out, args.max_sim_s)
+        return run_vehicles(
+            settings_of(args), k, args.connect, args.out, args.max_sim_s, args.settings
+        )
     return run_vehicle(settings_of(args), args.connect, args.out, args.max_sim_s, args.settings)
 
 
@@ -26,11 +28,12 @@ def run_vehicles(
     connect: str,
     out: str | Path | None = None,
     max_sim_s: float | None = None,
+    settings_file: str | Path | None = None,
 ) -> int:
     """K vehicles in this process (vehicle_sim.realtime.VehicleFleet): vehicle i (1-based)
-    flies `edgempc.run_settings.pair_settings(settings, i)` (system id i, its own seeds) on the i-th
-    port from `connect`'s (PX4's convention), logging to OUT/vehicle_<i>/vehicle.mcap."""
-    from edgempc.run_settings import pair_settings
+    flies `run_settings.member_settings` (system id i, its own seeds) on the i-th port from
+    `connect`'s (PX4's convention), logging to OUT/vehicle_<i>/vehicle.mcap."""
+    from edgempc.run_settings import member_settings
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.link import nth_connection, open_link
@@ -42,7 +45,7 @@ def run_vehicles(
     servers = []
     for i in range(k):
         sysid = i + 1
-        mine = pair_settings(settings, sysid)
+        mine = member_settings(settings, sysid, settings_file)
         conn = nth_connection(connect, i)
         link = open_link(conn, max_batch=64)
         ep = MavEndpoint(link, sysid, mine.vehicle.component_id, vehicle_signing(mine))
@@ -50,16 +53,16 @@ def run_vehicles(
         if out:
             folder = Path(out) / f"vehicle_{sysid}"
             ensure_dir(folder)
-            metadata = vehicle_metadata(mine, conn, None)
+            metadata = vehicle_metadata(mine, conn, settings_file)
             run_log = McapLog(folder / "vehicle.mcap", metadata=metadata)
         server = VehicleServer(mine.vehicle, mine.failsafe, ep, run_log)
         servers.append(server)
+        print(
+            f"vehicle: sysid {sysid} on {conn}, local UDP port {getattr(link, 'local_port', '-')}",
+            file=sys.stderr,
+            flush=True,
+        )
     stagger_streams([s.core for s in servers])
-    print(
-        f"vehicle: {k} vehicles, sysids 1..{k} on {connect} and the {k - 1} ports after it",
-        file=sys.stderr,
-        flush=True,
-    )
     freeze_heap()
     serve(VehicleFleet(servers), max_sim_s=max_sim_s)
     for s in servers:
