@@ -36,6 +36,13 @@ class Geofence:
             -rel_ned[:, 2] < self.max_alt_m - tol_m
         )
 
+    def point_well_inside(self, rel_ned, tol_m: float = 1e-6) -> bool:
+        """`well_inside` of one point (math, not numpy: for a check on every physics step)."""
+        return (
+            math.hypot(rel_ned[0], rel_ned[1]) < self.radius_m - tol_m
+            and -rel_ned[2] < self.max_alt_m - tol_m
+        )
+
     def nearest_inside(self, rel_ned: np.ndarray, margin_m: float = HOLD_MARGIN_M) -> np.ndarray:
         """The nearest point at least `margin_m` inside the fence."""
         rel = np.array(rel_ned, dtype=float)

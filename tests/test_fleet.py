@@ -121,12 +121,12 @@ def test_a_fleet_child_flies_its_pairs_settings_file(tmp_path):
 
 
 @pytest.mark.realtime
-def test_two_vehicle_fleet_flies_with_distinct_sysids(tmp_path):
+def test_two_vehicle_fleet_of_pairs_flies_with_distinct_sysids(tmp_path):
     mission = tmp_path / "short.toml"
     mission.write_text(SHORT)
     out = tmp_path / "fleet"
     settings = resolve(mission=str(mission), horizon=20, rate_hz=50.0)
-    summaries = fly_fleet(2, out, settings, timeout_s=90, quiet=True)
+    summaries = fly_fleet(2, out, settings, timeout_s=90, quiet=True, processes="pairs")
     assert [s["vehicle"] for s in summaries] == [1, 2]
     assert len({s["port"] for s in summaries}) == 2
     sysids = set()

@@ -20,7 +20,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
+from failsafe.monitor import (
+    FailsafeConfig,
+    FailsafeState,
+    Inputs,
+    Mode,
+    Transition,
+    edge_steady,
+    evaluate,
+)
 from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
@@ -163,8 +171,30 @@ class VehicleCore(InboundHandlers):
     def begin_step(self, wind: np.ndarray | None = None) -> tuple[Cmd, np.ndarray]:
         """The first half of `step`: the onboard decisions and the step's wind (drawn now if
         not given). A runner stepping several vehicles at once integrates in between."""
-        applied = self.decide()
+        applied = (self.applied_q, self.applied_thrust) if self.steady() else self.decide()
         return applied, self.wind.step(self.dt_s) if wind is None else wind
+
+    def quiet(self) -> bool:
+        """No command just arrived, no hand-back blend and no onboard mode asked for: the
+        step-independent part of "nothing can change the vehicle's mind"."""
+        return (
+            not self.cmd_arrived
+            and self.modes.handback_start_s is None
+            and self.modes.requested in (Requested.NONE, Requested.OFFBOARD)
+        )
+
+    def steady(self) -> bool:
+        """`decide` now would change nothing and fly what it flew last: quiet, flying the
+        edge's commands in the air, inside the fence, and the failsafe would keep its state
+        (`failsafe.monitor.edge_steady`). Such a step is not decided (lockstep's compiled
+        period skips its steps by the same rule)."""
+        if self.landed or not self.armed or not self.quiet():
+            return False
+        if not edge_steady(self.fs, self.t_sim_s, self.invalid_streak, self.fs_cfg):
+            return False
+        pos = self.state[dynamics.POS]
+        rel = (pos[0] - self.home_ned[0], pos[1] - self.home_ned[1], pos[2] - self.home_ned[2])
+        return self.fs_cfg.geofence.point_well_inside(rel)
 
     def finish_step(
         self, applied: Cmd, wind: np.ndarray, flown: np.ndarray | None = None

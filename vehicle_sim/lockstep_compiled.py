@@ -10,7 +10,6 @@ import numpy as np
 from failsafe.commands import unit_quaternion
 from failsafe.monitor import Mode, edge_steady
 from vehicle_sim import dynamics
-from vehicle_sim.px4 import Requested
 
 
 class CompiledPeriods:
@@ -65,7 +64,7 @@ class CompiledPeriods:
         before = np.vstack([core.state[None, :], states[:-1]])
         inside = core.fs_cfg.geofence.well_inside(before[:, dynamics.POS] - core.home_ned).tolist()
         # Only a decided step can change these (what arrives is handled in _apply_due).
-        quiet = self._quiet()
+        quiet = core.quiet()
         emits = core.emits_due(k0 + 1, n)
         j = 0
         while j < n:
@@ -100,7 +99,7 @@ class CompiledPeriods:
                 self._send(core.emit(core.step_index))
                 self._history.append((core.t_sim_s, core.state.copy()))
                 return j + 1
-            quiet = self._quiet()
+            quiet = core.quiet()
             self._take_precomputed(states, emits, j, j + 1)
             j += 1
         return n
@@ -119,16 +118,6 @@ class CompiledPeriods:
                 self._send(core.emit(k))
             history.append((k * dt, states[j]))
         core.stand(states[b - 1], k0 + b)
-
-    def _quiet(self) -> bool:
-        """No command just arrived, no hand-back blend and no onboard mode asked for: the
-        step-independent part of "nothing can change the vehicle's mind"."""
-        core = self.core
-        return (
-            not core.cmd_arrived
-            and core.modes.handback_start_s is None
-            and core.modes.requested in (Requested.NONE, Requested.OFFBOARD)
-        )
 
     def _planned_commands(self) -> list[tuple[tuple[float, ...], float]]:
         """The command the edge is expected to fly on each step of the coming period."""

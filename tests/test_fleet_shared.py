@@ -1,0 +1,193 @@
+"""A fleet flown by two processes: one edge process serving K vehicles, one vehicle process
+simulating them. The vehicle side's batched physics against the one-vehicle step, the streams
+spread over the ticks, a fleet of 5 in real time with its per-vehicle reports, and one vehicle's
+blackout and flood moving no other vehicle's deadlines."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from edgempc.fleet import fly_fleet
+from edgempc.run_settings import resolve
+from edgempc.vehicle_cmd import stagger_streams
+from failsafe.monitor import FailsafeConfig
+from mavlink_bridge.codec import MavCodec
+from mavlink_bridge.messages import MSG_ID_LOCAL_POSITION_NED, SetAttitudeTarget
+from runlog.reader import read_log
+from tests.closed_loop_util import write_mission
+from vehicle_sim import dynamics, telemetry
+from vehicle_sim.batch_step import BatchStep
+from vehicle_sim.core import VehicleCore
+from vehicle_sim.params import VehicleParams
+from vehicle_sim.settings import VehicleConfig
+
+
+def _airborne(rng: np.random.Generator) -> np.ndarray:
+    s = dynamics.make_state()
+    s[dynamics.POS] = rng.uniform(-2, 2, 3) - np.array([0, 0, 3.0])
+    s[dynamics.VEL] = rng.uniform(-1, 1, 3)
+    q = np.array([1.0, *rng.uniform(-0.1, 0.1, 3)])
+    s[dynamics.QUAT] = q / np.linalg.norm(q)
+    return s
+
+
+def test_the_batched_step_is_the_vehicles_own_step_to_rounding():
+    rng = np.random.default_rng(4)
+    params = [VehicleParams(), dataclasses.replace(VehicleParams(), hover_thrust=0.56)]
+    params *= 3
+    batch = BatchStep(params)
+    expected = []
+    for i, p in enumerate(params):
+        s = _airborne(rng)
+        q = np.array([1.0, *rng.uniform(-0.2, 0.2, 3)])
+        cmd = dynamics.AttitudeCmd(tuple(q / np.linalg.norm(q)), float(rng.uniform(0.2, 0.9)))
+        wind = rng.uniform(-2, 2, 3)
+        qc, thrust = dynamics.unpack_cmd(cmd)
+        batch.x[i], batch.cmds[i, :4], batch.cmds[i, 4], batch.winds[i] = s, qc, thrust, wind
+        expected.append(dynamics.step(s, cmd, p, p.dt_s, wind)[0])
+    np.testing.assert_allclose(batch.run(), np.array(expected), rtol=0, atol=1e-12)
+
+
+def test_a_core_takes_a_batched_step_only_in_the_air():
+    """In the air the batched state stands; on the ground the contact rules step it."""
+    core = VehicleCore(VehicleConfig(), FailsafeConfig())
+    applied, wind = core.begin_step()
+    ground = core.state.copy()
+    nonsense = np.full_like(ground, 7.0)  # a batched row the ground step must not take
+    core.finish_step(applied, wind, nonsense)
+    assert core.state[dynamics.PZ] == 0.0 and core.landed  # resting: contact rules
+    core.state = _airborne(np.random.default_rng(1))
+    applied, wind = core.begin_step()
+    flown = core.state.copy()
+    flown[dynamics.PZ] -= 0.001
+    core.finish_step(applied, wind, flown)
+    np.testing.assert_array_equal(core.state, flown)
+    assert not core.landed
+
+
+def test_streams_of_a_fleet_are_spread_over_the_ticks():
+    cores = [VehicleCore(VehicleConfig(), FailsafeConfig()) for _ in range(25)]
+    stagger_streams(cores)
+    p = cores[0].p
+    ticks = round(p.physics_rate_hz / cores[0].stream_rate_hz(MSG_ID_LOCAL_POSITION_NED))
+    per_tick = np.zeros(ticks, dtype=int)
+    for c in cores:
+        for k in range(1, ticks + 1):
+            rate = c.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)
+            per_tick[k - 1] += telemetry.rate_due(k + c.stream_phase, rate, p.physics_rate_hz)
+    assert per_tick.sum() == 25  # each vehicle once per stream period
+    assert per_tick.max() <= -(-25 // ticks)  # as even as the ticks allow
+
+
+@pytest.fixture(scope="module")
+def short(tmp_path_factory):
+    return write_mission(
+        tmp_path_factory.mktemp("m") / "m.toml", name="fleet", kind="circle", duration_s=4.0,
+        takeoff_s=2.0, hover_s=1.0, brake_s=0.5, land_speed_mps=0.8,
+    )  # fmt: skip
+
+
+def _step_ms(run) -> np.ndarray:
+    commands = read_log(run / "edge.mcap").topic("/edge/command")
+    return np.array([(c["t_send_ns"] - c["t_state_rx_ns"]) / 1e6 for c in commands])
+
+
+@pytest.mark.realtime
+def test_a_fleet_of_five_flies_from_one_edge_and_one_vehicle_process(tmp_path, short):
+    out = tmp_path / "fleet"
+    settings = resolve(mission=short, horizon=20, rate_hz=50.0)
+    summaries = fly_fleet(5, out, settings, timeout_s=120, quiet=True)
+    fleet = json.loads((out / "fleet.json").read_text())
+    assert fleet["processes"] == "shared" and fleet["all_completed"] is True
+    # Two processes, so one log each beside the K run folders.
+    assert (out / "edge.log").exists() and (out / "vehicle.log").exists()
+    assert "--vehicles 5" in " ".join(read_log(out / "vehicle_1" / "edge.mcap").metadata["run"]
+                                      ["argv"].split())  # fmt: skip
+    for s in summaries:
+        run = out / f"vehicle_{s['vehicle']}"
+        assert s["completed"] is True, s.get("reason", s.get("error"))
+        assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10, s["tracking"]
+        assert (run / "report.md").exists() and (run / "summary.json").exists()
+        vehicle = read_log(run / "vehicle.mcap")
+        sysid = json.loads(vehicle.metadata["vehicle_config"]["json"])["system_id"]
+        assert sysid == s["vehicle"]
+        assert len(vehicle.topic("/vehicle/command")) > 100
+
+
+def _flood(port: int, stop: threading.Event) -> int:
+    """NaN attitude setpoints to the vehicle's port from a sender its policy lets command it
+    (255/190, a ground station): valid frames, invalid commands."""
+    codec = MavCodec(255, 190)
+    frame = codec.encode(SetAttitudeTarget(0, (float("nan"),) * 4, float("nan")))
+    sent = 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        while not stop.is_set():
+            sock.sendto(frame, ("127.0.0.1", port))
+            sent += 1
+            time.sleep(0.002)
+    return sent
+
+
+@pytest.mark.realtime
+@pytest.mark.timing
+def test_one_vehicles_blackout_and_flood_move_no_other_vehicles_deadline(tmp_path, short):
+    out, k, victim = tmp_path / "fleet", 10, 3
+    settings = resolve(mission=short, horizon=20, rate_hz=50.0)
+
+    def blackout(sysid, s):
+        if sysid != victim:
+            return s
+        return dataclasses.replace(s, link=dataclasses.replace(s.link, blackouts_s=((3.5, 2.0),)))
+
+    stop, sent = threading.Event(), []
+
+    def flooder():
+        log = out / "vehicle.log"
+        deadline = time.monotonic() + 60
+        port = None
+        while port is None and time.monotonic() < deadline and not stop.is_set():
+            text = log.read_text() if log.exists() else ""
+            found = re.search(rf"sysid {victim} on \S+, local UDP port (\d+)", text)
+            port = int(found.group(1)) if found else None
+            time.sleep(0.05)
+        # Wait for take-off (its run folder's log shows it), then flood for 2 s.
+        while port and not stop.wait(0.05):
+            edge_log = (out / "edge.log").read_text() if (out / "edge.log").exists() else ""
+            if f"[{victim}] edge: t=" in edge_log and "trajectory" in edge_log:
+                break
+        if port:
+            until = threading.Event()
+            threading.Timer(2.0, until.set).start()
+            sent.append(_flood(port, until))
+
+    t = threading.Thread(target=flooder)
+    t.start()
+    try:
+        summaries = fly_fleet(k, out, settings, timeout_s=150, quiet=True, tweak=blackout)
+    finally:
+        stop.set()
+        t.join()
+    assert sent and sent[0] > 200, "the flood did not run"
+    period_ms = 20.0
+    for s in summaries:
+        run = out / f"vehicle_{s['vehicle']}"
+        assert s["completed"] is True, (s["vehicle"], s.get("reason", s.get("error")))
+        modes = [tr["to"] for tr in s.get("failsafe", {}).get("transitions", [])]
+        if s["vehicle"] == victim:
+            # It held on board (or rode the blackout through) and the edge took it back.
+            assert any(m not in ("EDGE", "DISARMED", "IDLE") for m in modes), modes
+            assert "LAND" not in modes, modes
+            counters = read_log(run / "vehicle.mcap").topic("/vehicle/counters")[-1]
+            assert sum(counters["refused"].values()) > 100, counters
+            continue
+        assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10, s["tracking"]
+        step = _step_ms(run)
+        assert step.size > 300 and (step > period_ms).sum() == 0, (s["vehicle"], step.max())
