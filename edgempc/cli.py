@@ -180,7 +180,6 @@ def _parser() -> argparse.ArgumentParser:
     veh.add_argument(
         "--vehicles",
         type=flag(int, check_vehicle_count),
-        default=1,
         metavar="K",
         help="fly K vehicles in this process: sysids 1..K on --connect's port and the K - 1 "
         "after it; logs in OUT/vehicle_<i>",
@@ -201,7 +200,6 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument(
         "--vehicles",
         type=flag(int, check_vehicle_count),
-        default=1,
         metavar="K",
         help="fly K vehicles from this process: target systems 1..K on --connect's port and the "
         "K - 1 after it; logs in OUT/vehicle_<i>",

@@ -17,8 +17,8 @@ from edgempc.settings_io import as_metadata, versions
 
 def main(args: argparse.Namespace) -> int:
     settings = settings_of(args)
-    k = getattr(args, "vehicles", 1) or 1
-    if k > 1:
+    k = getattr(args, "vehicles", None)
+    if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         if args.peer is not None:
             raise ConfigError("--peer names one vehicle's address: not with --vehicles")
         return run_edges(settings, k, args.connect, args.out, args.settings)

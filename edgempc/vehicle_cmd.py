@@ -14,8 +14,8 @@ from edgempc.settings_io import as_metadata, versions
 
 
 def main(args: argparse.Namespace) -> int:
-    k = getattr(args, "vehicles", 1) or 1
-    if k > 1:
+    k = getattr(args, "vehicles", None)
+    if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         return run_vehicles(
             settings_of(args), k, args.connect, args.out, args.max_sim_s, args.settings
         )
