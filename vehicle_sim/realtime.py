@@ -239,7 +239,7 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
         for s in list(active):
             s.core.busy_ns += busy_ns
             if ended or s.done():
-                _finish(s)
+                _finish(s, len(servers))
                 active.remove(s)
                 waiter.drop(s)
                 # A smaller batch for the rest (a vehicle done early is rare: rebuild).
@@ -247,7 +247,7 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
                     batch = BatchStep([m.core.p for m in active])
         if ended:
             for s in active:
-                _finish(s)
+                _finish(s, len(servers))
             return
 
 
@@ -272,8 +272,14 @@ def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
             s.core.log_counters(link_counts(s.ep))
 
 
-def _finish(s: VehicleServer) -> None:
+def _finish(s: VehicleServer, n_vehicles: int) -> None:
     core = s.core
+    # CPU this process used so far (a fleet's: all its vehicles'), for the cost per vehicle.
+    s.log.log(
+        "/vehicle/process",
+        {"t_vehicle_s": core.t_sim_s, "cpu_s": time.process_time(), "vehicles": n_vehicles},
+        publish_time_ns=int(core.t_sim_s * 1e9),
+    )
     if core.step_index and not core.rate_due(core.step_index, core.cfg.truth_log_rate_hz):
         # The state the run ended in (on the ground after an onboard landing, say), not
         # the last one the truth rate happened to fall on.
