@@ -37,12 +37,13 @@ def run_vehicles(
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.link import nth_connection, open_link
-    from runlog.writer import McapLog
+    from runlog.writer import LogGroup, McapLog
     from vehicle_sim.realtime import VehicleFleet, VehicleServer, serve
 
     if settings.lockstep.enabled:
         raise ConfigError("--vehicles with lockstep is not supported: fly the fleet in real time")
     servers = []
+    group = LogGroup("vehicle logs")  # one writer thread for the K logs
     for i in range(k):
         sysid = i + 1
         mine = member_settings(settings, sysid, settings_file)
@@ -54,7 +55,7 @@ def run_vehicles(
             folder = Path(out) / f"vehicle_{sysid}"
             ensure_dir(folder)
             metadata = vehicle_metadata(mine, conn, settings_file)
-            run_log = McapLog(folder / "vehicle.mcap", metadata=metadata)
+            run_log = McapLog(folder / "vehicle.mcap", metadata=metadata, group=group)
         server = VehicleServer(mine.vehicle, mine.failsafe, ep, run_log)
         servers.append(server)
         print(

@@ -42,6 +42,7 @@ class BatchStep:
         self.consts = np.array([dynamics.consts(p) for p in params], dtype=float)
         assert self.consts.shape == (k, N_CONSTS)
         self.states = np.zeros((k, dynamics.STATE_DIM))
+        self.unpacked: list = [None] * k  # the command each row of `cmds` holds (the caller's)
         self._fn = fn  # the buffer refers to it: keep it alive
         self._buf, self._eval = fn.buffer()
         for i, arr in enumerate((self.x, self.cmds, self.winds, self.consts)):

@@ -184,16 +184,15 @@ class _Waiter:
         if self._selector is None:
             s = self.servers[0]
             return [(s, inbound) for inbound in s.ep.poll(timeout_s)]
-        for s in self.servers:  # the logs are written while we wait
-            s.log.set_idle(True)
+        idle = {id(s.log): s.log for s in self.servers}.values() if timeout_s > 0 else ()
+        for log in idle:  # the logs are written while we wait (one call for a group)
+            log.set_idle(True)
         try:
-            ready = self._selector.select(timeout_s) if timeout_s > 0 else []
+            ready = self._selector.select(timeout_s)
         finally:
-            for s in self.servers:
-                s.log.set_idle(False)
-        # Without a wait, every link is read: select(0) would cost as much as reading.
-        members = [key.data for key, _ in ready] if timeout_s > 0 else self.servers
-        return [(s, inbound) for s in members for inbound in s.ep.poll(0.0)]
+            for log in idle:
+                log.set_idle(False)
+        return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
 
 
 def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) -> None:
@@ -255,13 +254,16 @@ def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
     """One physics tick of every vehicle: decide each, integrate the K in one compiled call,
     then each one's tick (vehicle_sim/core.py `begin_step` / `finish_step`)."""
     begun = []
+    unpacked = batch.unpacked
     for i, s in enumerate(servers):
         applied, wind = s.core.begin_step()
         begun.append((applied, wind))
         batch.x[i] = s.core.state
-        qc, thrust = dynamics.unpack_cmd(applied)
-        batch.cmds[i, :4] = qc
-        batch.cmds[i, 4] = thrust
+        if unpacked[i] != applied:  # a steady step flies the command it flew last
+            qc, thrust = dynamics.unpack_cmd(applied)
+            batch.cmds[i, :4] = qc
+            batch.cmds[i, 4] = thrust
+            unpacked[i] = applied
         batch.winds[i] = wind
     flown = batch.run()
     for i, s in enumerate(servers):
