@@ -97,6 +97,7 @@ def resolve(
     solver: str | None = None,
     compensation: bool | None = None,
     schedule: str | None = None,
+    disturbance_model: bool | None = None,
     controller_file: str | Path | None = None,
     vehicle_file: str | Path | None = None,
     failsafe_file: str | Path | None = None,
@@ -132,7 +133,7 @@ def resolve(
         )
         return RunSettings(
             controller=controller_config(
-                controller_file, horizon, rate_hz, solver, compensation, schedule
+                controller_file, horizon, rate_hz, solver, compensation, schedule, disturbance_model
             ),
             vehicle=vehicle_config(vehicle_file, seed, sensor_noise),
             failsafe=failsafe_config(failsafe_file),
@@ -158,7 +159,8 @@ def on_off(value: str | None) -> bool | None:
 _LINK_KEYS = ("delay_ms", "jitter_ms", "loss")
 # Every flag (argparse dest) that is a setting of the run: `--settings` holds them all.
 SETTINGS_DESTS = (
-    "mission", "horizon", "rate", "solver", "compensation", "schedule", "controller_config",
+    "mission", "horizon", "rate", "solver", "compensation", "schedule", "disturbance_model",
+    "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
     "lockstep_d2_ms", "lockstep_physics", "lockstep_processes", "lockstep_rate",
@@ -185,6 +187,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         solver=get("solver"),
         compensation=on_off(get("compensation")),
         schedule=get("schedule"),
+        disturbance_model=on_off(get("disturbance_model")),
         controller_file=get("controller_config"),
         vehicle_file=get("vehicle_config"),
         failsafe_file=get("failsafe_config"),
@@ -219,7 +222,34 @@ def settings_of(args: argparse.Namespace) -> RunSettings:
     return read_settings(path)
 
 
+def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
+    """Vehicle `sysid`'s copy of the fleet's settings: its MAVLink ids, and its seeds moved on
+    by sysid - 1 so that the fleet's wind, noise and link faults differ between vehicles."""
+    step = sysid - 1
+    return dataclasses.replace(
+        settings,
+        vehicle=dataclasses.replace(
+            settings.vehicle, system_id=sysid, seed=settings.vehicle.seed + step
+        ),
+        controller=dataclasses.replace(settings.controller, target_system=sysid),
+        link=dataclasses.replace(settings.link, seed=settings.link.seed + step),
+    )
+
+
 # ---- the file ------------------------------------------------------------------------------
+def member_settings(
+    settings: RunSettings, sysid: int, settings_file: str | Path | None = None
+) -> RunSettings:
+    """Vehicle `sysid`'s settings in a fleet flown by one process: the
+    `vehicle_<sysid>/settings.json` beside the fleet's `settings_file` when there is one (what
+    `fly --vehicles` resolved for it), else `pair_settings`."""
+    if settings_file is not None:
+        path = Path(settings_file).parent / f"vehicle_{sysid}" / SETTINGS_FILE
+        if path.exists():
+            return read_settings(path)
+    return pair_settings(settings, sysid)
+
+
 def settings_text(settings: RunSettings) -> str:
     return dumps(to_dict(settings), indent=True) + "\n"
 

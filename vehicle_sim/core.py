@@ -20,7 +20,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
+from failsafe.hold_controller import HOVER_EST_EVERY, HoldParams, hover_estimate_step
+from failsafe.monitor import (
+    FailsafeConfig,
+    FailsafeState,
+    Inputs,
+    Mode,
+    Transition,
+    edge_steady,
+    evaluate,
+)
 from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
@@ -106,6 +115,10 @@ class VehicleCore(InboundHandlers):
         self.noise = SensorNoise(cfg.noise, noise_rng)
         self.state = dynamics.make_state()
         self.landed = True
+        # The vehicle's belief of its hover thrust (what its hold flies with), learnt in flight.
+        self.hover_belief = cfg.hold.hover_thrust
+        self._hold = cfg.hold
+        self._hover_sample: tuple[int, float, float] | None = None  # (k, v_down, thrust)
         self.armed = False
         self.fs = FailsafeState()
         self.counters = telemetry.VehicleCounters()
@@ -125,6 +138,10 @@ class VehicleCore(InboundHandlers):
         self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
         self.hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self.step_index = 0
+        # Telemetry streams fall due this many ticks later than on tick 0's grid: vehicles
+        # flown by one process send on different ticks, not all at once (a real fleet's
+        # clocks are not aligned either).
+        self.stream_phase = 0
         # Wall time the runner spent stepping (SYS_STATUS load): the runner's measurement.
         self.busy_ns = 0
         self._out: list[Message] = []
@@ -153,8 +170,43 @@ class VehicleCore(InboundHandlers):
         due on the new tick."""
         for t_rx_s, msg in inbound:
             self.handle_inbound(t_rx_s, msg)
-        applied = self.decide()
-        self.integrate(wind)
+        applied, wind = self.begin_step(wind)
+        return self.finish_step(applied, wind)
+
+    def begin_step(self, wind: np.ndarray | None = None) -> tuple[Cmd, np.ndarray]:
+        """The first half of `step`: the onboard decisions and the step's wind (drawn now if
+        not given). A runner stepping several vehicles at once integrates in between."""
+        applied = (self.applied_q, self.applied_thrust) if self.steady() else self.decide()
+        return applied, self.wind.step(self.dt_s) if wind is None else wind
+
+    def quiet(self) -> bool:
+        """No command just arrived, no hand-back blend and no onboard mode asked for: the
+        step-independent part of "nothing can change the vehicle's mind"."""
+        return (
+            not self.cmd_arrived
+            and self.modes.handback_start_s is None
+            and self.modes.requested in (Requested.NONE, Requested.OFFBOARD)
+        )
+
+    def steady(self) -> bool:
+        """`decide` now would change nothing and fly what it flew last: quiet, flying the
+        edge's commands in the air, inside the fence, and the failsafe would keep its state
+        (`failsafe.monitor.edge_steady`). Such a step is not decided (lockstep's compiled
+        period skips its steps by the same rule)."""
+        if self.landed or not self.armed or not self.quiet():
+            return False
+        if not edge_steady(self.fs, self.t_sim_s, self.invalid_streak, self.fs_cfg):
+            return False
+        pos = self.state[dynamics.POS]
+        rel = (pos[0] - self.home_ned[0], pos[1] - self.home_ned[1], pos[2] - self.home_ned[2])
+        return self.fs_cfg.geofence.point_well_inside(rel)
+
+    def finish_step(
+        self, applied: Cmd, wind: np.ndarray, flown: np.ndarray | None = None
+    ) -> StepOutput:
+        """The second half of `step`: the physics step (see `integrate` for `flown`), the
+        tick, and what is due on it."""
+        self.integrate(wind, flown)
         self.end_step()
         out = self.emit(self.step_index)
         out.applied = applied
@@ -177,12 +229,22 @@ class VehicleCore(InboundHandlers):
         self.applied_q, self.applied_thrust = tuple(q_cmd), float(thrust)
         return self.applied_q, self.applied_thrust
 
-    def integrate(self, wind: np.ndarray | None = None) -> None:
-        """One physics step of the applied command, with the ground contact rules."""
+    def integrate(self, wind: np.ndarray | None = None, flown: np.ndarray | None = None) -> None:
+        """One physics step of the applied command, with the ground contact rules. `flown`:
+        this step as a batched flight step computed it (vehicle_sim/batch_step.py), taken
+        when the step starts and ends in the air, where the contact rules do not apply."""
         if wind is None:
             wind = self.wind.step(self.dt_s)
+        if (
+            flown is not None
+            and self.state[dynamics.PZ] < 0.0
+            and flown[dynamics.PZ] <= 0.0
+            and np.isfinite(flown).all()
+        ):
+            self.state, self.landed = flown.copy(), False
+            return
         cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
-        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
+        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind, self.t_sim_s)
         if np.all(np.isfinite(new_state)):
             self.state, self.landed = new_state, landed
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
@@ -191,6 +253,34 @@ class VehicleCore(InboundHandlers):
     def end_step(self) -> None:
         self.step_index += 1
         self.counters.steps += 1
+        if self.step_index % HOVER_EST_EVERY == 0:
+            self.sample_hover(self.step_index, self.state, self.landed)
+
+    @property
+    def hold_params(self) -> HoldParams:
+        """The hold controller's parameters with the vehicle's own hover-thrust estimate."""
+        if self._hold.hover_thrust != self.hover_belief:
+            self._hold = dataclasses.replace(self.cfg.hold, hover_thrust=self.hover_belief)
+        return self._hold
+
+    def sample_hover(self, k: int, state: np.ndarray, landed: bool) -> None:
+        """The hover-thrust estimate's sample at tick k (every HOVER_EST_EVERY ticks, whichever
+        runner integrated them): the window since the previous one."""
+        s = state
+        v_down, thrust = float(s[dynamics.VZ]), float(s[dynamics.THRUST])
+        prev, self._hover_sample = self._hover_sample, (k, v_down, thrust)
+        if landed or prev is None or prev[0] != k - HOVER_EST_EVERY:
+            return
+        dt = HOVER_EST_EVERY * self.dt_s
+        w, x, y, z = (float(v) for v in s[dynamics.QUAT])
+        self.hover_belief = hover_estimate_step(
+            self.hover_belief,
+            0.5 * (thrust + prev[2]),
+            w * w - x * x - y * y + z * z,
+            -(v_down - prev[1]) / dt,
+            dt,
+            self.cfg.hold,
+        )
 
     def stand(self, state: np.ndarray, k: int) -> None:
         """The state after tick k as integrated elsewhere (lockstep's compiled period, which
@@ -235,6 +325,7 @@ class VehicleCore(InboundHandlers):
         return telemetry.rate_due(k, rate_hz, self.p.physics_rate_hz)
 
     def _streams_due(self, k: int) -> int | None:
+        k += self.stream_phase
         due, rate = self.rate_due, self.stream_rate_hz
         stamp = None
         if due(k, rate(MSG_ID_LOCAL_POSITION_NED)):
@@ -257,7 +348,11 @@ class VehicleCore(InboundHandlers):
     # ---- records ---------------------------------------------------------------------------
     def truth_snapshot(self) -> telemetry.TruthSnapshot:
         """What a truth record holds, taken now (it may be logged later)."""
-        return self.t_sim_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value
+        t_s = self.t_sim_s
+        return (
+            t_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value,
+            self.p.hover_thrust_at(t_s), self.hover_belief,
+        )  # fmt: skip
 
     def log_truth(self, snapshot: telemetry.TruthSnapshot) -> None:
         for topic, payload, t_ns, schema in telemetry.truth_records(snapshot):
@@ -315,7 +410,7 @@ class VehicleCore(InboundHandlers):
             self.state[dynamics.VEL],
             self.cmd_q,
             self.cmd_thrust,
-            self.cfg.hold.hover_thrust,
+            self.hover_belief,
             self.fs_cfg.fence_lookahead_s,
         )
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 from failsafe.commands import unit_quaternion
+from failsafe.hold_controller import HOVER_EST_EVERY
 from failsafe.monitor import Mode, edge_steady
 from vehicle_sim import dynamics
-from vehicle_sim.px4 import Requested
 
 
 class CompiledPeriods:
@@ -42,9 +42,10 @@ class CompiledPeriods:
         n = self.steps_per_period
         dt = core.dt_s
         j0 = 0
+        p = core.p
         for j in range(1, n + 1):  # one row per run of steps flying the same command
             if j == n or plan[j] is not plan[j0]:
-                qc, thrust = dynamics.unpack_cmd(plan[j0])
+                qc, thrust = dynamics.unpack_cmd(plan[j0], p.attitude_gain)
                 ig.cmds[j0:j] = (*qc, thrust)
                 j0 = j
         wind_model = core.wind
@@ -56,6 +57,8 @@ class CompiledPeriods:
                 wind = wind_model.step(dt)
                 self._winds_ahead.append(wind)
                 ig.winds[j] = wind
+        if p.hover_thrust_drift_per_s != 0.0:  # battery sag: each step's own thrust per command
+            ig.consts[:] = [dynamics.consts(p, (k0 + j) * dt) for j in range(n)]
         ig.x0[:] = core.state
         states = ig.run().copy()
         if not np.isfinite(states).all() or (states[:, dynamics.PZ] >= 0.0).any():
@@ -65,7 +68,7 @@ class CompiledPeriods:
         before = np.vstack([core.state[None, :], states[:-1]])
         inside = core.fs_cfg.geofence.well_inside(before[:, dynamics.POS] - core.home_ned).tolist()
         # Only a decided step can change these (what arrives is handled in _apply_due).
-        quiet = self._quiet()
+        quiet = core.quiet()
         emits = core.emits_due(k0 + 1, n)
         j = 0
         while j < n:
@@ -100,7 +103,7 @@ class CompiledPeriods:
                 self._send(core.emit(core.step_index))
                 self._history.append((core.t_sim_s, core.state.copy()))
                 return j + 1
-            quiet = self._quiet()
+            quiet = core.quiet()
             self._take_precomputed(states, emits, j, j + 1)
             j += 1
         return n
@@ -114,21 +117,13 @@ class CompiledPeriods:
         for j in range(a, b):
             winds.popleft()
             k = k0 + j + 1
+            if k % HOVER_EST_EVERY == 0:  # as end_step samples it (in the air: not landed)
+                core.sample_hover(k, states[j], False)
             if emits[j]:  # what emit reads, as it was after this step
                 core.stand(states[j], k)
                 self._send(core.emit(k))
             history.append((k * dt, states[j]))
         core.stand(states[b - 1], k0 + b)
-
-    def _quiet(self) -> bool:
-        """No command just arrived, no hand-back blend and no onboard mode asked for: the
-        step-independent part of "nothing can change the vehicle's mind"."""
-        core = self.core
-        return (
-            not core.cmd_arrived
-            and core.modes.handback_start_s is None
-            and core.modes.requested in (Requested.NONE, Requested.OFFBOARD)
-        )
 
     def _planned_commands(self) -> list[tuple[tuple[float, ...], float]]:
         """The command the edge is expected to fly on each step of the coming period."""
