@@ -51,8 +51,9 @@ def _mission_of(c: dict, segments: list) -> Any:
     shares the stamp with the first step after it), else the latest."""
     t_state_s = c["time_boot_ms"] / 1000.0
     begun = [(m, t0) for t_begin, m, t0 in reversed(segments) if t_begin <= t_state_s]
-    for mission, t0 in begun:
-        if abs(t_state_s - t0 - c["t_mission_s"]) < 1e-6:
+    t_mission_s = c.get("t_mission_s")
+    for mission, t0 in begun if t_mission_s is not None else ():
+        if abs(t_state_s - t0 - t_mission_s) < 1e-6:
             return mission
     return begun[0][0]
 
