@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from configs.loader import check_finite, check_range
-from edge_controller.model import D_NOMINAL, ND, ModelParams
+from edge_controller.model import D_NOMINAL, ND, NX, ModelParams
 
 # Where the estimate is clipped before the MPC takes it (a filter upset must not hand the MPC a
 # model that cannot fly): thrust scale, and horizontal force per mass, m/s^2.
@@ -53,10 +53,25 @@ class DisturbanceConfig:
         check_range("scale_std0", self.scale_std0, 1e-4, 1.0)
         check_range("force_std0_mps2", self.force_std0_mps2, 1e-4, 10.0, "m/s^2")
 
-    def initial(self) -> tuple[np.ndarray, np.ndarray]:
-        """(d, its covariance) before any measurement: nominal, with the prior stds."""
-        std = np.array([self.scale_std0, self.force_std0_mps2, self.force_std0_mps2])
-        return np.array(D_NOMINAL), np.diag(std**2)
+    @property
+    def psd(self) -> tuple[float, float, float]:
+        """The random walks' PSDs, in the order of d."""
+        return (self.scale_psd, self.force_psd, self.force_psd)
+
+    def seed(
+        self, z: np.ndarray, r: np.ndarray, before: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The augmented (x, P) a measurement z (covariance r) seeds: d and its covariance kept
+        from the posterior ``before`` (a re-seed after a link loss), else the prior (nominal,
+        with the prior stds)."""
+        if before is not None:
+            d, pd = before[0][NX:], before[1][NX:, NX:]
+        else:
+            std = np.array([self.scale_std0, self.force_std0_mps2, self.force_std0_mps2])
+            d, pd = np.array(D_NOMINAL), np.diag(std**2)
+        p = np.zeros((NX + ND, NX + ND))
+        p[:NX, :NX], p[NX:, NX:] = r, pd
+        return np.concatenate([z, d]), p
 
 
 def clipped(d: np.ndarray) -> np.ndarray:

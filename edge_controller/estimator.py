@@ -157,8 +157,7 @@ class DelayedStateEstimator:
             self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
             self._h, self._hx = _identity_jacobian, _identity
         else:
-            dpsd = (self._dist.scale_psd, self._dist.force_psd, self._dist.force_psd)
-            self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd, dpsd)
+            self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd, self._dist.psd)
             h = np.hstack([_EYE, np.zeros((NX, self._prop.nx - NX))])
             self._h, self._hx = (lambda _x: h), _measured
         self.nx = self._prop.nx
@@ -278,17 +277,9 @@ class DelayedStateEstimator:
         return np.array(x[:NX])
 
     def disturbance(self) -> np.ndarray:
-        """The newest posterior's disturbance estimate d = [s, f_x, f_y] (nominal [1, 0, 0]
-        without the disturbance model or before the first measurement)."""
-        if self._dist is None or not self._mt:
-            return np.array(D_NOMINAL)
-        return self._px[-1][NX:].copy()
-
-    def disturbance_std(self) -> np.ndarray:
-        """The standard deviations of ``disturbance()`` (zeros where it is not estimated)."""
-        if self._dist is None or not self._mt:
-            return np.zeros(len(D_NOMINAL))
-        return np.sqrt(np.diag(self._pp[-1])[NX:])
+        """The newest posterior's d = [s, f_x, f_y] (nominal without the model or a state)."""
+        known = self._dist is not None and self._mt
+        return self._px[-1][NX:].copy() if known else np.array(D_NOMINAL)
 
     def latest(self) -> tuple[float, np.ndarray, np.ndarray]:
         """(t_s, x, P) of the newest posterior (copies). Disabled: the raw measurement and R."""
@@ -320,13 +311,8 @@ class DelayedStateEstimator:
         before (a link loss) knew of them, or start from the prior."""
         if self._dist is None:
             return z.copy(), self._r.copy()
-        if j > 0 and self._px[j - 1] is not None:
-            d, pd = self._px[j - 1][NX:], self._pp[j - 1][NX:, NX:]
-        else:
-            d, pd = self._dist.initial()
-        p = np.zeros((self.nx, self.nx))
-        p[:NX, :NX], p[NX:, NX:] = self._r, pd
-        return np.concatenate([z, d]), p
+        known = j > 0 and self._px[j - 1] is not None
+        return self._dist.seed(z, self._r, (self._px[j - 1], self._pp[j - 1]) if known else None)
 
     def prepare(self, t_next_s: float) -> None:
         """Everything of the next fusion that its measurement does not enter, done now while

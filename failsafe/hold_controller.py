@@ -273,3 +273,24 @@ def hover_estimate_step(
     new = belief + min(1.0, dt_s / HOVER_EST_TAU_S) * (observed - belief)
     lo, hi = params.min_thrust_norm + 0.01, params.max_thrust_norm - 0.01
     return min(hi, max(lo, new))
+
+
+@dataclass
+class HoverEstimate:
+    """The vehicle's belief of its hover thrust and the last sample taken (tick k, v_down m/s,
+    delivered thrust): `sample` every HOVER_EST_EVERY physics ticks, whoever integrated them."""
+
+    belief: float
+    last: tuple[int, float, float] | None = None
+
+    def sample(
+        self, k: int, v_down_mps: float, thrust_norm: float, tilt_cos: float, landed: bool,
+        dt_step_s: float, params: HoldParams,
+    ) -> None:  # fmt: skip
+        prev, self.last = self.last, (k, v_down_mps, thrust_norm)
+        if landed or prev is None or prev[0] != k - HOVER_EST_EVERY:
+            return
+        dt = HOVER_EST_EVERY * dt_step_s
+        accel_up = -(v_down_mps - prev[1]) / dt
+        mean_thrust = 0.5 * (thrust_norm + prev[2])
+        self.belief = hover_estimate_step(self.belief, mean_thrust, tilt_cos, accel_up, dt, params)

@@ -124,7 +124,7 @@ def test_the_estimator_finds_a_thrust_scale_and_a_force():
         for _ in range(4):
             x = rk4_step_numpy_d(x, u, truth, 0.005)
     assert np.all(np.abs(est.disturbance() - truth) <= [0.01, 0.03, 0.03]), est.disturbance()
-    assert (est.disturbance_std() > 0).all()
+    assert (np.diag(est.latest()[2])[NX:] > 0).all()  # the covariance of d
     assert est.predict(12.0).shape == (NX,)
     plain = DelayedStateEstimator(MODEL, EstimatorConfig())
     assert plain.nx == NX

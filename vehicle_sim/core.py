@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from failsafe.hold_controller import HOVER_EST_EVERY, HoldParams, hover_estimate_step
+from failsafe.hold_controller import HOVER_EST_EVERY, HoldParams, HoverEstimate
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
 from failsafe.senders import SenderPolicy
 from geometry import rotation
@@ -108,9 +108,8 @@ class VehicleCore(InboundHandlers):
         self.state = dynamics.make_state()
         self.landed = True
         # The vehicle's belief of its hover thrust (what its hold flies with), learnt in flight.
-        self.hover_belief = cfg.hold.hover_thrust
+        self.hover = HoverEstimate(cfg.hold.hover_thrust)
         self._hold = cfg.hold
-        self._hover_sample: tuple[int, float, float] | None = None  # (k, v_down, thrust)
         self.armed = False
         self.fs = FailsafeState()
         self.counters = telemetry.VehicleCounters()
@@ -202,27 +201,17 @@ class VehicleCore(InboundHandlers):
     @property
     def hold_params(self) -> HoldParams:
         """The hold controller's parameters with the vehicle's own hover-thrust estimate."""
-        if self._hold.hover_thrust != self.hover_belief:
-            self._hold = dataclasses.replace(self.cfg.hold, hover_thrust=self.hover_belief)
+        if self._hold.hover_thrust != self.hover.belief:
+            self._hold = dataclasses.replace(self.cfg.hold, hover_thrust=self.hover.belief)
         return self._hold
 
-    def sample_hover(self, k: int, state: np.ndarray, landed: bool) -> None:
-        """The hover-thrust estimate's sample at tick k (every HOVER_EST_EVERY ticks, whichever
-        runner integrated them): the window since the previous one."""
-        s = state
-        v_down, thrust = float(s[dynamics.VZ]), float(s[dynamics.THRUST])
-        prev, self._hover_sample = self._hover_sample, (k, v_down, thrust)
-        if landed or prev is None or prev[0] != k - HOVER_EST_EVERY:
-            return
-        dt = HOVER_EST_EVERY * self.dt_s
+    def sample_hover(self, k: int, s: np.ndarray, landed: bool) -> None:
+        """The hover-thrust estimate's sample after tick k (state s)."""
         w, x, y, z = (float(v) for v in s[dynamics.QUAT])
-        self.hover_belief = hover_estimate_step(
-            self.hover_belief,
-            0.5 * (thrust + prev[2]),
-            w * w - x * x - y * y + z * z,
-            -(v_down - prev[1]) / dt,
-            dt,
-            self.cfg.hold,
+        tilt_cos = w * w - x * x - y * y + z * z
+        thrust = float(s[dynamics.THRUST])
+        self.hover.sample(
+            k, float(s[dynamics.VZ]), thrust, tilt_cos, landed, self.dt_s, self.cfg.hold
         )
 
     def stand(self, state: np.ndarray, k: int) -> None:
@@ -293,7 +282,7 @@ class VehicleCore(InboundHandlers):
         t_s = self.t_sim_s
         return (
             t_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value,
-            self.p.hover_thrust_at(t_s), self.hover_belief,
+            self.p.hover_thrust_at(t_s), self.hover.belief,
         )  # fmt: skip
 
     def log_truth(self, snapshot: telemetry.TruthSnapshot) -> None:
@@ -352,7 +341,7 @@ class VehicleCore(InboundHandlers):
             self.state[dynamics.VEL],
             self.cmd_q,
             self.cmd_thrust,
-            self.hover_belief,
+            self.hover.belief,
             self.fs_cfg.fence_lookahead_s,
         )
 
