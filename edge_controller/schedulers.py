@@ -4,8 +4,9 @@
 for every scheduler; a scheduler only decides when to call it and with which times:
 - `RealtimeScheduler`: one step per control period on our clock, on the latest measurement;
 - `LockstepScheduler`: one step per state the vehicle sends, the vehicle waiting for our answer,
-  and the next step's work that needs no state prepared while the vehicle computes.
-A state-triggered scheduler is the realtime one's checks with the lockstep one's trigger.
+  and the next step's work that needs no state prepared while the vehicle computes;
+- `StateScheduler` (edge_controller/state_scheduler.py): the realtime one's checks with the
+  lockstep one's trigger and preparation, and a fallback tick when a state does not come.
 Clocks: `clock()` and `*_ns` are CLOCK_MONOTONIC ns; `t_*_vehicle_s` the vehicle's clock.
 """
 
@@ -158,50 +159,86 @@ class RealtimeScheduler:
         d_down = min(s.rtt_ns for s in kept) / 2e9 if kept else 0.0
         return self.runner.control.expected_d2_s(), d_down
 
+    # A real-time scheduler is its decisions (`start`, `wake_ns`, `due`, `handle`) and a wait:
+    # `run` waits on its one vehicle's socket; edge_controller/fleet.py waits on K at once and
+    # hands each vehicle's scheduler the same calls.
+    def start(self) -> None:
+        self.next_tick = self.next_sync = self.clock()
+
+    @property
+    def wake_ns(self) -> int:
+        """When `handle` is due without a new state (the next tick)."""
+        return self.next_tick
+
+    def due(self, now: int) -> bool:
+        return now >= self.next_tick
+
     def run(self) -> bool:
-        cfg, runner, inbox, result = self.cfg, self.runner, self.runner.inbox, self.runner.result
-        next_tick = self.clock()
-        next_sync = next_tick
+        self.start()
         while not self.stop.is_set():
-            inbox.pump_until(next_tick, self.stop.is_set)
-            now = self.clock()
-            if now - next_tick > self.period_ns:  # we fell behind: skip, do not burst
-                result.overruns += 1
-                next_tick = now
-            next_tick += self.period_ns
-            if now >= next_sync:
-                runner.ep.send(self.sync.request(now))
-                next_sync = now + int(1e9 / cfg.timesync_rate_hz)
-            armed_ns, hb = self.handshake.armed_ns, inbox.heartbeat
-            hb_after_arm = armed_ns is not None and inbox.heartbeat_rx_ns > armed_ns
-            if hb_after_arm and not hb.armed:
-                # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
-                result.reason = "the vehicle disarmed (its failsafe or a ground station)"
-                return False
-            if hb_after_arm and px4_main_mode(hb.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
-                self._out_of_offboard_ns = self._out_of_offboard_ns or now
-                if now - self._out_of_offboard_ns > cfg.offboard_wait_s * 1e9:
-                    result.reason = f"the vehicle left OFFBOARD for {cfg.offboard_wait_s} s"
-                    return False
-            else:
-                self._out_of_offboard_ns = 0
-            quiet_ns = now - inbox.pos.t_rx_ns
-            self._say_quiet(quiet_ns)
-            if quiet_ns > cfg.vehicle_lost_s * 1e9:
-                result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
-                return False
-            if quiet_ns > cfg.state_timeout_s * 1e9:
-                # Flying on an old state would be worse than not flying: the vehicle holds.
-                result.stale_skips += 1
-                continue
-            if inbox.measurement is None:  # positions, but no attitude of the same stamp yet
-                continue
-            d2_s, d_down_s = self.expected_delays_s()
-            t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-            done = runner.run_step(inbox.measurement, t_x0, d_down_s, self.sync.to_vehicle_s)
+            self.runner.inbox.pump_until(self.next_tick, self.stop.is_set)
+            done = self.handle(self.clock())
             if done is not None:
                 return done
         return False
+
+    def handle(self, now: int) -> bool | None:
+        """The tick at `now`: step on the latest measurement unless the gate says otherwise.
+        True when landed, False to give up, None to go on."""
+        runner, inbox, result = self.runner, self.runner.inbox, self.runner.result
+        if now - self.next_tick > self.period_ns:  # we fell behind: skip, do not burst
+            result.overruns += 1
+            self.next_tick = now
+        self.next_tick += self.period_ns
+        self.next_sync = self._sync_if_due(now, self.next_sync)
+        gate = self.gate(now)
+        if gate is not None:
+            return False if gate == "stop" else None
+        d2_s, d_down_s = self.expected_delays_s()
+        t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
+        return runner.run_step(inbox.measurement, t_x0, d_down_s, self.sync.to_vehicle_s)
+
+    def preparation(self):
+        """Work for the next step that can wait until no vehicle waits for its step (the tick
+        schedule prepares nothing)."""
+        return None
+
+    def _sync_if_due(self, now: int, next_sync: int) -> int:
+        """A TIMESYNC request when one is due; when the next one is."""
+        if now < next_sync:
+            return next_sync
+        self.runner.ep.send(self.sync.request(now))
+        return now + int(1e9 / self.cfg.timesync_rate_hz)
+
+    def gate(self, now: int) -> str | None:
+        """Whether to step now: None (step), "skip" (not this time: no fresh state, or no
+        attitude of its stamp yet) or "stop" (give the flight up; the result says why)."""
+        cfg, inbox, result = self.cfg, self.runner.inbox, self.runner.result
+        armed_ns, hb = self.handshake.armed_ns, inbox.heartbeat
+        hb_after_arm = armed_ns is not None and inbox.heartbeat_rx_ns > armed_ns
+        if hb_after_arm and not hb.armed:
+            # The vehicle's own failsafe landed and disarmed it (or a GCS did): not ours.
+            result.reason = "the vehicle disarmed (its failsafe or a ground station)"
+            return "stop"
+        if hb_after_arm and px4_main_mode(hb.custom_mode) != PX4_MAIN_MODE_OFFBOARD:
+            self._out_of_offboard_ns = self._out_of_offboard_ns or now
+            if now - self._out_of_offboard_ns > cfg.offboard_wait_s * 1e9:
+                result.reason = f"the vehicle left OFFBOARD for {cfg.offboard_wait_s} s"
+                return "stop"
+        else:
+            self._out_of_offboard_ns = 0
+        quiet_ns = now - inbox.pos.t_rx_ns
+        self._say_quiet(quiet_ns)
+        if quiet_ns > cfg.vehicle_lost_s * 1e9:
+            result.reason = f"no state from the vehicle for {cfg.vehicle_lost_s} s"
+            return "stop"
+        if quiet_ns > cfg.state_timeout_s * 1e9:
+            # Flying on an old state would be worse than not flying: the vehicle holds.
+            result.stale_skips += 1
+            return "skip"
+        if inbox.measurement is None:  # positions, but no attitude of the same stamp yet
+            return "skip"
+        return None
 
     def _say_quiet(self, quiet_ns: int) -> None:
         """Say when the vehicle's telemetry stops (a link outage or the vehicle gone: the same

@@ -12,7 +12,7 @@ from pathlib import Path
 from configs.loader import ConfigError
 from edge_controller.missions import check_cut_s
 from edge_controller.mpc_problem import HORIZON_RANGE
-from edge_controller.settings import RATE_RANGE_HZ
+from edge_controller.settings import RATE_RANGE_HZ, SCHEDULES
 from edgempc.bus_session import BusError
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
 from edgempc.flag_types import PORT, flag, in_range
@@ -71,6 +71,13 @@ def _add_edge_args(p: argparse.ArgumentParser) -> None:
         "--compensation",
         choices=("on", "off"),
         help="delay compensation: the estimator predicts the state at the command's apply time",
+    )
+    p.add_argument(
+        "--schedule",
+        choices=SCHEDULES,
+        help="when the edge steps: on each arriving state, the vehicle asked to stream at the "
+        "control rate (state, the default), or on its own clock's tick on the latest state "
+        "(tick, the paper's loop); lockstep steps on each state either way",
     )
     p.add_argument(
         "--disturbance-model",
@@ -157,7 +164,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     fly.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
-    from edgempc.fleet import add_fleet_arguments
+    from edgempc.fleet import add_fleet_arguments, check_vehicle_count
 
     add_fleet_arguments(fly)
 
@@ -176,6 +183,13 @@ def _parser() -> argparse.ArgumentParser:
         type=flag(float, in_range("max-sim-s", 0.01, 1e6, "s")),
         help="stop after this much sim time",
     )
+    veh.add_argument(
+        "--vehicles",
+        type=flag(int, check_vehicle_count),
+        metavar="K",
+        help="fly K vehicles in this process: sysids 1..K on --connect's port and the K - 1 "
+        "after it; logs in OUT/vehicle_<i>",
+    )
     veh.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes, mode 600)")
     veh.add_argument("--sensor-noise", choices=("on", "off"), help="noise on the telemetry")
     veh.add_argument(
@@ -189,6 +203,13 @@ def _parser() -> argparse.ArgumentParser:
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
     edge.add_argument("--connect", default="udpin:0.0.0.0:14540", help="pymavlink-style connection")
     edge.add_argument("--peer", help="udpin: talk only to this HOST:PORT (default: first sender)")
+    edge.add_argument(
+        "--vehicles",
+        type=flag(int, check_vehicle_count),
+        metavar="K",
+        help="fly K vehicles from this process: target systems 1..K on --connect's port and the "
+        "K - 1 after it; logs in OUT/vehicle_<i>",
+    )
     _add_edge_args(edge)
     edge.add_argument(
         "--out", help="folder for edge.mcap (default: no log); edge.mcap is overwritten"

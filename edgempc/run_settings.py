@@ -96,6 +96,7 @@ def resolve(
     rate_hz: float | None = None,
     solver: str | None = None,
     compensation: bool | None = None,
+    schedule: str | None = None,
     disturbance_model: bool | None = None,
     controller_file: str | Path | None = None,
     vehicle_file: str | Path | None = None,
@@ -132,7 +133,7 @@ def resolve(
         )
         return RunSettings(
             controller=controller_config(
-                controller_file, horizon, rate_hz, solver, compensation, disturbance_model
+                controller_file, horizon, rate_hz, solver, compensation, schedule, disturbance_model
             ),
             vehicle=vehicle_config(vehicle_file, seed, sensor_noise),
             failsafe=failsafe_config(failsafe_file),
@@ -158,7 +159,7 @@ def on_off(value: str | None) -> bool | None:
 _LINK_KEYS = ("delay_ms", "jitter_ms", "loss")
 # Every flag (argparse dest) that is a setting of the run: `--settings` holds them all.
 SETTINGS_DESTS = (
-    "mission", "horizon", "rate", "solver", "compensation", "disturbance_model",
+    "mission", "horizon", "rate", "solver", "compensation", "schedule", "disturbance_model",
     "controller_config",
     "vehicle_config", "failsafe_config", "link_config", "blackout", "delay_spike", "seed",
     "sensor_noise", "bus_config", "bus", "vehicle_id", "signing_key", "duration", "lockstep",
@@ -185,6 +186,7 @@ def from_args(args: argparse.Namespace) -> RunSettings:
         rate_hz=rate,
         solver=get("solver"),
         compensation=on_off(get("compensation")),
+        schedule=get("schedule"),
         disturbance_model=on_off(get("disturbance_model")),
         controller_file=get("controller_config"),
         vehicle_file=get("vehicle_config"),
@@ -220,7 +222,34 @@ def settings_of(args: argparse.Namespace) -> RunSettings:
     return read_settings(path)
 
 
+def pair_settings(settings: RunSettings, sysid: int) -> RunSettings:
+    """Vehicle `sysid`'s copy of the fleet's settings: its MAVLink ids, and its seeds moved on
+    by sysid - 1 so that the fleet's wind, noise and link faults differ between vehicles."""
+    step = sysid - 1
+    return dataclasses.replace(
+        settings,
+        vehicle=dataclasses.replace(
+            settings.vehicle, system_id=sysid, seed=settings.vehicle.seed + step
+        ),
+        controller=dataclasses.replace(settings.controller, target_system=sysid),
+        link=dataclasses.replace(settings.link, seed=settings.link.seed + step),
+    )
+
+
 # ---- the file ------------------------------------------------------------------------------
+def member_settings(
+    settings: RunSettings, sysid: int, settings_file: str | Path | None = None
+) -> RunSettings:
+    """Vehicle `sysid`'s settings in a fleet flown by one process: the
+    `vehicle_<sysid>/settings.json` beside the fleet's `settings_file` when there is one (what
+    `fly --vehicles` resolved for it), else `pair_settings`."""
+    if settings_file is not None:
+        path = Path(settings_file).parent / f"vehicle_{sysid}" / SETTINGS_FILE
+        if path.exists():
+            return read_settings(path)
+    return pair_settings(settings, sysid)
+
+
 def settings_text(settings: RunSettings) -> str:
     return dumps(to_dict(settings), indent=True) + "\n"
 
@@ -252,6 +281,12 @@ def check_flyable(settings: RunSettings, failsafe_file: str | Path | None = None
     ctrl, params = settings.controller, settings.vehicle.params
     if settings.lockstep.enabled:
         from vehicle_sim.lockstep import LockstepError, check_d2_s
+
+        if ctrl.schedule != "state":
+            raise ConfigError(
+                f"--lockstep steps on each state the vehicle sends: schedule {ctrl.schedule!r} "
+                "is for real time (use --schedule state or leave it out)"
+            )
 
         per = params.physics_rate_hz / ctrl.rate_hz
         if abs(per - round(per)) > 1e-9:
