@@ -21,11 +21,23 @@ from mavlink_bridge.messages import (
     CommandLong,
     DecodeStats,
     ExtendedSysState,
+    FileTransfer,
+    GlobalPositionInt,
+    GpsRawInt,
     Heartbeat,
     HomePosition,
     Inbound,
     LocalPositionNed,
     Message,
+    MissionAck,
+    MissionClearAll,
+    MissionCount,
+    MissionCurrent,
+    MissionItem,
+    MissionItemReached,
+    MissionRequest,
+    MissionRequestList,
+    MissionSetCurrent,
     ParamRequestList,
     ParamRequestRead,
     ParamSet,
@@ -125,7 +137,8 @@ class MavCodec:
                 )
             case SysStatus():
                 return m.sys_status_encode(
-                    0, 0, 0, msg.load_permille, msg.voltage_battery_mv, -1,
+                    msg.sensors_present, msg.sensors_enabled, msg.sensors_health,
+                    msg.load_permille, msg.voltage_battery_mv, -1,
                     msg.battery_remaining_pct, msg.drop_rate_comm_centipct, msg.errors_comm,
                     0, 0, 0, 0,
                 )  # fmt: skip
@@ -160,7 +173,61 @@ class MavCodec:
             case HomePosition():
                 x, y, z = map(float, msg.pos_ned_m)
                 return m.home_position_encode(
-                    0, 0, 0, x, y, z, [float(c) for c in msg.q], 0.0, 0.0, 0.0, msg.time_usec
+                    msg.lat_e7, msg.lon_e7, msg.alt_mm, x, y, z, [float(c) for c in msg.q],
+                    0.0, 0.0, 0.0, msg.time_usec,
+                )  # fmt: skip
+            case GlobalPositionInt():
+                return m.global_position_int_encode(
+                    _clamp_u32(msg.time_boot_ms), msg.lat_e7, msg.lon_e7, msg.alt_mm,
+                    msg.relative_alt_mm, *msg.vel_ned_cmps, msg.hdg_cdeg,
+                )  # fmt: skip
+            case GpsRawInt():
+                return m.gps_raw_int_encode(
+                    msg.time_usec, msg.fix_type, msg.lat_e7, msg.lon_e7, msg.alt_mm, msg.eph_cm,
+                    msg.epv_cm, msg.vel_cmps, msg.cog_cdeg, msg.satellites_visible, 0,
+                    msg.h_acc_mm, msg.v_acc_mm,
+                )  # fmt: skip
+            case MissionRequestList():
+                return m.mission_request_list_encode(
+                    msg.target_system, msg.target_component, msg.mission_type
+                )
+            case MissionCount():
+                return m.mission_count_encode(
+                    msg.target_system, msg.target_component, msg.count, msg.mission_type
+                )
+            case MissionRequest():
+                enc = m.mission_request_int_encode if msg.as_int else m.mission_request_encode
+                return enc(msg.target_system, msg.target_component, msg.seq, msg.mission_type)
+            case MissionItem():
+                if msg.as_int:
+                    enc, x, y = m.mission_item_int_encode, int(msg.x), int(msg.y)
+                else:
+                    enc, x, y = m.mission_item_encode, float(msg.x), float(msg.y)
+                return enc(
+                    msg.target_system, msg.target_component, msg.seq, msg.frame, msg.command,
+                    msg.current, msg.autocontinue, *map(float, msg.params), x, y, float(msg.z),
+                    msg.mission_type,
+                )  # fmt: skip
+            case MissionAck():
+                return m.mission_ack_encode(
+                    msg.target_system, msg.target_component, msg.type, msg.mission_type
+                )
+            case MissionClearAll():
+                return m.mission_clear_all_encode(
+                    msg.target_system, msg.target_component, msg.mission_type
+                )
+            case MissionSetCurrent():
+                return m.mission_set_current_encode(
+                    msg.target_system, msg.target_component, msg.seq
+                )
+            case MissionCurrent():
+                return m.mission_current_encode(msg.seq, msg.total)
+            case MissionItemReached():
+                return m.mission_item_reached_encode(msg.seq)
+            case FileTransfer():
+                payload = list(msg.payload[:251]) + [0] * (251 - len(msg.payload[:251]))
+                return m.file_transfer_protocol_encode(
+                    msg.target_network, msg.target_system, msg.target_component, payload
                 )
             case ParamRequestList():
                 return m.param_request_list_encode(msg.target_system, msg.target_component)
@@ -322,8 +389,10 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
             )
         case "SYS_STATUS":
             return SysStatus(
-                m.load, m.voltage_battery, m.battery_remaining, m.drop_rate_comm, m.errors_comm
-            )
+                m.load, m.voltage_battery, m.battery_remaining, m.drop_rate_comm, m.errors_comm,
+                m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
+                m.onboard_control_sensors_health,
+            )  # fmt: skip
         case "TIMESYNC":
             return Timesync(m.tc1, m.ts1)
         case "COMMAND_LONG":
@@ -356,7 +425,54 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
                 m.capabilities, m.flight_sw_version, m.uid, m.vendor_id, m.product_id
             )
         case "HOME_POSITION":
-            return HomePosition((m.x, m.y, m.z), _tuple(m.q), m.time_usec)  # type: ignore[arg-type]
+            return HomePosition(
+                (m.x, m.y, m.z),
+                _tuple(m.q),
+                m.time_usec,
+                m.latitude,
+                m.longitude,
+                m.altitude,  # type: ignore[arg-type]
+            )
+        case "GLOBAL_POSITION_INT":
+            return GlobalPositionInt(
+                m.time_boot_ms, m.lat, m.lon, m.alt, m.relative_alt, (m.vx, m.vy, m.vz), m.hdg
+            )
+        case "GPS_RAW_INT":
+            return GpsRawInt(
+                m.time_usec, m.fix_type, m.lat, m.lon, m.alt, m.eph, m.epv, m.vel, m.cog,
+                m.satellites_visible, m.h_acc, m.v_acc,
+            )  # fmt: skip
+        case "MISSION_REQUEST_LIST":
+            return MissionRequestList(m.mission_type, m.target_system, m.target_component)
+        case "MISSION_COUNT":
+            return MissionCount(m.count, m.mission_type, m.target_system, m.target_component)
+        case "MISSION_REQUEST_INT" | "MISSION_REQUEST":
+            as_int = m.get_type() == "MISSION_REQUEST_INT"
+            return MissionRequest(
+                m.seq, m.mission_type, as_int, m.target_system, m.target_component
+            )
+        case "MISSION_ITEM_INT" | "MISSION_ITEM":
+            return MissionItem(
+                seq=m.seq, frame=m.frame, command=m.command,
+                params=(m.param1, m.param2, m.param3, m.param4), x=m.x, y=m.y, z=m.z,
+                current=m.current, autocontinue=m.autocontinue, mission_type=m.mission_type,
+                as_int=m.get_type() == "MISSION_ITEM_INT", target_system=m.target_system,
+                target_component=m.target_component,
+            )  # fmt: skip
+        case "MISSION_ACK":
+            return MissionAck(m.type, m.mission_type, m.target_system, m.target_component)
+        case "MISSION_CLEAR_ALL":
+            return MissionClearAll(m.mission_type, m.target_system, m.target_component)
+        case "MISSION_SET_CURRENT":
+            return MissionSetCurrent(m.seq, m.target_system, m.target_component)
+        case "MISSION_CURRENT":
+            return MissionCurrent(m.seq, m.total)
+        case "MISSION_ITEM_REACHED":
+            return MissionItemReached(m.seq)
+        case "FILE_TRANSFER_PROTOCOL":
+            return FileTransfer(
+                bytes(m.payload), m.target_system, m.target_component, m.target_network
+            )
         case "PARAM_REQUEST_LIST":
             return ParamRequestList(m.target_system, m.target_component)
         case "PARAM_REQUEST_READ":

@@ -37,7 +37,12 @@ def px4_main_mode(custom_mode: int) -> int:
     return (custom_mode >> 16) & 0xFF
 
 
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_DO_SET_MISSION_CURRENT = 224
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_INJECT_FAILURE = 420  # PX4 SITL: param1 FAILURE_UNIT, param2 FAILURE_TYPE
+MAV_CMD_MISSION_START = 300
 MAV_CMD_GET_HOME_POSITION = 410  # deprecated in favour of REQUEST_MESSAGE, still sent by some GCSs
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
@@ -46,8 +51,11 @@ MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 # Message ids (for SET_MESSAGE_INTERVAL / REQUEST_MESSAGE).
 MSG_ID_HEARTBEAT = 0
 MSG_ID_SYS_STATUS = 1
+MSG_ID_GPS_RAW_INT = 24
 MSG_ID_ATTITUDE = 30
 MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_GLOBAL_POSITION_INT = 33
+MSG_ID_MISSION_CURRENT = 42
 MSG_ID_ATTITUDE_TARGET = 83
 MSG_ID_AUTOPILOT_VERSION = 148
 MSG_ID_HOME_POSITION = 242
@@ -62,11 +70,57 @@ MAV_LANDED_STATE_LANDING = 4
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
+MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT = 1
 MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT = 2
+MAV_PROTOCOL_CAPABILITY_MISSION_INT = 4
+MAV_PROTOCOL_CAPABILITY_FTP = 32  # not set: FTP requests are NAKed (vehicle_sim/ftp.py)
+MAV_PROTOCOL_CAPABILITY_MISSION_FENCE = 16384
+MAV_PROTOCOL_CAPABILITY_MISSION_RALLY = 32768
 MAV_PROTOCOL_CAPABILITY_COMMAND_INT = 8
 MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET = 64
 MAV_PROTOCOL_CAPABILITY_MAVLINK2 = 8192
 MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 16  # how PX4 packs INT32 params
+# SYS_STATUS onboard_control_sensors_* bits (MAV_SYS_STATUS_SENSOR).
+SENSOR_3D_GYRO = 1
+SENSOR_3D_ACCEL = 2
+SENSOR_3D_MAG = 4
+SENSOR_ABSOLUTE_PRESSURE = 8
+SENSOR_GPS = 32
+SENSOR_ANGULAR_RATE_CONTROL = 1024
+SENSOR_ATTITUDE_STABILIZATION = 2048
+SENSOR_YAW_POSITION = 4096
+SENSOR_Z_ALTITUDE_CONTROL = 8192
+SENSOR_XY_POSITION_CONTROL = 16384
+SENSOR_MOTOR_OUTPUTS = 32768
+SENSOR_GEOFENCE = 1048576
+SENSOR_AHRS = 2097152
+SENSOR_BATTERY = 33554432
+SENSOR_PREARM_CHECK = 268435456
+
+GPS_FIX_TYPE_NO_FIX = 1
+GPS_FIX_TYPE_3D_FIX = 3
+
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_MISSION = 2
+MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+
+MAV_MISSION_TYPE_MISSION = 0
+MAV_MISSION_TYPE_FENCE = 1
+MAV_MISSION_TYPE_RALLY = 2
+MAV_MISSION_TYPE_ALL = 255
+MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_ERROR = 1
+MAV_MISSION_UNSUPPORTED_FRAME = 2
+MAV_MISSION_UNSUPPORTED = 3
+MAV_MISSION_NO_SPACE = 4
+MAV_MISSION_INVALID = 5
+MAV_MISSION_INVALID_SEQUENCE = 13
+MAV_MISSION_DENIED = 14
+MAV_MISSION_OPERATION_CANCELLED = 15
+
 # param2 of ARM_DISARM that forces a disarm in flight (MAVLink's documented magic number).
 ARM_DISARM_FORCE_MAGIC = 21196.0
 
@@ -158,11 +212,16 @@ class AttitudeTarget:
 
 @dataclass(frozen=True)
 class SysStatus:
+    """onboard_control_sensors_*: MAV_SYS_STATUS_SENSOR bit sets (vehicle_sim/health.py)."""
+
     load_permille: int = 0
     voltage_battery_mv: int = 16000
     battery_remaining_pct: int = 100
     drop_rate_comm_centipct: int = 0
     errors_comm: int = 0
+    sensors_present: int = 0
+    sensors_enabled: int = 0
+    sensors_health: int = 0
 
 
 @dataclass(frozen=True)
@@ -228,11 +287,135 @@ class AutopilotVersion:
 
 @dataclass(frozen=True)
 class HomePosition:
-    """Home in the local NED frame (the simulator has no global position: lat/lon/alt are 0)."""
+    """Home in the local NED frame and on the WGS-84 ellipsoid (lat/lon 1e-7 deg, AMSL mm)."""
 
     pos_ned_m: tuple[float, float, float]
     q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     time_usec: int = 0
+    lat_e7: int = 0
+    lon_e7: int = 0
+    alt_mm: int = 0
+
+
+@dataclass(frozen=True)
+class GlobalPositionInt:
+    """The position estimate on the globe: lat/lon in 1e-7 deg, alt AMSL and relative to home
+    in mm, NED velocity in cm/s, heading in cdeg (0..35999)."""
+
+    time_boot_ms: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    relative_alt_mm: int
+    vel_ned_cmps: tuple[int, int, int]
+    hdg_cdeg: int
+
+
+@dataclass(frozen=True)
+class GpsRawInt:
+    """The GNSS receiver's fix (time_usec: vehicle clock, us since boot)."""
+
+    time_usec: int
+    fix_type: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    eph_cm: int = 70  # HDOP * 100
+    epv_cm: int = 100
+    vel_cmps: int = 0
+    cog_cdeg: int = 0
+    satellites_visible: int = 10
+    h_acc_mm: int = 500
+    v_acc_mm: int = 800
+
+
+@dataclass(frozen=True)
+class MissionRequestList:
+    mission_type: int = 0
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class MissionCount:
+    count: int
+    mission_type: int = 0
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True)
+class MissionRequest:
+    """MISSION_REQUEST_INT (as_int) or the deprecated float MISSION_REQUEST."""
+
+    seq: int
+    mission_type: int = 0
+    as_int: bool = True
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """MISSION_ITEM_INT (as_int: x/y are lat/lon * 1e7 in a *_INT frame) or the float
+    MISSION_ITEM (x/y degrees). The mission store keeps the INT form."""
+
+    seq: int
+    frame: int
+    command: int
+    params: tuple[float, float, float, float] = (0.0,) * 4
+    x: float = 0
+    y: float = 0
+    z: float = 0.0
+    current: int = 0
+    autocontinue: int = 1
+    mission_type: int = 0
+    as_int: bool = True
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True)
+class MissionAck:
+    type: int  # MAV_MISSION_RESULT
+    mission_type: int = 0
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True)
+class MissionClearAll:
+    mission_type: int = 0
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class MissionSetCurrent:
+    seq: int
+    target_system: int = 1
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class MissionCurrent:
+    seq: int
+    total: int = 0
+
+
+@dataclass(frozen=True)
+class MissionItemReached:
+    seq: int
+
+
+@dataclass(frozen=True)
+class FileTransfer:
+    """FILE_TRANSFER_PROTOCOL: a MAVLink FTP packet (its 251-byte payload)."""
+
+    payload: bytes
+    target_system: int = 0
+    target_component: int = 0
+    target_network: int = 0
 
 
 @dataclass(frozen=True)
@@ -289,6 +472,18 @@ Message = (
     | ExtendedSysState
     | AutopilotVersion
     | HomePosition
+    | GlobalPositionInt
+    | GpsRawInt
+    | MissionRequestList
+    | MissionCount
+    | MissionRequest
+    | MissionItem
+    | MissionAck
+    | MissionClearAll
+    | MissionSetCurrent
+    | MissionCurrent
+    | MissionItemReached
+    | FileTransfer
     | ParamRequestList
     | ParamRequestRead
     | ParamSet

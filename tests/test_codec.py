@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mavlink_bridge import messages as mm
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.messages import (
     Attitude,
@@ -44,6 +45,22 @@ def roundtrip(msg, sender=(255, 191), receiver=(1, 1)):
         SetAttitudeTarget(4321, (1.0, 0.0, 0.0, 0.0), 0.5),
         AttitudeTarget(7, (0.5, 0.5, 0.5, 0.5), 0.25),
         SysStatus(load_permille=250, errors_comm=3),
+        SysStatus(sensors_present=0x1020FC2F, sensors_enabled=0x1020002F, sensors_health=7),
+        mm.GlobalPositionInt(10, 473977420, 85455940, 490000, 2000, (10, -20, 5), 35999),
+        mm.GpsRawInt(1_000_000, 3, 473977420, 85455940, 488000, 70, 100, 120, 9000, 10),
+        mm.HomePosition((0.0, 1.5, -0.5), time_usec=9, lat_e7=1, lon_e7=-2, alt_mm=488000),
+        mm.MissionRequestList(mission_type=1),
+        mm.MissionCount(4, 0, 245, 190),
+        mm.MissionRequest(2, 0, as_int=True, target_system=245, target_component=190),
+        mm.MissionRequest(0, 2, as_int=False, target_system=255, target_component=230),
+        mm.MissionItem(1, 6, 16, (0.0, 0.5, 0.0, 0.0), 473977420, 85455940, 2.5, as_int=True),
+        mm.MissionItem(0, 3, 16, (0.0,) * 4, 47.25, 8.5, 2.0, current=1, as_int=False),
+        mm.MissionAck(0, 0, 245, 190),
+        mm.MissionClearAll(255),
+        mm.MissionSetCurrent(3),
+        mm.MissionCurrent(2, 4),
+        mm.MissionItemReached(1),
+        mm.FileTransfer(bytes([1, 0, 0, 0]) + bytes(247), 1, 1),
         Timesync(0, 123456789012345),
         CommandLong(400, (1.0, 0, 0, 0, 0, 0, 0)),
         CommandAck(400, 0, 255, 191),

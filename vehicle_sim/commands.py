@@ -52,6 +52,7 @@ NAMES = {
     mm.MAV_CMD_NAV_TAKEOFF: "NAV_TAKEOFF",
     mm.MAV_CMD_NAV_LAND: "NAV_LAND",
     mm.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
+    mm.MAV_CMD_INJECT_FAILURE: "INJECT_FAILURE",
 }
 
 
@@ -68,6 +69,7 @@ class CommandTarget(Protocol):
     def land(self) -> Outcome: ...
     def offboard(self) -> Outcome: ...
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome: ...
+    def inject_failure(self, unit: float, kind: float) -> Outcome: ...
     def autopilot_version(self) -> Message: ...
     def home_position(self) -> Message: ...
     def heartbeat(self) -> Message: ...
@@ -102,6 +104,8 @@ def handle(
             return v.land()
         case mm.MAV_CMD_SET_MESSAGE_INTERVAL:
             return v.set_message_interval(params[0], params[1])
+        case mm.MAV_CMD_INJECT_FAILURE:
+            return v.inject_failure(params[0], params[1])
         case mm.MAV_CMD_REQUEST_MESSAGE:
             return _request_message(v, params[0])
         case mm.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:

@@ -25,10 +25,10 @@ from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
-    MSG_ID_ATTITUDE_TARGET,
-    MSG_ID_EXTENDED_SYS_STATE,
+    MSG_ID_GLOBAL_POSITION_INT,
+    MSG_ID_GPS_RAW_INT,
+    MSG_ID_HOME_POSITION,
     MSG_ID_LOCAL_POSITION_NED,
-    MSG_ID_SYS_STATUS,
     Attitude,
     AutopilotVersion,
     Heartbeat,
@@ -38,8 +38,8 @@ from mavlink_bridge.messages import (
     Message,
     StatusText,
 )
-from vehicle_sim import dynamics, modes, px4, telemetry
-from vehicle_sim.commands import Outcome
+from vehicle_sim import dynamics, geodetic, health, modes, px4, streams, telemetry
+from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.disturbances import SensorNoise, WindModel
 from vehicle_sim.inbound import InboundHandlers
 from vehicle_sim.modes import Cmd, OnboardModes
@@ -116,6 +116,12 @@ class VehicleCore(InboundHandlers):
         self.applied_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
         self.applied_thrust = 0.0
         self.home_ned = np.zeros(3)  # where the vehicle was armed: the geofence's centre
+        # The local NED origin on the globe (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION).
+        self.origin: geodetic.Origin = (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
+        self.failed_sensors: set[str] = set(cfg.failed_sensors)  # vehicle_sim/health.py
+        # The last estimate sent (noisy p, v, q): the global streams report the same estimate
+        # (and draw no noise of their own, so they shift no other stream's draws).
+        self.last_estimate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.senders = SenderPolicy(cfg.command_senders, signing=signing)
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.modes = OnboardModes()
@@ -206,7 +212,7 @@ class VehicleCore(InboundHandlers):
         if self.emission.heartbeat:
             rates.insert(1, self.cfg.heartbeat_rate_hz)
         if self.emission.streams:
-            rates += [self.stream_rate_hz(m) for m in telemetry.STREAMS]
+            rates += [self.stream_rate_hz(m) for m in streams.STREAMS]
         return rates
 
     def emits_due(self, k_first: int, n: int) -> list[bool]:
@@ -241,6 +247,7 @@ class VehicleCore(InboundHandlers):
             # Position and attitude of one tick share one noise draw when both are due.
             s = self.state
             p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+            self.last_estimate = (p, v, q)
             stamp = int(round(self.t_sim_s * 1000))
             self._out.append(LocalPositionNed(stamp, tuple(p), tuple(v)))
             if due(k, rate(MSG_ID_ATTITUDE)):
@@ -249,9 +256,9 @@ class VehicleCore(InboundHandlers):
             self.counters.telemetry_sent += 1
         elif due(k, rate(MSG_ID_ATTITUDE)):
             self._out.append(self.stream_message(MSG_ID_ATTITUDE))
-        for msg_id in (MSG_ID_ATTITUDE_TARGET, MSG_ID_SYS_STATUS, MSG_ID_EXTENDED_SYS_STATE):
-            if due(k, rate(msg_id)):
-                self._out.append(self.stream_message(msg_id))
+        for msg_id in streams.OTHER_STREAMS:
+            if due(k, rate(msg_id)) and (msg := self.stream_message(msg_id)) is not None:
+                self._out.append(msg)
         return stamp
 
     # ---- records ---------------------------------------------------------------------------
@@ -272,11 +279,44 @@ class VehicleCore(InboundHandlers):
 
     # ---- what the vehicle says it is -------------------------------------------------------
     def stream_rate_hz(self, msg_id: int) -> float:
-        return telemetry.stream_rate_hz(self.cfg, self.stream_rate_override, msg_id)
+        return streams.stream_rate_hz(self.cfg, self.stream_rate_override, msg_id)
 
     def stream_message(self, msg_id: int) -> Message | None:
         """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
+        if msg_id == MSG_ID_HOME_POSITION:
+            return self.home_position()
+        if msg_id in (MSG_ID_GLOBAL_POSITION_INT, MSG_ID_GPS_RAW_INT):
+            return self._global_message(msg_id)
         return telemetry.stream_message(self, msg_id)
+
+    def _global_message(self, msg_id: int) -> Message | None:
+        s = self.state
+        p, v, q = self.last_estimate or (s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+        gps_ok = "gps" not in self.failed_sensors
+        if msg_id == MSG_ID_GPS_RAW_INT:  # the receiver sees the true position
+            t_us = int(round(self.t_sim_s * 1e6))
+            return geodetic.gps_raw(t_us, s[dynamics.POS], s[dynamics.VEL], self.origin, gps_ok)
+        if not gps_ok:  # no global position estimate without GPS
+            return None
+        t_ms, yaw = int(round(self.t_sim_s * 1000)), rotation.quat_to_euler(q)[2]
+        return geodetic.global_position(t_ms, p, v, yaw, self.home_ned, self.origin)
+
+    def outside_geofence(self) -> bool:
+        return self._outside_geofence()
+
+    def inject_failure(self, unit: float, kind: float) -> Outcome:
+        """MAV_CMD_INJECT_FAILURE (PX4 SITL's): a sensor off (FAILURE_TYPE_OFF) or back (OK)."""
+        name = health.FAILURE_UNITS.get(int(unit)) if unit == unit else None
+        if name is None:
+            return denied(f"inject failure: unit {unit} not simulated")
+        if kind == health.FAILURE_TYPE_OFF:
+            self.failed_sensors.add(name)
+        elif kind == health.FAILURE_TYPE_OK:
+            self.failed_sensors.discard(name)
+        else:
+            return denied(f"inject failure: type {kind} not simulated")
+        self.status(f"{name} {'failed' if name in self.failed_sensors else 'restored'}")
+        return accepted()
 
     def flight_mode(self) -> int:
         """PX4 custom_mode of what is flown now."""
@@ -297,7 +337,7 @@ class VehicleCore(InboundHandlers):
         return telemetry.autopilot_version(self.cfg.system_id)
 
     def home_position(self) -> HomePosition:
-        return telemetry.home_position(self.home_ned, self.t_sim_s)
+        return geodetic.home_position(self.home_ned, self.origin, int(round(self.t_sim_s * 1e6)))
 
     def status(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
         log.info("t=%.3f s %s", self.t_sim_s, text)
@@ -381,6 +421,6 @@ class VehicleCore(InboundHandlers):
         return modes.offboard(self)
 
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
-        return telemetry.set_message_interval(
+        return streams.set_message_interval(
             self.stream_rate_override, msg_id, interval_us, self.p.physics_rate_hz
         )

@@ -30,7 +30,7 @@ from mavlink_bridge.messages import (
     SetAttitudeTarget,
     Timesync,
 )
-from vehicle_sim import commands, dynamics, modes, params_protocol
+from vehicle_sim import commands, dynamics, health, modes, params_protocol
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
@@ -66,6 +66,7 @@ class InboundHandlers:
     armed: bool
     landed: bool
     home_ned: np.ndarray
+    failed_sensors: set[str]
     fs: FailsafeState
     modes: modes.OnboardModes
     invalid_streak: int
@@ -219,6 +220,9 @@ class InboundHandlers:
         if arm:
             if not self.armed and not self.landed and not force:
                 return denied("arm: not on the ground")
+            prearm = health.prearm_refusal(self.failed_sensors, self.fs.mode)
+            if not self.armed and prearm is not None and not force:
+                return denied(prearm)  # as PX4: a failed pre-arm check refuses arming
             if not self.armed:
                 self.home_ned = self.state[dynamics.POS].copy()
                 self.armed = True

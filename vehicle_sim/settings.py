@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from configs.loader import check_range
 from failsafe.hold_controller import HoldParams
 from vehicle_sim.disturbances import SensorNoiseConfig, WindConfig
+from vehicle_sim.health import check_sensor_names
 from vehicle_sim.params import VehicleParams
 
 
@@ -18,6 +19,18 @@ class VehicleConfig:
     heartbeat_rate_hz: float = 1.0  # HEARTBEAT (MAVLink expects 1 Hz)
     sys_status_rate_hz: float = 1.0  # SYS_STATUS
     extended_sys_state_rate_hz: float = 2.0  # EXTENDED_SYS_STATE (landed state), as PX4 streams
+    # Streams of the position on the globe, at PX4's defaults (NORMAL link mode).
+    global_position_rate_hz: float = 5.0  # GLOBAL_POSITION_INT
+    gps_raw_rate_hz: float = 1.0  # GPS_RAW_INT
+    home_position_rate_hz: float = 0.5  # HOME_POSITION
+    # Where the local NED origin (the vehicle's start) is on the globe: WGS-84 degrees and
+    # metres AMSL. Default: PX4 SITL's default home (PX4_HOME_LAT/LON/ALT), Zurich.
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0
+    # Sensors failed from boot (vehicle_sim/health.py: gyro, accel, mag, baro, gps); more can
+    # be failed or restored in flight with MAV_CMD_INJECT_FAILURE, as in PX4 SITL.
+    failed_sensors: tuple[str, ...] = ()
     truth_log_rate_hz: float = 100.0  # true state into vehicle.mcap
     seed: int = 0  # seeds wind and sensor noise (both off by default)
     # Who may command the vehicle (failsafe/senders.py: setpoints, arming, modes, take-off and
@@ -56,6 +69,14 @@ class VehicleConfig:
         check_range("sys_status_rate_hz", self.sys_status_rate_hz, 0.1, 10.0, "Hz")
         check_range("truth_log_rate_hz", self.truth_log_rate_hz, 1.0, rate, "Hz")
         check_range("extended_sys_state_rate_hz", self.extended_sys_state_rate_hz, 0.2, 10.0, "Hz")
+        check_range("global_position_rate_hz", self.global_position_rate_hz, 0.1, rate, "Hz")
+        check_range("gps_raw_rate_hz", self.gps_raw_rate_hz, 0.1, 50.0, "Hz")
+        check_range("home_position_rate_hz", self.home_position_rate_hz, 0.1, 10.0, "Hz")
+        check_range("home_lat_deg", self.home_lat_deg, -89.0, 89.0, "deg")
+        check_range("home_lon_deg", self.home_lon_deg, -180.0, 180.0, "deg")
+        check_range("home_alt_m", self.home_alt_m, -500.0, 9000.0, "m")
+        object.__setattr__(self, "failed_sensors", tuple(self.failed_sensors))
+        check_sensor_names(self.failed_sensors, "failed_sensors")
         check_range("max_catchup_s", self.max_catchup_s, 0.0, 5.0, "s")
         check_range("takeoff_alt_m", self.takeoff_alt_m, 0.5, 100.0, "m")
         check_range(

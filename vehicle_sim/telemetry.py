@@ -6,7 +6,6 @@ Tick numbers count physics steps; times are the vehicle clock.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -27,7 +26,6 @@ from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
     MSG_ID_ATTITUDE_TARGET,
     MSG_ID_EXTENDED_SYS_STATE,
-    MSG_ID_HEARTBEAT,
     MSG_ID_LOCAL_POSITION_NED,
     MSG_ID_SYS_STATUS,
     Attitude,
@@ -35,29 +33,17 @@ from mavlink_bridge.messages import (
     AutopilotVersion,
     ExtendedSysState,
     Heartbeat,
-    HomePosition,
     LocalPositionNed,
     Message,
     SysStatus,
 )
 from runlog.schemas import POSE_IN_FRAME, pose_in_frame
-from vehicle_sim import dynamics, px4
-from vehicle_sim.commands import Outcome, accepted, denied
+from vehicle_sim import dynamics, health, px4
 from vehicle_sim.disturbances import SensorNoise
 from vehicle_sim.px4 import Requested
-from vehicle_sim.settings import VehicleConfig
 
 # HEARTBEAT custom_mode (PX4's) of each failsafe mode when no onboard mode is requested.
 MODE_NUMBER = px4.FAILSAFE_MODE
-# Streams SET_MESSAGE_INTERVAL can change (HEARTBEAT stays at heartbeat_rate_hz: the link's
-# liveness signal is not the client's to tune).
-STREAMS = (
-    MSG_ID_LOCAL_POSITION_NED,
-    MSG_ID_ATTITUDE,
-    MSG_ID_ATTITUDE_TARGET,
-    MSG_ID_SYS_STATUS,
-    MSG_ID_EXTENDED_SYS_STATE,
-)
 CAPABILITIES = (
     MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -119,40 +105,6 @@ def rates_due(ks: np.ndarray, rate_hz: float, physics_rate_hz: float) -> np.ndar
     return np.floor(ks / per) != np.floor((ks - 1) / per)
 
 
-def stream_rate_hz(cfg: VehicleConfig, override: dict[int, float], msg_id: int) -> float:
-    """The rate a stream goes out at: SET_MESSAGE_INTERVAL's, else the configured one."""
-    if msg_id in override:
-        return override[msg_id]
-    if msg_id == MSG_ID_SYS_STATUS:
-        return cfg.sys_status_rate_hz
-    if msg_id == MSG_ID_EXTENDED_SYS_STATE:
-        return cfg.extended_sys_state_rate_hz
-    return cfg.telemetry_rate_hz
-
-
-def set_message_interval(
-    override: dict[int, float], msg_id: float, interval_us: float, physics_rate_hz: float
-) -> Outcome:
-    """SET_MESSAGE_INTERVAL into `override`: -1 disables, 0 restores the default, else the
-    period in us (at most the physics rate: telemetry goes out on physics ticks)."""
-    if math.isnan(msg_id) or math.isnan(interval_us):
-        return denied("interval: NaN")
-    mid = int(msg_id)
-    if mid == MSG_ID_HEARTBEAT:
-        return denied("HEARTBEAT rate is fixed")
-    if mid not in STREAMS:
-        return denied(f"interval: message {mid} is not a stream")
-    if interval_us == 0:
-        override.pop(mid, None)
-    elif interval_us == -1:
-        override[mid] = 0.0
-    elif interval_us > 0 and 1e6 / interval_us <= physics_rate_hz:
-        override[mid] = 1e6 / interval_us
-    else:
-        return denied(f"interval: {interval_us:.0f} us (> {physics_rate_hz:.0f} Hz)")
-    return accepted()
-
-
 class StreamSource(Protocol):
     """What a stream message is read from (the vehicle core)."""
 
@@ -164,11 +116,15 @@ class StreamSource(Protocol):
     counters: VehicleCounters
     armed: bool
     landed: bool
+    failed_sensors: set[str]
+    fs: Any  # FailsafeState
 
     @property
     def t_sim_s(self) -> float: ...
 
     def flight_mode(self) -> int: ...
+
+    def outside_geofence(self) -> bool: ...
 
 
 def stream_message(core: StreamSource, msg_id: int) -> Message | None:
@@ -185,9 +141,15 @@ def stream_message(core: StreamSource, msg_id: int) -> Message | None:
         return AttitudeTarget(t_ms, tuple(core.applied_q), core.applied_thrust)
     if msg_id == MSG_ID_SYS_STATUS:
         load = int(1000 * core.busy_ns / max(1, int(core.t_sim_s * 1e9)))
+        present, enabled, healthy = health.sensor_bits(
+            core.failed_sensors, core.fs.mode, core.armed, core.armed and core.outside_geofence()
+        )
         return SysStatus(
             load_permille=min(1000, load),
             errors_comm=sum(core.counters.refused.values()) % 65536,
+            sensors_present=present,
+            sensors_enabled=enabled,
+            sensors_health=healthy,
         )
     if msg_id == MSG_ID_EXTENDED_SYS_STATE:
         return ExtendedSysState(px4.landed_state(core.flight_mode(), core.armed, core.landed))
@@ -212,10 +174,6 @@ def heartbeat(key: tuple[int, int, int]) -> Heartbeat:
 
 def autopilot_version(system_id: int) -> AutopilotVersion:
     return AutopilotVersion(CAPABILITIES, FLIGHT_SW_VERSION, uid=0x4544_4745_0000_0000 | system_id)
-
-
-def home_position(home_ned: np.ndarray, t_s: float) -> HomePosition:
-    return HomePosition(tuple(home_ned), time_usec=int(t_s * 1e6))
 
 
 def truth_records(snapshot: TruthSnapshot) -> list[tuple[str, dict, int, object]]:

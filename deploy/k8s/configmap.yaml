@@ -43,6 +43,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
@@ -145,6 +152,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
@@ -215,6 +229,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
