@@ -11,6 +11,7 @@ import pymap3d
 import pytest
 
 from failsafe.monitor import FailsafeConfig, Mode
+from geometry import geodetic as geo
 from mavlink_bridge import messages as mm
 from mavlink_bridge.messages import (
     CommandAck,
@@ -22,7 +23,7 @@ from mavlink_bridge.messages import (
     MavResult,
     SysStatus,
 )
-from vehicle_sim import dynamics, geodetic, health
+from vehicle_sim import dynamics, health
 from vehicle_sim.core import VehicleCore
 from vehicle_sim.settings import VehicleConfig
 
@@ -121,7 +122,7 @@ def test_global_position_is_the_estimate_on_the_configured_home_at_pymap3ds_coor
     assert g.alt_mm == pytest.approx(23000, abs=2) and g.relative_alt_mm == 3000
     assert g.vel_ned_cmps == (100, 50, -20)
     # And back: the NED point the edge flies to from a lat/lon/alt.
-    back = geodetic.geodetic_to_ned(g.lat_e7 / 1e7, g.lon_e7 / 1e7, g.alt_mm / 1e3, core.origin)
+    back = geo.geodetic_to_ned(g.lat_e7 / 1e7, g.lon_e7 / 1e7, g.alt_mm / 1e3, core.origin)
     assert back == pytest.approx([10.0, -4.0, -3.0], abs=0.02)
     gps = core.stream_message(mm.MSG_ID_GPS_RAW_INT)
     assert isinstance(gps, GpsRawInt) and gps.fix_type == mm.GPS_FIX_TYPE_3D_FIX

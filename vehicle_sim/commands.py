@@ -53,6 +53,7 @@ NAMES = {
     mm.MAV_CMD_NAV_LAND: "NAV_LAND",
     mm.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
     mm.MAV_CMD_INJECT_FAILURE: "INJECT_FAILURE",
+    mm.MAV_CMD_MISSION_START: "MISSION_START",
 }
 
 
@@ -70,6 +71,7 @@ class CommandTarget(Protocol):
     def offboard(self) -> Outcome: ...
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome: ...
     def inject_failure(self, unit: float, kind: float) -> Outcome: ...
+    def start_mission(self) -> Outcome: ...
     def autopilot_version(self) -> Message: ...
     def home_position(self) -> Message: ...
     def heartbeat(self) -> Message: ...
@@ -104,6 +106,8 @@ def handle(
             return v.land()
         case mm.MAV_CMD_SET_MESSAGE_INTERVAL:
             return v.set_message_interval(params[0], params[1])
+        case mm.MAV_CMD_MISSION_START:
+            return v.start_mission()
         case mm.MAV_CMD_INJECT_FAILURE:
             return v.inject_failure(params[0], params[1])
         case mm.MAV_CMD_REQUEST_MESSAGE:
@@ -145,6 +149,8 @@ def _set_mode(v: CommandTarget, params: tuple[float, ...]) -> Outcome:
         return v.request(Requested.LOITER, f"GCS: {name}")
     if mode == px4.AUTO_LAND:
         return v.land()
+    if mode == px4.AUTO_MISSION:
+        return v.start_mission()
     if mode == px4.AUTO_TAKEOFF:
         return v.takeoff(None)
     if mode == px4.POSCTL:

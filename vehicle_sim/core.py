@@ -25,9 +25,6 @@ from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
-    MSG_ID_GLOBAL_POSITION_INT,
-    MSG_ID_GPS_RAW_INT,
-    MSG_ID_HOME_POSITION,
     MSG_ID_LOCAL_POSITION_NED,
     Attitude,
     AutopilotVersion,
@@ -35,11 +32,22 @@ from mavlink_bridge.messages import (
     HomePosition,
     Inbound,
     LocalPositionNed,
+    MavResult,
     Message,
     StatusText,
 )
-from vehicle_sim import dynamics, geodetic, health, modes, px4, streams, telemetry
-from vehicle_sim.commands import Outcome, accepted, denied
+from vehicle_sim import (
+    auto_mission,
+    dynamics,
+    geodetic,
+    health,
+    mission_protocol,
+    modes,
+    px4,
+    streams,
+    telemetry,
+)
+from vehicle_sim.commands import Outcome
 from vehicle_sim.disturbances import SensorNoise, WindModel
 from vehicle_sim.inbound import InboundHandlers
 from vehicle_sim.modes import Cmd, OnboardModes
@@ -122,6 +130,8 @@ class VehicleCore(InboundHandlers):
         # The last estimate sent (noisy p, v, q): the global streams report the same estimate
         # (and draw no noise of their own, so they shift no other stream's draws).
         self.last_estimate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.missions = mission_protocol.MissionStore()  # mission, fence and rally plans
+        self.auto: auto_mission.AutoMission | None = None  # AUTO.MISSION under way
         self.senders = SenderPolicy(cfg.command_senders, signing=signing)
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.modes = OnboardModes()
@@ -177,6 +187,10 @@ class VehicleCore(InboundHandlers):
         command to fly (also kept as applied_q / applied_thrust)."""
         self._update_failsafe(self.t_sim_s)
         modes.update_requested(self)
+        if self.modes.requested is Requested.MISSION:
+            self._out.extend(auto_mission.advance(self))
+        elif self.auto is not None:  # another mode took over: the mission stops where it is
+            self.auto = None
         if self._heartbeat_key() != self.hb_key:
             self._out.append(self.beat())  # a mode change shows at once, not up to 1 s later
         q_cmd, thrust = modes.command_for_mode(self)
@@ -283,40 +297,20 @@ class VehicleCore(InboundHandlers):
 
     def stream_message(self, msg_id: int) -> Message | None:
         """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
-        if msg_id == MSG_ID_HOME_POSITION:
-            return self.home_position()
-        if msg_id in (MSG_ID_GLOBAL_POSITION_INT, MSG_ID_GPS_RAW_INT):
-            return self._global_message(msg_id)
         return telemetry.stream_message(self, msg_id)
-
-    def _global_message(self, msg_id: int) -> Message | None:
-        s = self.state
-        p, v, q = self.last_estimate or (s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
-        gps_ok = "gps" not in self.failed_sensors
-        if msg_id == MSG_ID_GPS_RAW_INT:  # the receiver sees the true position
-            t_us = int(round(self.t_sim_s * 1e6))
-            return geodetic.gps_raw(t_us, s[dynamics.POS], s[dynamics.VEL], self.origin, gps_ok)
-        if not gps_ok:  # no global position estimate without GPS
-            return None
-        t_ms, yaw = int(round(self.t_sim_s * 1000)), rotation.quat_to_euler(q)[2]
-        return geodetic.global_position(t_ms, p, v, yaw, self.home_ned, self.origin)
 
     def outside_geofence(self) -> bool:
         return self._outside_geofence()
 
+    def start_mission(self) -> Outcome:
+        return auto_mission.start(self)
+
     def inject_failure(self, unit: float, kind: float) -> Outcome:
-        """MAV_CMD_INJECT_FAILURE (PX4 SITL's): a sensor off (FAILURE_TYPE_OFF) or back (OK)."""
-        name = health.FAILURE_UNITS.get(int(unit)) if unit == unit else None
-        if name is None:
-            return denied(f"inject failure: unit {unit} not simulated")
-        if kind == health.FAILURE_TYPE_OFF:
-            self.failed_sensors.add(name)
-        elif kind == health.FAILURE_TYPE_OK:
-            self.failed_sensors.discard(name)
-        else:
-            return denied(f"inject failure: type {kind} not simulated")
-        self.status(f"{name} {'failed' if name in self.failed_sensors else 'restored'}")
-        return accepted()
+        out = health.inject_failure(self.failed_sensors, unit, kind)
+        if out.result is MavResult.ACCEPTED:
+            self.status(out.reason)
+            out.reason = ""
+        return out
 
     def flight_mode(self) -> int:
         """PX4 custom_mode of what is flown now."""

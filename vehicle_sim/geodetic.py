@@ -1,9 +1,6 @@
-"""The vehicle's local NED frame on the globe: its origin is the configured home (latitude,
-longitude, altitude AMSL; PX4 SITL's default home by default), and the conversions are pymap3d's
-(WGS-84), not hand-written. Pure functions; no I/O.
-
-The altitude is treated as AMSL throughout (the geoid's offset from the ellipsoid is constant
-over the few hundred metres a flight covers, so relative heights are exact).
+"""The vehicle's position on the globe as MAVLink messages: GLOBAL_POSITION_INT, GPS_RAW_INT and
+HOME_POSITION, about the local NED origin (the configured home; geometry/geodetic.py converts).
+Pure functions; no I/O.
 """
 
 from __future__ import annotations
@@ -11,33 +8,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pymap3d
 
+from geometry import rotation
+from geometry.geodetic import Origin, e7, ned_to_geodetic
 from mavlink_bridge.messages import (
     GPS_FIX_TYPE_3D_FIX,
     GPS_FIX_TYPE_NO_FIX,
+    MSG_ID_GPS_RAW_INT,
     GlobalPositionInt,
     GpsRawInt,
     HomePosition,
 )
+from vehicle_sim import dynamics
 
-Origin = tuple[float, float, float]  # (lat deg, lon deg, alt m AMSL) of NED (0, 0, 0)
-
-
-def ned_to_geodetic(pos_ned_m, origin: Origin) -> tuple[float, float, float]:
-    """(lat deg, lon deg, alt m AMSL) of a NED point."""
-    n, e, d = (float(c) for c in pos_ned_m)
-    lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *origin)
-    return float(lat), float(lon), float(alt)
-
-
-def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, origin: Origin) -> np.ndarray:
-    n, e, d = pymap3d.geodetic2ned(lat_deg, lon_deg, alt_m, *origin)
-    return np.array([float(n), float(e), float(d)])
-
-
-def e7(deg: float) -> int:
-    return int(round(deg * 1e7))
+__all__ = ["Origin", "global_message", "global_position", "gps_raw", "home_position"]
 
 
 def global_position(
@@ -72,3 +56,20 @@ def home_position(home_ned: np.ndarray, origin: Origin, t_us: int) -> HomePositi
         lon_e7=e7(lon),
         alt_mm=int(round(alt * 1000)),
     )
+
+
+def global_message(
+    msg_id: int, t_s: float, truth: np.ndarray, estimate, home_ned: np.ndarray, origin: Origin,
+    gps_ok: bool,
+) -> GlobalPositionInt | GpsRawInt | None:  # fmt: skip
+    """GPS_RAW_INT (the receiver sees the true position; no fix if it failed) or
+    GLOBAL_POSITION_INT (the estimate `estimate` = (p, v, q); none without GPS)."""
+    if msg_id == MSG_ID_GPS_RAW_INT:
+        return gps_raw(
+            int(round(t_s * 1e6)), truth[dynamics.POS], truth[dynamics.VEL], origin, gps_ok
+        )
+    if not gps_ok:
+        return None
+    p, v, q = estimate
+    yaw = rotation.quat_to_euler(q)[2]
+    return global_position(int(round(t_s * 1000)), p, v, yaw, home_ned, origin)

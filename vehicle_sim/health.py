@@ -17,6 +17,7 @@ from collections.abc import Iterable
 
 from failsafe.monitor import Mode
 from mavlink_bridge import messages as mm
+from vehicle_sim.commands import Outcome, accepted, denied
 
 # Sensors that can fail, by the names the settings use, with their SYS_STATUS bit.
 SENSORS = {
@@ -76,3 +77,20 @@ def sensor_bits(
     if prearm_refusal(failed, fs_mode) is not None:
         health &= ~mm.SENSOR_PREARM_CHECK
     return PRESENT, enabled, health
+
+
+def inject_failure(failed: set[str], unit: float, kind: float) -> Outcome:
+    """MAV_CMD_INJECT_FAILURE (PX4 SITL's) on `failed`: a sensor off (FAILURE_TYPE_OFF) or
+    back (FAILURE_TYPE_OK). An accepted outcome's reason is the news, for a STATUSTEXT."""
+    name = FAILURE_UNITS.get(int(unit)) if unit == unit else None
+    if name is None:
+        return denied(f"inject failure: unit {unit} not simulated")
+    if kind == FAILURE_TYPE_OFF:
+        failed.add(name)
+    elif kind == FAILURE_TYPE_OK:
+        failed.discard(name)
+    else:
+        return denied(f"inject failure: type {kind} not simulated")
+    out = accepted()
+    out.reason = f"{name} {'failed' if name in failed else 'restored'}"
+    return out

@@ -21,16 +21,24 @@ from mavlink_bridge.messages import (
     CommandAck,
     CommandInt,
     CommandLong,
+    FileTransfer,
     Inbound,
     MavResult,
     Message,
+    MissionAck,
+    MissionClearAll,
+    MissionCount,
+    MissionItem,
+    MissionRequest,
+    MissionRequestList,
+    MissionSetCurrent,
     ParamRequestList,
     ParamRequestRead,
     ParamSet,
     SetAttitudeTarget,
     Timesync,
 )
-from vehicle_sim import commands, dynamics, health, modes, params_protocol
+from vehicle_sim import commands, dynamics, ftp, health, mission_protocol, modes, params_protocol
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
@@ -67,6 +75,7 @@ class InboundHandlers:
     landed: bool
     home_ned: np.ndarray
     failed_sensors: set[str]
+    missions: mission_protocol.MissionStore
     fs: FailsafeState
     modes: modes.OnboardModes
     invalid_streak: int
@@ -88,6 +97,15 @@ class InboundHandlers:
                 self._on_command(msg.command, params, msg, inbound)
             case ParamRequestList() | ParamRequestRead() | ParamSet():
                 self._on_param(msg, inbound)
+            case (
+                MissionRequestList() | MissionRequest() | MissionCount() | MissionItem()
+                | MissionClearAll() | MissionSetCurrent() | MissionAck()
+            ):  # fmt: skip
+                self._on_mission(msg, inbound)
+            case FileTransfer() if self._ours(msg.target_system, msg.target_component):
+                reply = ftp.nak(msg, (inbound.sysid, inbound.compid))
+                if reply is not None:
+                    self._out.append(reply)
             case Timesync() if msg.tc1_ns == 0:
                 t_rx_ns = int(t_rx_s * 1e9)
                 self._out.append(Timesync(tc1_ns=max(1, t_rx_ns), ts1_ns=msg.ts1_ns))
@@ -249,6 +267,29 @@ class InboundHandlers:
              "compid": sender[1], "force": force},
             publish_time_ns=int(self.t_sim_s * 1e9),
         )  # fmt: skip
+
+    # ---- missions ------------------------------------------------------------------------------
+    def _on_mission(self, msg: mission_protocol.MissionMessage, inbound: Inbound) -> None:
+        """Reads answered for anyone (as on PX4); writes (upload, clear, set current) only
+        for the senders the policy lets through, the rest answered MISSION_ACK(DENIED)."""
+        if not self._ours(msg.target_system, msg.target_component):
+            return
+        sender = (inbound.sysid, inbound.compid)
+        if mission_protocol.is_write(msg):
+            refusal = self._sender_refusal(inbound)
+            if refusal is not None:
+                self._log_refusal(self.t_sim_s, refusal, inbound, type(msg).__name__)
+                self._out.extend(mission_protocol.refused(msg, sender))
+                return
+        version = self.missions.version
+        self._out.extend(mission_protocol.handle(self.missions, msg, sender))
+        if self.missions.version != version:
+            self.log.log(
+                "/vehicle/mission",
+                {"t_vehicle_s": self.t_sim_s, "items": len(self.missions.mission),
+                 "sysid": sender[0], "compid": sender[1]},
+                publish_time_ns=int(self.t_sim_s * 1e9),
+            )  # fmt: skip
 
     # ---- parameters --------------------------------------------------------------------------
     def _on_param(

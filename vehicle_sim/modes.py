@@ -17,7 +17,7 @@ from failsafe.hold_controller import hold_command, land_command
 from failsafe.monitor import FailsafeConfig, FailsafeState, Mode
 from geometry import rotation
 from mavlink_bridge.messages import MavResult
-from vehicle_sim import dynamics
+from vehicle_sim import auto_mission, dynamics
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
@@ -122,6 +122,8 @@ def command_for_mode(v: ModeHost) -> Cmd:
         return _hold(v, takeoff_target(v))
     if req is Requested.LAND:
         return _land(v)
+    if req is Requested.MISSION:
+        return _hold(v, auto_mission.target(v))  # type: ignore[arg-type]
     if req is Requested.LOITER or (mode is Mode.IDLE and not v.landed):
         # IDLE in the air is the failsafe parked under an onboard mode: never cut thrust.
         return _hold(v, m.hold_pos_ned)
@@ -162,7 +164,7 @@ def request(v: ModeHost, req: Requested, cause: str) -> Outcome:
     m = v.modes
     if v.fs.mode in (Mode.LAND, Mode.LANDED) and req is not Requested.LAND:
         return denied("failsafe landing in progress")
-    if req in (Requested.TAKEOFF, Requested.LOITER, Requested.LAND):
+    if req in (Requested.TAKEOFF, Requested.LOITER, Requested.LAND, Requested.MISSION):
         if req is not Requested.TAKEOFF and m.requested is not Requested.LOITER:
             here = v.state[dynamics.POS].copy()
             m.hold_pos_ned = m.hold_pos_ned if v.fs.mode is Mode.HOLD else here

@@ -36,6 +36,7 @@ MAIN_AUTO = 4
 MAIN_OFFBOARD = 6
 SUB_AUTO_TAKEOFF = 2
 SUB_AUTO_LOITER = 3
+SUB_AUTO_MISSION = 4
 SUB_AUTO_LAND = 6
 
 
@@ -48,6 +49,7 @@ POSCTL = custom_mode(MAIN_POSCTL)
 OFFBOARD = custom_mode(MAIN_OFFBOARD)
 AUTO_TAKEOFF = custom_mode(MAIN_AUTO, SUB_AUTO_TAKEOFF)
 AUTO_LOITER = custom_mode(MAIN_AUTO, SUB_AUTO_LOITER)
+AUTO_MISSION = custom_mode(MAIN_AUTO, SUB_AUTO_MISSION)
 AUTO_LAND = custom_mode(MAIN_AUTO, SUB_AUTO_LAND)
 
 NAMES = {
@@ -55,6 +57,7 @@ NAMES = {
     OFFBOARD: "OFFBOARD",
     AUTO_TAKEOFF: "AUTO.TAKEOFF",
     AUTO_LOITER: "AUTO.LOITER",
+    AUTO_MISSION: "AUTO.MISSION",
     AUTO_LAND: "AUTO.LAND",
 }
 
@@ -67,6 +70,7 @@ class Requested(StrEnum):
     TAKEOFF = "TAKEOFF"
     LOITER = "LOITER"
     LAND = "LAND"
+    MISSION = "MISSION"  # the uploaded mission, flown on board (vehicle_sim/auto_mission.py)
 
 
 # The failsafe's modes as PX4 modes: the edge flying is offboard, the failsafe hold is a loiter,
@@ -84,6 +88,7 @@ REQUESTED_MODE = {
     Requested.TAKEOFF: AUTO_TAKEOFF,
     Requested.LOITER: AUTO_LOITER,
     Requested.LAND: AUTO_LAND,
+    Requested.MISSION: AUTO_MISSION,
 }
 
 

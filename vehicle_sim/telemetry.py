@@ -17,6 +17,10 @@ from mavlink_bridge.messages import (
     MAV_AUTOPILOT_PX4,
     MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
     MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+    MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,
+    MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT,
+    MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+    MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
     MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
     MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
     MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
@@ -26,7 +30,11 @@ from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
     MSG_ID_ATTITUDE_TARGET,
     MSG_ID_EXTENDED_SYS_STATE,
+    MSG_ID_GLOBAL_POSITION_INT,
+    MSG_ID_GPS_RAW_INT,
+    MSG_ID_HOME_POSITION,
     MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_MISSION_CURRENT,
     MSG_ID_SYS_STATUS,
     Attitude,
     AttitudeTarget,
@@ -35,17 +43,23 @@ from mavlink_bridge.messages import (
     Heartbeat,
     LocalPositionNed,
     Message,
+    MissionCurrent,
     SysStatus,
 )
 from runlog.schemas import POSE_IN_FRAME, pose_in_frame
-from vehicle_sim import dynamics, health, px4
+from vehicle_sim import dynamics, geodetic, health, px4
 from vehicle_sim.disturbances import SensorNoise
 from vehicle_sim.px4 import Requested
 
 # HEARTBEAT custom_mode (PX4's) of each failsafe mode when no onboard mode is requested.
 MODE_NUMBER = px4.FAILSAFE_MODE
+# What the vehicle speaks (FTP is not among them: vehicle_sim/ftp.py NAKs it).
 CAPABILITIES = (
-    MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     | MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -118,6 +132,10 @@ class StreamSource(Protocol):
     landed: bool
     failed_sensors: set[str]
     fs: Any  # FailsafeState
+    home_ned: np.ndarray
+    origin: tuple[float, float, float]
+    last_estimate: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    missions: Any  # vehicle_sim/mission_protocol.py's MissionStore
 
     @property
     def t_sim_s(self) -> float: ...
@@ -126,11 +144,23 @@ class StreamSource(Protocol):
 
     def outside_geofence(self) -> bool: ...
 
+    def home_position(self) -> Message: ...
+
 
 def stream_message(core: StreamSource, msg_id: int) -> Message | None:
     """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
     t_ms = int(round(core.t_sim_s * 1000))
     s = core.state
+    if msg_id == MSG_ID_HOME_POSITION:
+        return core.home_position()
+    if msg_id in (MSG_ID_GLOBAL_POSITION_INT, MSG_ID_GPS_RAW_INT):
+        est = core.last_estimate or (s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+        gps_ok = "gps" not in core.failed_sensors
+        return geodetic.global_message(
+            msg_id, core.t_sim_s, s, est, core.home_ned, core.origin, gps_ok
+        )
+    if msg_id == MSG_ID_MISSION_CURRENT:
+        return MissionCurrent(core.missions.current, len(core.missions.mission))
     if msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
         p, v, q = core.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
         if msg_id == MSG_ID_LOCAL_POSITION_NED:
