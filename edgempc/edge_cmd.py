@@ -16,8 +16,16 @@ from edgempc.settings_io import as_metadata, versions
 
 
 def main(args: argparse.Namespace) -> int:
+    from edge_controller.mission_download import FROM_VEHICLE
+
+    from_vehicle = getattr(args, "mission", None) == FROM_VEHICLE
+    if from_vehicle:  # the waypoints mission's speed and acceptance, the vehicle's points
+        args.mission = "waypoints"
     settings = settings_of(args)
-    return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
+    peer = _peer_address(args.peer)
+    return run_edge(
+        settings, args.connect, args.out, peer, args.settings, mission_from_vehicle=from_vehicle
+    )
 
 
 def _peer_address(text: str | None) -> tuple[str, int] | None:
@@ -46,6 +54,7 @@ def run_edge(
     out: str | Path | None = None,
     peer: tuple[str, int] | None = None,
     settings_file: str | Path | None = None,
+    mission_from_vehicle: bool = False,
 ) -> int:
     from edge_controller.node import EdgeNode
     from edgempc.runs import ensure_dir
@@ -62,6 +71,9 @@ def run_edge(
     if lockstep_delays is None and faults.enabled:
         link = FaultyLink(link, faults)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings))
+    if mission_from_vehicle:
+        settings = _with_vehicle_mission(settings, ep)
+        mission = settings.mission
     metadata = edge_metadata(settings, connect, settings_file)
     run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
     bus = _open_bus(settings)
@@ -85,7 +97,41 @@ def run_edge(
     if run_log is not None:
         run_log.close()
     ep.close()
+    if out and not (Path(out) / "vehicle.mcap").exists():
+        _write_summary(Path(out))  # beside a vehicle log, the report joining both writes it
     return 0 if result.completed else EXIT_FLIGHT
+
+
+def _write_summary(out: Path) -> None:
+    """summary.json of the edge's log alone; a failure to write it is said, not raised (the
+    flight is over and its log is whole)."""
+    from edgempc.report import write_summary
+    from runlog.reader import LogError
+
+    try:
+        write_summary(out)
+    except (OSError, LogError, ValueError, KeyError) as exc:
+        print(f"edge: summary.json not written: {exc}", file=sys.stderr)
+
+
+def _with_vehicle_mission(settings: RunSettings, ep) -> RunSettings:
+    """The settings with the mission downloaded from the vehicle (checked like any mission)."""
+    import dataclasses
+
+    from edge_controller.mission_download import mission_from_vehicle
+    from edgempc.settings_io import check_geofence
+
+    cfg = settings.controller
+    try:
+        mission = mission_from_vehicle(
+            settings.mission, ep, (cfg.target_system, cfg.target_component)
+        )
+        check_geofence(mission, settings.failsafe, None, settings.duration_cut_s)
+    except BaseException:
+        ep.close()
+        raise
+    print(f"edge: mission from the vehicle: {len(mission.waypoints_m)} waypoints", file=sys.stderr)
+    return dataclasses.replace(settings, mission=mission)
 
 
 def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | None:

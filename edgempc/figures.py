@@ -17,11 +17,11 @@ from edgempc.latency import LatencySeries  # noqa: E402
 from edgempc.runs import FIGURES  # noqa: E402
 
 
-def trajectory_3d(t, p, r) -> Figure:
+def trajectory_3d(t, p, r, actual: str = "actual") -> Figure:
     fig = plt.figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     ax.plot(*r.T, "r-", label="reference")
-    ax.plot(*p.T, "b-", label="actual", lw=0.8)
+    ax.plot(*p.T, "b-", label=actual, lw=0.8)
     ax.set_xlabel("x north [m]")
     ax.set_ylabel("y west [m]")
     ax.set_zlabel("z up [m]")
@@ -30,11 +30,11 @@ def trajectory_3d(t, p, r) -> Figure:
     return fig
 
 
-def axes_and_error(t, p, r) -> Figure:
+def axes_and_error(t, p, r, actual: str = "actual") -> Figure:
     fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
     for i, label in enumerate("xyz"):
         axes[i, 0].plot(t, r[:, i], "r-", label="reference")
-        axes[i, 0].plot(t, p[:, i], "b-", lw=0.8, label="actual")
+        axes[i, 0].plot(t, p[:, i], "b-", lw=0.8, label=actual)
         axes[i, 0].set_ylabel(f"{label} [m]")
         axes[i, 1].plot(t, p[:, i] - r[:, i], "k-", lw=0.8)
         axes[i, 1].set_ylabel(f"error {label} [m]")
@@ -47,15 +47,21 @@ def axes_and_error(t, p, r) -> Figure:
 
 def latency_per_step(lat: LatencySeries) -> Figure:
     fig, axes = plt.subplots(2, 1, figsize=(10, 6))
+    if not lat.L_total.size:  # the edge's log alone: what the edge measured, per command
+        axes[0].plot(lat.d2, ".", ms=2, label="d2")
+        axes[0].plot(lat.solve, ".", ms=2, label="solve")
+        axes[0].set_xlabel("command index")
     axes[0].plot(lat.t_command_vehicle_s, lat.L_total, ".", ms=2, label="L_total")
     if lat.d_down.size == lat.t_command_vehicle_s.size:  # (not measured in lockstep)
         axes[0].plot(lat.t_command_vehicle_s, lat.d_down, ".", ms=2, label="d_down")
-    axes[0].set_xlabel("vehicle time [s]")
+    if lat.L_total.size:
+        axes[0].set_xlabel("vehicle time [s]")
     axes[0].set_ylabel("latency per command [ms]")
     axes[0].legend(loc="upper right")
     axes[1].plot(lat.inter_command, ".", ms=2, color="k")
     axes[1].set_xlabel("command index")
-    axes[1].set_ylabel("inter-command interval [ms]")
+    where = "at the vehicle" if lat.L_total.size else "at the edge (sent)"
+    axes[1].set_ylabel(f"inter-command interval {where} [ms]")
     fig.tight_layout()
     return fig
 
@@ -82,14 +88,15 @@ def build(series: dict) -> dict[str, Figure]:
     """Every figure the series has data for, by file name."""
     out: dict[str, Figure] = {}
     lat = series.get("latency")
-    if lat is not None and lat.L_total.size:
+    if lat is not None and (lat.L_total.size or lat.d2.size):
         out["latency_per_step.png"] = latency_per_step(lat)
         out["latency_distribution.png"] = latency_distribution(lat)
     m = series.get("in_traj")
     if m is not None and m.any():
         t, p, r = series["t_mission_s"][m], series["pos_m"][m], series["ref_m"][m]
-        out["trajectory_3d.png"] = trajectory_3d(t, p, r)
-        out["axes_and_error.png"] = axes_and_error(t, p, r)
+        actual = "edge's estimate" if series.get("estimated") else "actual"
+        out["trajectory_3d.png"] = trajectory_3d(t, p, r, actual)
+        out["axes_and_error.png"] = axes_and_error(t, p, r, actual)
     # A rerun clears the figures edgempc.runs knows of: a new one must be listed there.
     assert set(out) <= set(FIGURES), set(out) - set(FIGURES)
     return out

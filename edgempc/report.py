@@ -26,7 +26,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
-from edgempc import latency
+from edgempc import latency, report_md
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
@@ -94,15 +94,29 @@ def mission_segments(edge: RunLog) -> list[tuple[float, Mission, float]]:
     return sorted(out, key=lambda seg: seg[0])
 
 
-def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Tracking figures and the aligned series (for plots). With missions switched over the
-    bus, each stretch of the flight is measured against the mission flown then."""
-    segments = mission_segments(edge)
+def true_positions(vehicle: RunLog) -> tuple[np.ndarray, np.ndarray]:
+    """(vehicle time, true position in the model frame) of every truth record."""
     truth = vehicle.topic("/vehicle/truth")
-    if not segments or not truth:
+    t_v = np.array([m["t_vehicle_s"] for m in truth], dtype=float)
+    p = np.array([frames.ned_to_model_vec(m["pos_ned_m"]) for m in truth]).reshape(-1, 3)
+    return t_v, p
+
+
+def tracking(vehicle: RunLog, edge: RunLog) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Tracking of the true position (vehicle.mcap) against the edge's reference."""
+    return tracking_of(true_positions(vehicle), edge)
+
+
+def tracking_of(
+    positions: tuple[np.ndarray, np.ndarray], edge: RunLog
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Tracking figures and the aligned series (for plots) of `positions` (vehicle time,
+    model-frame position: the truth's, or the edge's estimate without a vehicle log). With
+    missions switched over the bus, each stretch is measured against the mission flown then."""
+    segments = mission_segments(edge)
+    t_v, p_model = positions
+    if not segments or not t_v.size:
         return {}, {}
-    t_v = np.array([m["t_vehicle_s"] for m in truth])
-    p_model = np.array([frames.ned_to_model_vec(m["pos_ned_m"]) for m in truth])
     t_m = t_v - segments[0][2]  # one time axis: mission time of the first mission
     ref = np.empty_like(p_model)
     in_traj = np.zeros(t_v.size, dtype=bool)
@@ -209,50 +223,31 @@ def refusals(vehicle: RunLog) -> dict[str, int]:
 
 
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    vehicle = read_log(run_dir / "vehicle.mcap")
+    """The summary and the series for the figures. Without vehicle.mcap (the edge flew
+    against another vehicle): all that the edge's log allows, and what needs the vehicle's."""
     edge = read_log(run_dir / "edge.mcap")
+    if not (run_dir / "vehicle.mcap").exists():
+        return summarise_edge_only(edge)
+    vehicle = read_log(run_dir / "vehicle.mcap")
     for log in (vehicle, edge):
         if log.truncated:  # the figures hold only what is there: say so, not only in the JSON
             _log.warning(log.truncation_warning("reporting on"))
     ctrl = _meta_json(edge, "controller_config")
-    mission = _meta_json(edge, "mission")
     results = edge.topic("/edge/result")
     result = results[-1] if results else {}
     commands = edge.topic("/edge/command")
-    solve = _percentiles([c["solve_ms"] for c in commands])
     track, series = tracking(vehicle, edge)
     failsafe = failsafe_summary(vehicle)
     completed, reason = flight_verdict(result, failsafe)
-    summary = {
-        "mission": mission["name"],
-        "completed": completed,
-        "horizon": int(ctrl["mpc"]["horizon"]),
-        "rate_hz": float(ctrl["rate_hz"]),
-        "duration_s": float(track.get("flown_s", 0.0)),
-        "tracking": {
-            k: track.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")
-        },
-        "solve_ms": solve
-        | {
-            "misses": int(result.get("mpc_misses", 0)),
-            "failures": int(result.get("mpc_failures", 0)),
-        },
-        # Beside the contract keys:
-        "solver": ctrl["mpc"]["solver"],
-        "dt_pred_s": float(ctrl["mpc"]["dt_pred_s"]),
-        "horizon_time_s": float(ctrl["mpc"]["horizon"] * ctrl["mpc"]["dt_pred_s"]),
-        "reason": reason,
-        "commands": len(commands),
-        "stale_skips": int(result.get("stale_skips", 0)),
+    summary = _base_summary(edge, track) | {"completed": completed, "reason": reason}
+    summary |= {
         "failsafe": failsafe,
         "estimator": estimator_summary(vehicle, edge, ctrl, series),
         "lockstep": edge.metadata.get("run", {}).get("lockstep", "false") == "true",
         "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
-    for key in ("waypoints_reached", "waypoints_total"):
-        if key in track:
-            summary["tracking"][key] = track[key]
+    _waypoints_into(summary["tracking"], track)
     lat = None
     if commands:
         clock = latency.clock_info(vehicle, edge)
@@ -280,6 +275,73 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     return summary, series
 
 
+def _waypoints_into(out: dict[str, Any], track: dict[str, Any]) -> None:
+    for key in ("waypoints_reached", "waypoints_total"):
+        if key in track:
+            out[key] = track[key]
+
+
+def _base_summary(edge: RunLog, track: dict[str, Any]) -> dict[str, Any]:
+    """The part of the summary the edge's log gives (the contract keys first)."""
+    ctrl = _meta_json(edge, "controller_config")
+    mission = _meta_json(edge, "mission")
+    results = edge.topic("/edge/result")
+    result = results[-1] if results else {}
+    commands = edge.topic("/edge/command")
+    return {
+        "mission": mission["name"],
+        "completed": bool(result.get("completed", False)),
+        "horizon": int(ctrl["mpc"]["horizon"]),
+        "rate_hz": float(ctrl["rate_hz"]),
+        "duration_s": float(track.get("flown_s", 0.0)),
+        "tracking": {
+            k: track.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")
+        },
+        "solve_ms": _percentiles([c["solve_ms"] for c in commands])
+        | {
+            "misses": int(result.get("mpc_misses", 0)),
+            "failures": int(result.get("mpc_failures", 0)),
+        },
+        "solver": ctrl["mpc"]["solver"],
+        "dt_pred_s": float(ctrl["mpc"]["dt_pred_s"]),
+        "horizon_time_s": float(ctrl["mpc"]["horizon"] * ctrl["mpc"]["dt_pred_s"]),
+        "reason": result.get("reason", "edge log has no result (killed?)"),
+        "commands": len(commands),
+        "stale_skips": int(result.get("stale_skips", 0)),
+    }
+
+
+def summarise_edge_only(edge: RunLog) -> tuple[dict[str, Any], dict[str, Any]]:
+    """From edge.mcap alone: tracking of the edge's own estimate (the true error needs the
+    vehicle's log, so `tracking` is NaN and `tracking_estimated` holds it), d1 / d2 / solve
+    and the send interval, and the list of what needs vehicle.mcap."""
+    from edgempc import report_edge
+
+    if edge.truncated:
+        _log.warning(edge.truncation_warning("reporting on"))
+    est, series = tracking_of(report_edge.estimated_positions(edge), edge)
+    summary = _base_summary(edge, est)
+    summary["tracking"] = {k: math.nan for k in summary["tracking"]}
+    summary["tracking_estimated"] = {
+        k: est.get(k, math.nan) for k in ("rms_m", "max_m", "rms_xyz_m", "max_xyz_m")
+    }
+    _waypoints_into(summary["tracking_estimated"], est)
+    summary["duration_s"] = float(est.get("flown_s", 0.0))
+    lockstep = edge.metadata.get("run", {}).get("lockstep", "false") == "true"
+    lat = report_edge.edge_latency(edge, lockstep)
+    summary |= {
+        "vehicle_log": False,
+        "needs_vehicle_log": list(report_edge.NEEDS_VEHICLE_LOG),
+        "lockstep": lockstep,
+        "logs_truncated": {"vehicle": None, "edge": edge.truncated},
+        "latency_ms": latency.latency_table(lat),
+        "clock": report_edge.clock_summary(edge),
+    }
+    series["latency"] = lat
+    series["estimated"] = True
+    return summary, series
+
+
 def _plots(run_dir: Path, series: dict, write: Callable[..., bool]) -> list[str]:
     import matplotlib.pyplot as plt
 
@@ -291,6 +353,14 @@ def _plots(run_dir: Path, series: dict, write: Callable[..., bool]) -> list[str]
             names.append(name)
         plt.close(fig)
     return names
+
+
+def write_summary(run_dir: Path) -> dict[str, Any]:
+    """summary.json alone (no figures): what `edgempc edge` leaves in its folder."""
+    summary, _series = summarise(run_dir)
+    text = dumps(summary, indent=True) + "\n"  # NaN -> null
+    _write_atomic(run_dir / "summary.json", lambda tmp: tmp.write_text(text))
+    return summary
 
 
 def write_report(run_dir: Path) -> dict[str, Any]:
@@ -321,64 +391,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         csv = latency.csv_table(summary["latency_ms"])
         write("latency.csv", lambda tmp: tmp.write_text(csv))
     figures = _plots(run_dir, series, write)
-    t, s = summary["tracking"], summary["solve_ms"]
-    lines = [
-        f"# Run {run_dir.name}",
-        "",
-        f"Mission **{summary['mission']}**, N = {summary['horizon']} "
-        f"(looks {summary['horizon_time_s']:.2f} s ahead), {summary['rate_hz']:g} Hz, "
-        f"solver {summary['solver']}; completed: **{summary['completed']}** ({summary['reason']}).",
-        "",
-        "| tracking (trajectory phase) | value |",
-        "|---|---|",
-        f"| flown | {summary['duration_s']:.1f} s |",
-        f"| RMS error | {t['rms_m']:.3f} m |",
-        f"| max error | {t['max_m']:.3f} m |",
-        f"| RMS x / y / z | {' / '.join(f'{v:.3f}' for v in t['rms_xyz_m'])} m |"
-        if isinstance(t["rms_xyz_m"], list)
-        else "| RMS x / y / z | n/a |",
-        "",
-        "| solve time | ms |",
-        "|---|---|",
-        f"| median | {s['p50']:.2f} |",
-        f"| p99 | {s['p99']:.2f} |",
-        f"| max | {s['max']:.2f} |",
-        f"| deadline misses / failures | {s['misses']} / {s['failures']} |",
-        "",
-    ]
-    if "latency_ms" in summary:
-        c = summary["clock"]
-        lines += [
-            f"Latency (ms; clock offset from {c['source']}, TIMESYNC RTT median "
-            f"{c['rtt_ms_median']:.3f} ms; L_total = d1 + d2 + d_down within "
-            f"{summary['latency_identity_max_error_ms']:.3f} ms):",
-            "",
-        ]
-        lines += latency.markdown_table(summary["latency_ms"]) + [""]
-        parts = summary["d1_parts_ms"]
-        if parts["vehicle"]["n"]:
-            lines += [
-                f"d1 = the vehicle's lateness in sending (median {parts['vehicle']['median']:.3f},"
-                f" max {parts['vehicle']['max']:.3f} ms) + the trip (median "
-                f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
-                "",
-            ]
-    fs = summary["failsafe"]
-    if fs["transitions"]:
-        lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
-        lines += [
-            f"- {t['t_s']:.3f} s {t['from']} -> {t['to']}: {t['cause']}" for t in fs["transitions"]
-        ]
-        lines += [""]
-    if summary["refused"]:
-        refused = ", ".join(f"{k} {v}" for k, v in sorted(summary["refused"].items()))
-        lines += [f"Refused by the vehicle: {refused}", ""]
-    lines += [f"![{f}]({f})" for f in figures]
-    if failed:
-        lines += [
-            "",
-            f"Not written: {', '.join(failed)} ({'; '.join(sorted(set(failed.values())))}).",
-        ]
+    lines = report_md.lines(run_dir.name, summary, figures, failed)
     report = "\n".join(lines) + "\n"
     write("report.md", lambda tmp: tmp.write_text(report))
     if failed:

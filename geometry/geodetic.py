@@ -34,3 +34,15 @@ def origin_of(home_lat_deg: float, home_lon_deg: float, home_alt_m: float, home_
 def e7(deg: float) -> int:
     """Degrees as MAVLink's 1e-7 degree integers."""
     return int(round(deg * 1e7))
+
+
+def item_ned(
+    lat_e7: int, lon_e7: int, z_m: float, relative_alt: bool, home_ned, origin: Origin
+) -> np.ndarray:
+    """The NED point of a MAVLink mission item (MISSION_ITEM_INT x, y, z): z is metres above
+    home in a *_RELATIVE_ALT frame, else metres AMSL."""
+    lat, lon = lat_e7 / 1e7, lon_e7 / 1e7
+    if relative_alt:
+        n, e, _ = geodetic_to_ned(lat, lon, origin[2], origin)
+        return np.array([n, e, float(home_ned[2]) - z_m])
+    return geodetic_to_ned(lat, lon, z_m, origin)

@@ -19,7 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
-from geometry.geodetic import Origin, geodetic_to_ned
+from geometry import geodetic
+from geometry.geodetic import Origin
 from mavlink_bridge import messages as mm
 from mavlink_bridge.messages import Message, MissionCurrent, MissionItem, MissionItemReached
 from vehicle_sim import dynamics
@@ -63,12 +64,8 @@ class MissionHost(Protocol):
 
 
 def item_ned(item: MissionItem, home_ned: np.ndarray, origin: Origin) -> np.ndarray:
-    """The NED point of a positional item (its z: above home in a RELATIVE_ALT frame)."""
-    lat, lon = item.x / 1e7, item.y / 1e7
-    if item.frame == mm.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
-        n, e, _ = geodetic_to_ned(lat, lon, origin[2], origin)
-        return np.array([n, e, home_ned[2] - item.z])
-    return geodetic_to_ned(lat, lon, item.z, origin)
+    relative = item.frame == mm.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    return geodetic.item_ned(int(item.x), int(item.y), item.z, relative, home_ned, origin)
 
 
 def acceptance_m(item: MissionItem) -> float:
