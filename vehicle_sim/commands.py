@@ -38,7 +38,8 @@ def denied(reason: str) -> Outcome:
 
 
 # Commands that only ask (for a message, the capabilities, home): anyone may, as on PX4. Every
-# other command changes the vehicle and passes the sender policy first (failsafe/senders.py).
+# other command changes the vehicle and passes the sender policy for its group first
+# (failsafe/senders.py's CommandAccess); a command not named here is in "modes".
 READ_ONLY = frozenset(
     {
         mm.MAV_CMD_REQUEST_MESSAGE,
@@ -46,6 +47,11 @@ READ_ONLY = frozenset(
         mm.MAV_CMD_GET_HOME_POSITION,
     }
 )
+GROUPS = {
+    mm.MAV_CMD_COMPONENT_ARM_DISARM: "arming",
+    mm.MAV_CMD_SET_MESSAGE_INTERVAL: "streams",
+    mm.MAV_CMD_INJECT_FAILURE: "faults",
+}
 NAMES = {
     mm.MAV_CMD_COMPONENT_ARM_DISARM: "ARM_DISARM",
     mm.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
@@ -80,6 +86,11 @@ class CommandTarget(Protocol):
 
 def is_read_only(command: int) -> bool:
     return command in READ_ONLY
+
+
+def command_group(command: int) -> str | None:
+    """The sender policy's group of a command; None for a read, which anyone may send."""
+    return None if command in READ_ONLY else GROUPS.get(command, "modes")
 
 
 def command_name(command: int) -> str:

@@ -132,7 +132,9 @@ class VehicleCore(InboundHandlers):
         self.last_estimate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.missions = mission_protocol.MissionStore()  # mission, fence and rally plans
         self.auto: auto_mission.AutoMission | None = None  # AUTO.MISSION under way
-        self.senders = SenderPolicy(cfg.command_senders, signing=signing)
+        self.senders = SenderPolicy(
+            cfg.command_senders, signing, cfg.vehicle_clock_senders, cfg.command_access
+        )
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.modes = OnboardModes()
         # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).

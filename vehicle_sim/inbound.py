@@ -118,8 +118,8 @@ class InboundHandlers:
             self.cfg.component_id,
         )
 
-    def _sender_refusal(self, inbound: Inbound) -> str | None:
-        return self.senders.refusal(inbound.sysid, inbound.compid, inbound.signed)
+    def _sender_refusal(self, inbound: Inbound, group: str = "setpoints") -> str | None:
+        return self.senders.refusal(inbound.sysid, inbound.compid, inbound.signed, group)
 
     def _log_refusal(self, t_s: float, reason: str, inbound: Inbound, what: str) -> None:
         """Every refusal counted and logged with the sender's ids and what it asked for."""
@@ -210,7 +210,8 @@ class InboundHandlers:
         if not self._ours(msg.target_system, msg.target_component):
             self.counters.refuse("wrong_target")  # another system's or component's
             return
-        refusal = None if commands.is_read_only(command) else self._sender_refusal(inbound)
+        group = commands.command_group(command)
+        refusal = None if group is None else self._sender_refusal(inbound, group)
         if refusal is not None:
             # Answered (a client must not wait out retries) but not announced: a STATUSTEXT per
             # stranger's command would let anyone flood the link with our replies.
@@ -276,7 +277,7 @@ class InboundHandlers:
             return
         sender = (inbound.sysid, inbound.compid)
         if mission_protocol.is_write(msg):
-            refusal = self._sender_refusal(inbound)
+            refusal = self._sender_refusal(inbound, "missions")
             if refusal is not None:
                 self._log_refusal(self.t_sim_s, refusal, inbound, type(msg).__name__)
                 self._out.extend(mission_protocol.refused(msg, sender))
@@ -298,7 +299,8 @@ class InboundHandlers:
         if not self._ours(msg.target_system, msg.target_component):
             return
         settings = params_protocol.Settings(self.cfg, self.fs_cfg)
-        refusal = self._sender_refusal(inbound) if isinstance(msg, ParamSet) else None
+        write = isinstance(msg, ParamSet)
+        refusal = self._sender_refusal(inbound, "parameters") if write else None
         if refusal is not None:
             # As for a refused value: the current one goes back, so the client sees no change.
             self._log_refusal(self.t_sim_s, refusal, inbound, f"PARAM_SET {msg.param_id}")

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from configs.loader import check_range
 from failsafe.hold_controller import HoldParams
+from failsafe.senders import CommandAccess
 from vehicle_sim.disturbances import SensorNoiseConfig, WindConfig
 from vehicle_sim.health import check_sensor_names
 from vehicle_sim.params import VehicleParams
@@ -45,6 +46,10 @@ class VehicleConfig:
     # time_boot_ms is its own clock and is not compared with ours, and its setpoints fly only
     # after DO_SET_MODE OFFBOARD; freshness is then guarded by the arrival-time link timeout.
     vehicle_clock_senders: tuple[tuple[int, int], ...] = ((255, 191),)
+    # Who may send which group of commands (failsafe/senders.py): "listed" (command_senders),
+    # "edge" (vehicle_clock_senders), "any" or "none". Default: PX4's behaviour for the ground
+    # stations listed (they and the edge may arm, switch modes, fly setpoints, write).
+    command_access: CommandAccess = field(default_factory=CommandAccess)
     # MAVLink 2 signing key file (32 bytes raw or 64 hex characters, mode 600); "" = off.
     signing_key_file: str = ""
     # When the process falls further behind wall-clock time than this (a stalled machine), it

@@ -62,6 +62,15 @@ data:
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
 
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
+
     [params]
     physics_rate_hz = 400.0
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
@@ -171,6 +180,15 @@ data:
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
 
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
+
     [params]
     physics_rate_hz = 400.0
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
@@ -247,6 +265,15 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
 
     [params]
     physics_rate_hz = 400.0
