@@ -55,7 +55,9 @@ def _add_settings_arg(p: argparse.ArgumentParser) -> None:
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mission",
-        help=f"mission name in configs/missions or a TOML path (default {DEFAULT_MISSION})",
+        help=f"mission name in configs/missions or a TOML path (default {DEFAULT_MISSION}); "
+        "edge: from-vehicle[:TEMPLATE] flies the waypoints of the mission uploaded to the "
+        "vehicle, with TEMPLATE's speed, acceptance and timings (default waypoints)",
     )
     p.add_argument("--horizon", type=int, help=f"NMPC horizon N ({_span(*HORIZON_RANGE)})")
     p.add_argument("--rate", type=float, help=f"control rate in Hz ({_span(*RATE_RANGE_HZ)})")

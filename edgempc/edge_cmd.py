@@ -18,9 +18,12 @@ from edgempc.settings_io import as_metadata, versions
 def main(args: argparse.Namespace) -> int:
     from edge_controller.mission_download import FROM_VEHICLE
 
-    from_vehicle = getattr(args, "mission", None) == FROM_VEHICLE
-    if from_vehicle:  # the waypoints mission's speed and acceptance, the vehicle's points
-        args.mission = "waypoints"
+    # from-vehicle[:TEMPLATE]: the vehicle's points, flown with the speed, acceptance and
+    # timings of TEMPLATE (a mission name or file; default the waypoints mission).
+    name, _, template = str(getattr(args, "mission", None) or "").partition(":")
+    from_vehicle = name == FROM_VEHICLE
+    if from_vehicle:
+        args.mission = template or "waypoints"
     settings = settings_of(args)
     peer = _peer_address(args.peer)
     return run_edge(
