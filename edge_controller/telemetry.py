@@ -11,8 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from mavlink_bridge.messages import Heartbeat, Inbound
-from runlog.schemas import POSE_IN_FRAME
+from runlog.schemas import FRAME_TRANSFORM, POSE_IN_FRAME, frame_transforms, pose_in_frame
+
+
 from runlog.writer import McapLog, NullLog
+
+
+def pose_time_s(pose: dict) -> float:
+    return pose["timestamp"]["sec"] + pose["timestamp"]["nsec"] / 1e9
 
 
 class Telemetry:
@@ -28,6 +34,7 @@ class Telemetry:
         self.start_event: dict | None = None  # re-sent on the bus for late recorders
         self._next_status_ns = 0
         self._next_meta_ns = 0
+        self._next_tf_ns = 0  # /tf logged once a second (edge monotonic ns)
         self._last_hb_key: tuple | None = None
         # States received and not yet logged, with their d1 (ms) as it was on arrival.
         self._states_unlogged: list[tuple[Inbound, float | None]] = []
@@ -77,6 +84,13 @@ class Telemetry:
         """One control step's records: the command, the pose, and now and then the plan."""
         self.record("/edge/command", command, publish_time_ns=t_send_ns)
         self.log("/edge/pose", pose, t_state_rx_ns, schema=POSE_IN_FRAME)
+        # The reference the step tracked, in the same frame (x_ref0: model frame, level).
+        ref = pose_in_frame(pose_time_s(pose), "model", command["x_ref0"][:3], (1.0, 0, 0, 0))
+        self.log("/edge/reference", ref, t_state_rx_ns, schema=POSE_IN_FRAME)
+        if t_send_ns >= self._next_tf_ns:  # the frame tree, once a second
+            self._next_tf_ns = t_send_ns + 1_000_000_000
+            for tf in frame_transforms(pose_time_s(pose)):
+                self.log("/tf", tf, t_state_rx_ns, schema=FRAME_TRANSFORM)
         if prediction is None:
             return
         self.log("/edge/prediction", prediction, t_send_ns)

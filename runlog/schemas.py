@@ -44,3 +44,42 @@ def pose_in_frame(
             },
         },
     }
+
+
+FRAME_TRANSFORM = {
+    "title": "foxglove.FrameTransform",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _VEC3,
+        "rotation": _QUAT,
+    },
+}
+# The frame tree both logs carry, so that Foxglove's 3-D panel shows the edge's poses ("model":
+# north-west-up, the paper's) and the vehicle's ("ned") together: "world" is the model frame's
+# orientation at the NED origin (z up, as the panel draws), "model" coincides with it, and "ned"
+# is it turned by pi about north (mavlink_bridge/frames.py: C = diag(1, -1, -1) = Rx(pi)).
+WORLD_FRAME = "world"
+FRAME_TREE = (
+    ("world", "model", (1.0, 0.0, 0.0, 0.0)),  # (parent, child, q_wxyz of child in parent)
+    ("world", "ned", (0.0, 1.0, 0.0, 0.0)),
+)
+
+
+def frame_transforms(t_s: float) -> list[dict]:
+    """The FRAME_TREE as foxglove.FrameTransform messages stamped t_s (the log's clock)."""
+    out = []
+    for parent, child, q in FRAME_TREE:
+        stamp = pose_in_frame(t_s, parent, (0.0, 0.0, 0.0), q)
+        out.append(
+            {
+                "timestamp": stamp["timestamp"],
+                "parent_frame_id": parent,
+                "child_frame_id": child,
+                "translation": stamp["pose"]["position"],
+                "rotation": stamp["pose"]["orientation"],
+            }
+        )
+    return out

@@ -36,6 +36,7 @@ from mavlink_bridge.messages import (
     Message,
     StatusText,
 )
+from runlog.schemas import FRAME_TRANSFORM, frame_transforms
 from vehicle_sim import (
     auto_mission,
     dynamics,
@@ -287,6 +288,9 @@ class VehicleCore(InboundHandlers):
             self.log.log(topic, payload, publish_time_ns=t_ns, schema=schema)
 
     def log_counters(self, link: dict[str, Any]) -> None:
+        t_ns = int(self.t_sim_s * 1e9)
+        for tf in frame_transforms(self.t_sim_s):  # 1 Hz: a reader that seeks finds one
+            self.log.log("/tf", tf, publish_time_ns=t_ns, schema=FRAME_TRANSFORM)
         self.log.log(
             "/vehicle/counters",
             telemetry.counters_record(self.t_sim_s, self.counters, link),
