@@ -12,8 +12,6 @@ from collections.abc import Callable
 
 from mavlink_bridge.messages import Heartbeat, Inbound
 from runlog.schemas import FRAME_TRANSFORM, POSE_IN_FRAME, frame_transforms, pose_in_frame
-
-
 from runlog.writer import McapLog, NullLog
 
 
