@@ -153,6 +153,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     fly.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
+    fly.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765); "
+        "the vehicle's on PORT+1 when it is its own process",
+    )  # fmt: skip
     from edgempc.fleet import add_fleet_arguments
 
     add_fleet_arguments(fly)
@@ -180,6 +185,10 @@ def _parser() -> argparse.ArgumentParser:
         help="lockstep at this control rate (Hz); the link model",
     )
     _add_link_args(veh)
+    veh.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
+    )  # fmt: skip
     _add_settings_arg(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
@@ -193,6 +202,10 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
     edge.add_argument("--vehicle-id", help="name on the bus (default vehicle<target_system>)")
+    edge.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
+    )  # fmt: skip
     _add_settings_arg(edge)
 
     from edgempc import record as record_tool

@@ -27,8 +27,9 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_of(args)
     peer = _peer_address(args.peer)
     return run_edge(
-        settings, args.connect, args.out, peer, args.settings, mission_from_vehicle=from_vehicle
-    )
+        settings, args.connect, args.out, peer, args.settings,
+        mission_from_vehicle=from_vehicle, foxglove_port=getattr(args, "foxglove", None),
+    )  # fmt: skip
 
 
 def _peer_address(text: str | None) -> tuple[str, int] | None:
@@ -58,6 +59,7 @@ def run_edge(
     peer: tuple[str, int] | None = None,
     settings_file: str | Path | None = None,
     mission_from_vehicle: bool = False,
+    foxglove_port: int | None = None,
 ) -> int:
     from edge_controller.node import EdgeNode
     from edgempc.runs import ensure_dir
@@ -79,6 +81,10 @@ def run_edge(
         mission = settings.mission
     metadata = edge_metadata(settings, connect, settings_file)
     run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
+    if foxglove_port is not None:
+        from edgempc.foxglove_live import serving
+
+        run_log = serving(run_log, foxglove_port)
     bus = _open_bus(settings)
     node = EdgeNode(
         cfg, mission, ep, run_log,

@@ -86,10 +86,14 @@ def fly(args: argparse.Namespace) -> int:
     prepare_run_dir(run_dir, force=args.force)  # last: it clears an old run of ours
     settings_file = write_settings(settings, run_dir)
     if settings.lockstep.enabled and settings.lockstep.processes == "one":
-        return _report(run_dir, _fly_in_process(settings, run_dir, settings_file))
+        flight = _fly_in_process(settings, run_dir, settings_file, args.foxglove)
+        return _report(run_dir, flight)
     port = args.port or free_udp_port()
     edge_cmd = settings_child("edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir)
     vehicle_cmd = settings_child("vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir)
+    if args.foxglove is not None:  # one server each; the vehicle's next to the edge's
+        edge_cmd += ["--foxglove", str(args.foxglove)]
+        vehicle_cmd += ["--foxglove", str(args.foxglove + 1 if args.foxglove else 0)]
 
     print(f"edgempc fly: run folder {run_dir} (UDP port {port})", file=sys.stderr, flush=True)
     landing_bound_s = _failsafe_landing_bound_s(
@@ -120,14 +124,18 @@ class _Noted:
     log_lines: list[str]  # what the logs' writers said ("vehicle.mcap: disk full")
 
 
-def _fly_in_process(settings, run_dir: Path, settings_file: Path) -> _Flight:
+def _fly_in_process(
+    settings, run_dir: Path, settings_file: Path, foxglove_port: int | None = None
+) -> _Flight:
     """Lockstep in this process (edgempc.inprocess): no child, no socket."""
     from edgempc.inprocess import fly_in_process
 
     print(f"edgempc fly: run folder {run_dir} (lockstep in one process)", file=sys.stderr)
     bound_s = _failsafe_landing_bound_s(settings.failsafe, settings.vehicle, settings.mission)
     try:
-        flight = fly_in_process(settings, run_dir, settings_file, after_edge_s=bound_s)
+        flight = fly_in_process(
+            settings, run_dir, settings_file, after_edge_s=bound_s, foxglove_port=foxglove_port
+        )
     except KeyboardInterrupt:
         return _Flight(130, _Noted(None, []))
     code = 0 if flight.result.completed else EXIT_FLIGHT

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -96,6 +97,7 @@ def fly_in_process(
     settings_file: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
     after_edge_s: float = 120.0,
+    foxglove_port: int | None = None,
 ) -> InProcessFlight:
     """Fly `settings` (lockstep) in this process; logs into `out` (None: no logs). Once the
     edge is done the vehicle runs on alone, at most `after_edge_s` of sim time: an edge that
@@ -125,6 +127,12 @@ def fly_in_process(
         )
         edge_log = McapLog(out / "edge.mcap", metadata)
         logs += [vehicle_log, edge_log]
+    if foxglove_port is not None:  # one server for both logs' live topics
+        from edgempc.foxglove_live import LiveLog, LiveServer
+
+        live = LiveServer(foxglove_port)
+        print(f"foxglove: serving live on ws://127.0.0.1:{live.port}", file=sys.stderr)
+        vehicle_log, edge_log = LiveLog(vehicle_log, live), LiveLog(edge_log, live)
     vehicle = lockstep_vehicle(settings, vehicle_ep, vehicle_log, clock)
     bus = _open_bus(settings)
     node = EdgeNode(

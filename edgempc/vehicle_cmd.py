@@ -14,7 +14,10 @@ from edgempc.settings_io import as_metadata, versions
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_vehicle(settings_of(args), args.connect, args.out, args.max_sim_s, args.settings)
+    return run_vehicle(
+        settings_of(args), args.connect, args.out, args.max_sim_s, args.settings,
+        foxglove_port=getattr(args, "foxglove", None),
+    )  # fmt: skip
 
 
 def run_vehicle(
@@ -23,6 +26,7 @@ def run_vehicle(
     out: str | Path | None = None,
     max_sim_s: float | None = None,
     settings_file: str | Path | None = None,
+    foxglove_port: int | None = None,
 ) -> int:
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
@@ -46,6 +50,10 @@ def run_vehicle(
     if out:
         metadata = vehicle_metadata(settings, connect, settings_file)
         run_log = McapLog(Path(out) / "vehicle.mcap", metadata=metadata)
+    if foxglove_port is not None:
+        from edgempc.foxglove_live import serving
+
+        run_log = serving(run_log, foxglove_port)
     if settings.lockstep.enabled:
         server = lockstep_vehicle(settings, ep, run_log)
     else:
