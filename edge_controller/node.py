@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from edge_controller.clock_sync import ClockSync
 from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.handshake import EdgeError, Handshake
+from edge_controller.live_line import LiveLine
 from edge_controller.measurement import VehicleInbox
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
@@ -67,7 +68,14 @@ class EdgeNode:
         self.log = run_log or NullLog()
         # Lockstep: the (d1, d2, d_down) the vehicle simulates, in seconds; None = real time.
         self.lockstep_delays_s = lockstep_delays_s
-        self.progress = progress or (lambda text: print(text, file=sys.stderr, flush=True))
+        say = progress or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.live = LiveLine()  # the progress line during the trajectory (on a terminal)
+
+        def show(text: str) -> None:  # a message clears the live line, which redraws below it
+            self.live.clear()
+            say(text)
+
+        self.progress = show
         self.clock = clock
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
@@ -93,7 +101,7 @@ class EdgeNode:
         )  # fmt: skip
         self.runner = StepRunner(
             cfg, endpoint, self.inbox, self.control, self.telemetry, self.result, self.progress,
-            clock,
+            clock, self.live,
         )  # fmt: skip
         # The log is written while we wait (on our own thread while we spin), after any
         # preparation left for the wait (see LockstepScheduler.prepare).

@@ -15,8 +15,11 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge_controller.clock_sync import ClockSync
 from edge_controller.handshake import Handshake
+from edge_controller.live_line import LiveLine, px4_mode_name
 from edge_controller.measurement import Measurement, VehicleInbox
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.settings import ControllerConfig
@@ -51,12 +54,15 @@ class StepRunner:
         result,
         progress: Callable[[str], None],
         clock: Callable[[], int],
+        live: LiveLine | None = None,
     ) -> None:
         self.cfg, self.ep, self.inbox, self.control = cfg, ep, inbox, control
         self.telemetry, self.result, self.progress, self.clock = telemetry, result, progress, clock
         self.flight: Flight | None = None  # set at take-off
         self.idle_tasks: list[Callable[[], object]] = []  # done by the endpoint while it spins
         self._last_step_ns = 0  # how long the previous control step took, all of it
+        # The progress line while the trajectory is flown (on a terminal only).
+        self.live = live if live is not None else LiveLine()
 
     def run_step(
         self,
@@ -77,6 +83,8 @@ class StepRunner:
             ev = out.phase_event
             self.progress(f"edge: t={ev['t_mission_s']:6.1f} s  {ev['phase']}")
             self.telemetry.log("/edge/mission", ev, now)
+        if out.command is not None and out.command["phase"] == "trajectory":
+            self._live_update(now, out, flight)
         if out.decision == "landed":
             return True
         if out.decision == "give_up":
@@ -101,6 +109,13 @@ class StepRunner:
         self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
         self._last_step_ns = self.clock() - t_step_ns
         return None
+
+    def _live_update(self, now_ns: int, out, flight: Flight) -> None:
+        c, hb = out.command, self.inbox.heartbeat
+        err = float(np.linalg.norm(np.asarray(c["x0"][:3]) - np.asarray(c["x_ref0"][:3])))
+        mode = px4_mode_name(hb.custom_mode if hb else None)
+        total = flight.mission.t_traj_end_s
+        self.live.update(now_ns, c["t_mission_s"], total, c["phase"], err, c["solve_ms"], mode)
 
     def _bus_tick(self, m: Measurement) -> None:
         telemetry = self.telemetry
