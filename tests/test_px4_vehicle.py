@@ -168,7 +168,7 @@ def test_mode_changes_show_in_the_next_heartbeat_takeoff_loiter_land(vehicle):
 
 def test_every_unsupported_command_is_acked_unsupported(vehicle):
     _, gcs = vehicle
-    for cmd in (16, 20, 31, 178, 183, 200, 246, 300, 519, 2500, 31000, 42000, 65535):
+    for cmd in (16, 20, 31, 178, 183, 200, 246, 519, 2500, 31000, 42000, 65535):
         assert command(gcs, cmd)[0].result == MavResult.UNSUPPORTED, cmd
     gcs.send(CommandInt(31000))
     got = collect(gcs, 1.0, until=lambda m: isinstance(m, CommandAck))

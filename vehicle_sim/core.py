@@ -142,6 +142,7 @@ class VehicleCore(InboundHandlers):
         # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
         self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
         self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
+        self.rates = streams.StreamRates(self.p.physics_rate_hz)  # asked for every tick
         self.hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self.step_index = 0
         # Wall time the runner spent stepping (SYS_STATUS load): the runner's measurement.
@@ -273,8 +274,8 @@ class VehicleCore(InboundHandlers):
             self.counters.telemetry_sent += 1
         elif due(k, rate(MSG_ID_ATTITUDE)):
             self._out.append(self.stream_message(MSG_ID_ATTITUDE))
-        for msg_id in streams.OTHER_STREAMS:
-            if due(k, rate(msg_id)) and (msg := self.stream_message(msg_id)) is not None:
+        for msg_id in self.rates.due(k, self.cfg, self.stream_rate_override):
+            if (msg := self.stream_message(msg_id)) is not None:
                 self._out.append(msg)
         return stamp
 
@@ -299,7 +300,7 @@ class VehicleCore(InboundHandlers):
 
     # ---- what the vehicle says it is -------------------------------------------------------
     def stream_rate_hz(self, msg_id: int) -> float:
-        return streams.stream_rate_hz(self.cfg, self.stream_rate_override, msg_id)
+        return self.rates.table(self.cfg, self.stream_rate_override)[msg_id]
 
     def stream_message(self, msg_id: int) -> Message | None:
         """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
@@ -421,6 +422,7 @@ class VehicleCore(InboundHandlers):
         return modes.offboard(self)
 
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
+        self.rates.changed()
         return streams.set_message_interval(
             self.stream_rate_override, msg_id, interval_us, self.p.physics_rate_hz
         )

@@ -44,17 +44,21 @@ STREAMS = (
 OTHER_STREAMS = STREAMS[2:]  # the ones after the estimate
 
 
+# The setting each stream's default rate is (the others: telemetry_rate_hz).
+RATE_SETTING = {
+    MSG_ID_SYS_STATUS: "sys_status_rate_hz",
+    MSG_ID_EXTENDED_SYS_STATE: "extended_sys_state_rate_hz",
+    MSG_ID_GLOBAL_POSITION_INT: "global_position_rate_hz",
+    MSG_ID_GPS_RAW_INT: "gps_raw_rate_hz",
+    MSG_ID_HOME_POSITION: "home_position_rate_hz",
+}
+
+
 def default_rate_hz(cfg: VehicleConfig, msg_id: int) -> float:
     """A stream's configured rate (SET_MESSAGE_INTERVAL 0 restores it)."""
-    table = {
-        MSG_ID_SYS_STATUS: cfg.sys_status_rate_hz,
-        MSG_ID_EXTENDED_SYS_STATE: cfg.extended_sys_state_rate_hz,
-        MSG_ID_GLOBAL_POSITION_INT: cfg.global_position_rate_hz,
-        MSG_ID_GPS_RAW_INT: cfg.gps_raw_rate_hz,
-        MSG_ID_HOME_POSITION: cfg.home_position_rate_hz,
-        MSG_ID_MISSION_CURRENT: MISSION_CURRENT_RATE_HZ,
-    }
-    return table.get(msg_id, cfg.telemetry_rate_hz)
+    if msg_id == MSG_ID_MISSION_CURRENT:
+        return MISSION_CURRENT_RATE_HZ
+    return getattr(cfg, RATE_SETTING.get(msg_id, "telemetry_rate_hz"))
 
 
 def stream_rate_hz(cfg: VehicleConfig, override: dict[int, float], msg_id: int) -> float:
@@ -62,6 +66,11 @@ def stream_rate_hz(cfg: VehicleConfig, override: dict[int, float], msg_id: int) 
     if msg_id in override:
         return override[msg_id]
     return default_rate_hz(cfg, msg_id)
+
+
+def rate_table(cfg: VehicleConfig, override: dict[int, float]) -> dict[int, float]:
+    """Every stream's rate now (a runner keeps it until the settings or an interval change)."""
+    return {m: stream_rate_hz(cfg, override, m) for m in STREAMS}
 
 
 def set_message_interval(
@@ -85,3 +94,64 @@ def set_message_interval(
     else:
         return denied(f"interval: {interval_us:.0f} us (> {physics_rate_hz:.0f} Hz)")
     return accepted()
+
+
+def _due(k: int, per: float) -> bool:
+    """telemetry.rate_due's test for `per` physics ticks a message."""
+    return int(k / per) != int((k - 1) / per)
+
+
+def _next_due(k: int, per: float) -> int:
+    """The first tick after k that a stream of `per` ticks a message falls due on."""
+    n = int(k / per) + 1
+    cand = max(k + 1, math.ceil(n * per) - 1)
+    while not _due(cand, per):  # a step or two: float rounding at the multiples
+        cand += 1
+    return cand
+
+
+class StreamRates:
+    """The rate table, kept until the settings object or an interval changes, and the tick
+    each slow stream falls due on next: every physics tick asks, so a tick with nothing due
+    costs one comparison."""
+
+    def __init__(self, physics_rate_hz: float) -> None:
+        self.physics_rate_hz = physics_rate_hz
+        self._version = 0  # interval changes so far
+        self._made_for: tuple[object, int] | None = None
+        self._rates: dict[int, float] = {}
+        self._periods: list[tuple[int, float]] = []  # (msg id, ticks a message; 0 = off)
+        self._next: dict[int, int] | None = None  # the tick each falls due on next
+        self._soonest = 0
+
+    def changed(self) -> None:
+        """An interval is being changed (SET_MESSAGE_INTERVAL)."""
+        self._version += 1
+
+    def table(self, cfg: VehicleConfig, override: dict[int, float]) -> dict[int, float]:
+        made = self._made_for
+        if made is None or made[0] is not cfg or made[1] != self._version:
+            self._made_for = (cfg, self._version)
+            self._rates = rate_table(cfg, override)
+            rate = self.physics_rate_hz
+            self._periods = [
+                (m, rate / self._rates[m] if self._rates[m] > 0 else 0.0) for m in OTHER_STREAMS
+            ]
+            self._next = None
+        return self._rates
+
+    def due(self, k: int, cfg: VehicleConfig, override: dict[int, float]) -> list[int]:
+        """The streams after the estimate that fall due on tick k (k counts up by one)."""
+        self.table(cfg, override)
+        if self._next is None:
+            self._next = {m: _next_due(k - 1, per) for m, per in self._periods if per}
+            self._soonest = min(self._next.values(), default=2**62)
+        if k < self._soonest:
+            return []
+        out = []
+        for m, per in self._periods:
+            if per and k >= self._next[m]:
+                out.append(m)
+                self._next[m] = _next_due(k, per)
+        self._soonest = min(self._next.values(), default=2**62)
+        return out
