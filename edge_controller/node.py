@@ -27,8 +27,10 @@ from edge_controller.live_line import LiveLine
 from edge_controller.measurement import VehicleInbox
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
+from edge_controller.mpc_problem import MpcSettings
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
+from edge_controller.state_scheduler import StateScheduler
 from edge_controller.step import ControlStep
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import MavEndpoint
@@ -46,8 +48,20 @@ class EdgeResult:
     commands_sent: int = 0
     stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
     overruns: int = 0  # periods that started late by more than one period
+    fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
+    # One edge flying K vehicles: commands sent more than a period after their state arrived.
+    deadline_misses: int = 0
+    schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None
+
+
+def build_control(cfg: ControllerConfig, mpc_settings: MpcSettings) -> ControlStep:
+    """The control step of these settings: its MPC and its estimator, with the disturbance
+    states when the settings fly offset-free."""
+    mpc = Mpc(cfg.model, mpc_settings, cfg.offset_free)
+    disturbance = cfg.disturbance if cfg.offset_free else None
+    return ControlStep(cfg, mpc, DelayedStateEstimator(cfg.model, cfg.estimator, disturbance))
 
 
 class EdgeNode:
@@ -86,10 +100,9 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=None)
         elif mpc_settings.deadline_s is None:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
-        self.mpc = Mpc(cfg.model, mpc_settings)
+        self.control = build_control(cfg, mpc_settings)
+        self.mpc, self.estimator = self.control.mpc, self.control.estimator
         self.sync = ClockSync()
-        self.estimator = DelayedStateEstimator(cfg.model, cfg.estimator)
-        self.control = ControlStep(cfg, self.mpc, self.estimator)
         self.telemetry = Telemetry(self.log, bus, bus_metadata)
         self.inbox = VehicleInbox(
             endpoint, cfg.target_system, self.sync, self.telemetry, self.control.observe,
@@ -135,26 +148,67 @@ class EdgeNode:
 
     def run(self) -> EdgeResult:
         try:
-            self._fly()
+            self.guarded(self._fly)
+        finally:
+            self.write_result()
+        return self.result
+
+    def guarded(self, part: Callable[[], object]) -> bool:
+        """Run a part of the flight; an EdgeError ends the flight with its words as the
+        reason. False if it did."""
+        try:
+            part()
         except EdgeError as exc:
             self.result.reason = str(exc)
             self.progress(f"edge: {exc}")
-        finally:
-            self.telemetry.flush_states()
-            self.log.log(
-                "/edge/result",
-                dataclasses.asdict(self.result)
-                | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
-                | self._link_counters(),
-                publish_time_ns=self.clock(),
-            )
-        return self.result
+            return False
+        return True
+
+    def write_result(self) -> None:
+        self.telemetry.flush_states()
+        self.log.log(
+            "/edge/result",
+            dataclasses.asdict(self.result)
+            | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+            | {"mpc_prepared_used": self.mpc.prepared_used}
+            # CPU this process used so far, all its threads (a fleet's: all its vehicles').
+            | {"process_cpu_s": time.process_time()}
+            | self._link_counters(),
+            publish_time_ns=self.clock(),
+        )
 
     def _fly(self) -> None:
+        self.warm_up()
+        self.take_off()
+        self.conclude(self.scheduler().run())
+
+    @property
+    def state_schedule(self) -> bool:
+        """Real time on the state schedule (lockstep steps on each state anyway)."""
+        return self.cfg.schedule == "state" and self.lockstep_delays_s is None
+
+    def scheduler(self):
+        """The scheduler that steps this flight (after take_off)."""
+        # Lockstep steps on each state the vehicle sends whatever the schedule: the vehicle sends
+        # one per period and waits for its answer, so no state waits for a tick there.
+        if self.lockstep_delays_s is not None:
+            self.result.schedule = "state"
+            return LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
+        kind = StateScheduler if self.state_schedule else RealtimeScheduler
+        self.result.schedule = self.cfg.schedule
+        return kind(self.runner, self.handshake, self.sync, self._stop)
+
+    def warm_up(self) -> None:
         self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
         self.mpc.warmup()
+
+    def take_off(self) -> None:
+        """Connect, arm, switch to offboard, and start the mission from where the vehicle is:
+        after it the runner has its flight and a scheduler may step."""
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
+        if self.state_schedule:
+            self.handshake.request_state_stream(self.cfg.rate_hz)
         self.handshake.arm_and_offboard()
         self.progress("edge: armed; taking off")
         # Take-off from the latest full state: the mission's start and its t0.
@@ -177,11 +231,9 @@ class EdgeNode:
         }
         self.telemetry.record("/edge/mission", self.telemetry.start_event, self.clock())
         self.runner.flight = Flight(mission, t0)
-        if self.lockstep_delays_s is not None:
-            scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
-        else:
-            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
-        landed = scheduler.run()
+
+    def conclude(self, landed: bool) -> None:
+        """After the scheduler: disarm once landed, and say how the flight ended."""
         if self._stop.is_set():
             self.result.reason = "stopped by signal"
             return

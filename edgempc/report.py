@@ -27,6 +27,7 @@ import numpy as np
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency, report_md
+from edgempc.hover_report import hover_thrust_series, hover_thrust_summary
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
@@ -272,6 +273,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)
     series["latency"] = lat
+    series["hover_thrust"] = hover = hover_thrust_series(vehicle, edge)
+    summary["hover_thrust"] = hover_thrust_summary(hover)  # None: no disturbance model
     return summary, series
 
 
@@ -308,6 +311,9 @@ def _base_summary(edge: RunLog, track: dict[str, Any]) -> dict[str, Any]:
         "reason": result.get("reason", "edge log has no result (killed?)"),
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
+        # When the edge stepped (a log from before schedules were chosen: on its tick).
+        "schedule": result.get("schedule", "tick"),
+        "fallback_steps": int(result.get("fallback_steps", 0)),
     }
 
 
@@ -336,6 +342,7 @@ def summarise_edge_only(edge: RunLog) -> tuple[dict[str, Any], dict[str, Any]]:
         "logs_truncated": {"vehicle": None, "edge": edge.truncated},
         "latency_ms": latency.latency_table(lat),
         "clock": report_edge.clock_summary(edge),
+        "hover_thrust": None,  # its truth is the vehicle's
     }
     series["latency"] = lat
     series["estimated"] = True

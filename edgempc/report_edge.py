@@ -54,6 +54,7 @@ def edge_latency(edge: RunLog, lockstep: bool) -> latency.LatencySeries:
         solve=np.array([c["solve_ms"] for c in commands], float),
         d_down=empty,
         L_total=empty,
+        L_apply=empty,
         inter_command=empty if lockstep else np.diff(sends) / 1e6,
         identity_error=empty,
         t_command_vehicle_s=empty,

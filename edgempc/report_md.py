@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from edgempc import latency
+from edgempc.hover_report import hover_thrust_lines
 
 
 def lines(
@@ -17,6 +18,7 @@ def lines(
         "",
         f"Mission **{summary['mission']}**, N = {summary['horizon']} "
         f"(looks {summary['horizon_time_s']:.2f} s ahead), {summary['rate_hz']:g} Hz, "
+        f"{summary['schedule']} schedule ({summary['fallback_steps']} fallback steps), "
         f"solver {summary['solver']}; completed: **{summary['completed']}** ({summary['reason']}).",
         "",
         "| tracking (trajectory phase) | value |",
@@ -54,6 +56,7 @@ def lines(
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
+    lines += hover_thrust_lines(summary.get("hover_thrust"))
     fs = summary.get("failsafe", {"transitions": []})
     if fs["transitions"]:
         lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
