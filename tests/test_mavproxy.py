@@ -109,4 +109,5 @@ def test_mavproxy_scripted_detects_fetches_lists_arms_takes_off_and_lands(tmp_pa
         vehicle.terminate()
         vehicle.wait(5)
     # FTP refused at once: the fetch falls back to the parameter protocol with no time-out.
+    print(f"param fetch took {t_params - t_fetch:.2f} s")
     assert t_params - t_fetch < 3.0

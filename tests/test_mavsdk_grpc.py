@@ -77,12 +77,13 @@ async def run(udp_port: int, grpc_port: int) -> dict:
             break
 
     async def position_rate() -> None:
-        t0, positions = time.monotonic(), []
+        stamps, positions = [], []
         async for position in drone.telemetry.position():
+            stamps.append(time.monotonic())
             positions.append(position)
             if len(positions) >= 6:
                 break
-        out["position_hz"] = 5 / (time.monotonic() - t0)
+        out["position_hz"] = 5 / (stamps[-1] - stamps[0])  # 5 intervals, first to last
         out["position"] = positions[-1]
 
     async def gps_info() -> None:
@@ -167,7 +168,7 @@ def test_a_program_written_as_mavsdks_examples_flies_the_vehicle(tmp_path):
     finally:
         vehicle.terminate()
         vehicle.wait(5)
-    print({k: v for k, v in out.items() if k != "downloaded"})
+    print({k: v for k, v in out.items() if k not in ("downloaded", "health", "gps", "home")})
     h = out["health"]
     assert h.is_local_position_ok and h.is_armable and h.is_gyrometer_calibration_ok
     assert out["position_hz"] >= 4.0
