@@ -55,7 +55,9 @@ def _add_settings_arg(p: argparse.ArgumentParser) -> None:
 def _add_edge_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mission",
-        help=f"mission name in configs/missions or a TOML path (default {DEFAULT_MISSION})",
+        help=f"mission name in configs/missions or a TOML path (default {DEFAULT_MISSION}); "
+        "edge: from-vehicle[:TEMPLATE] flies the waypoints of the mission uploaded to the "
+        "vehicle, with TEMPLATE's speed, acceptance and timings (default waypoints)",
     )
     p.add_argument("--horizon", type=int, help=f"NMPC horizon N ({_span(*HORIZON_RANGE)})")
     p.add_argument("--rate", type=float, help=f"control rate in Hz ({_span(*RATE_RANGE_HZ)})")
@@ -164,6 +166,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     fly.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
+    fly.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765); "
+        "the vehicle's on PORT+1 when it is its own process",
+    )  # fmt: skip
     from edgempc.fleet import add_fleet_arguments, check_vehicle_count
 
     add_fleet_arguments(fly)
@@ -198,6 +205,10 @@ def _parser() -> argparse.ArgumentParser:
         help="lockstep at this control rate (Hz); the link model",
     )
     _add_link_args(veh)
+    veh.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
+    )  # fmt: skip
     _add_settings_arg(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
@@ -218,6 +229,10 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
     edge.add_argument("--vehicle-id", help="name on the bus (default vehicle<target_system>)")
+    edge.add_argument(
+        "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
+        help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
+    )  # fmt: skip
     _add_settings_arg(edge)
 
     from edgempc import record as record_tool

@@ -16,13 +16,25 @@ from edgempc.settings_io import as_metadata, versions
 
 
 def main(args: argparse.Namespace) -> int:
+    from edge_controller.mission_download import FROM_VEHICLE
+
+    # from-vehicle[:TEMPLATE]: the vehicle's points, flown with the speed, acceptance and
+    # timings of TEMPLATE (a mission name or file; default the waypoints mission).
+    name, _, template = str(getattr(args, "mission", None) or "").partition(":")
+    from_vehicle = name == FROM_VEHICLE
+    if from_vehicle:
+        args.mission = template or "waypoints"
     settings = settings_of(args)
     k = getattr(args, "vehicles", None)
     if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         if args.peer is not None:
             raise ConfigError("--peer names one vehicle's address: not with --vehicles")
         return run_edges(settings, k, args.connect, args.out, args.settings)
-    return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
+    peer = _peer_address(args.peer)
+    return run_edge(
+        settings, args.connect, args.out, peer, args.settings,
+        mission_from_vehicle=from_vehicle, foxglove_port=getattr(args, "foxglove", None),
+    )  # fmt: skip
 
 
 def _peer_address(text: str | None) -> tuple[str, int] | None:
@@ -51,6 +63,8 @@ def run_edge(
     out: str | Path | None = None,
     peer: tuple[str, int] | None = None,
     settings_file: str | Path | None = None,
+    mission_from_vehicle: bool = False,
+    foxglove_port: int | None = None,
 ) -> int:
     from edge_controller.node import EdgeNode
     from edgempc.runs import ensure_dir
@@ -67,8 +81,15 @@ def run_edge(
     if lockstep_delays is None and faults.enabled:
         link = FaultyLink(link, faults)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings))
+    if mission_from_vehicle:
+        settings = _with_vehicle_mission(settings, ep)
+        mission = settings.mission
     metadata = edge_metadata(settings, connect, settings_file)
     run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
+    if foxglove_port is not None:
+        from edgempc.foxglove_live import serving
+
+        run_log = serving(run_log, foxglove_port)
     bus = _open_bus(settings)
     node = EdgeNode(
         cfg, mission, ep, run_log,
@@ -90,7 +111,41 @@ def run_edge(
     if run_log is not None:
         run_log.close()
     ep.close()
+    if out and not (Path(out) / "vehicle.mcap").exists():
+        _write_summary(Path(out))  # beside a vehicle log, the report joining both writes it
     return 0 if result.completed else EXIT_FLIGHT
+
+
+def _write_summary(out: Path) -> None:
+    """summary.json of the edge's log alone; a failure to write it is said, not raised (the
+    flight is over and its log is whole)."""
+    from edgempc.report import write_summary
+    from runlog.reader import LogError
+
+    try:
+        write_summary(out)
+    except (OSError, LogError, ValueError, KeyError) as exc:
+        print(f"edge: summary.json not written: {exc}", file=sys.stderr)
+
+
+def _with_vehicle_mission(settings: RunSettings, ep) -> RunSettings:
+    """The settings with the mission downloaded from the vehicle (checked like any mission)."""
+    import dataclasses
+
+    from edge_controller.mission_download import mission_from_vehicle
+    from edgempc.settings_io import check_geofence
+
+    cfg = settings.controller
+    try:
+        mission = mission_from_vehicle(
+            settings.mission, ep, (cfg.target_system, cfg.target_component)
+        )
+        check_geofence(mission, settings.failsafe, None, settings.duration_cut_s)
+    except BaseException:
+        ep.close()
+        raise
+    print(f"edge: mission from the vehicle: {len(mission.waypoints_m)} waypoints", file=sys.stderr)
+    return dataclasses.replace(settings, mission=mission)
 
 
 def run_edges(

@@ -38,7 +38,8 @@ def denied(reason: str) -> Outcome:
 
 
 # Commands that only ask (for a message, the capabilities, home): anyone may, as on PX4. Every
-# other command changes the vehicle and passes the sender policy first (failsafe/senders.py).
+# other command changes the vehicle and passes the sender policy for its group first
+# (failsafe/senders.py's CommandAccess); a command not named here is in "modes".
 READ_ONLY = frozenset(
     {
         mm.MAV_CMD_REQUEST_MESSAGE,
@@ -46,12 +47,19 @@ READ_ONLY = frozenset(
         mm.MAV_CMD_GET_HOME_POSITION,
     }
 )
+GROUPS = {
+    mm.MAV_CMD_COMPONENT_ARM_DISARM: "arming",
+    mm.MAV_CMD_SET_MESSAGE_INTERVAL: "streams",
+    mm.MAV_CMD_INJECT_FAILURE: "faults",
+}
 NAMES = {
     mm.MAV_CMD_COMPONENT_ARM_DISARM: "ARM_DISARM",
     mm.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
     mm.MAV_CMD_NAV_TAKEOFF: "NAV_TAKEOFF",
     mm.MAV_CMD_NAV_LAND: "NAV_LAND",
     mm.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL",
+    mm.MAV_CMD_INJECT_FAILURE: "INJECT_FAILURE",
+    mm.MAV_CMD_MISSION_START: "MISSION_START",
 }
 
 
@@ -68,6 +76,8 @@ class CommandTarget(Protocol):
     def land(self) -> Outcome: ...
     def offboard(self) -> Outcome: ...
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome: ...
+    def inject_failure(self, unit: float, kind: float) -> Outcome: ...
+    def start_mission(self) -> Outcome: ...
     def autopilot_version(self) -> Message: ...
     def home_position(self) -> Message: ...
     def heartbeat(self) -> Message: ...
@@ -76,6 +86,11 @@ class CommandTarget(Protocol):
 
 def is_read_only(command: int) -> bool:
     return command in READ_ONLY
+
+
+def command_group(command: int) -> str | None:
+    """The sender policy's group of a command; None for a read, which anyone may send."""
+    return None if command in READ_ONLY else GROUPS.get(command, "modes")
 
 
 def command_name(command: int) -> str:
@@ -102,6 +117,10 @@ def handle(
             return v.land()
         case mm.MAV_CMD_SET_MESSAGE_INTERVAL:
             return v.set_message_interval(params[0], params[1])
+        case mm.MAV_CMD_MISSION_START:
+            return v.start_mission()
+        case mm.MAV_CMD_INJECT_FAILURE:
+            return v.inject_failure(params[0], params[1])
         case mm.MAV_CMD_REQUEST_MESSAGE:
             return _request_message(v, params[0])
         case mm.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -141,6 +160,8 @@ def _set_mode(v: CommandTarget, params: tuple[float, ...]) -> Outcome:
         return v.request(Requested.LOITER, f"GCS: {name}")
     if mode == px4.AUTO_LAND:
         return v.land()
+    if mode == px4.AUTO_MISSION:
+        return v.start_mission()
     if mode == px4.AUTO_TAKEOFF:
         return v.takeoff(None)
     if mode == px4.POSCTL:

@@ -34,20 +34,29 @@ from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
-    MSG_ID_ATTITUDE_TARGET,
-    MSG_ID_EXTENDED_SYS_STATE,
     MSG_ID_LOCAL_POSITION_NED,
-    MSG_ID_SYS_STATUS,
     Attitude,
     AutopilotVersion,
     Heartbeat,
     HomePosition,
     Inbound,
     LocalPositionNed,
+    MavResult,
     Message,
     StatusText,
 )
-from vehicle_sim import dynamics, modes, px4, telemetry
+from runlog.schemas import FRAME_TRANSFORM, frame_transforms
+from vehicle_sim import (
+    auto_mission,
+    dynamics,
+    geodetic,
+    health,
+    mission_protocol,
+    modes,
+    px4,
+    streams,
+    telemetry,
+)
 from vehicle_sim.commands import Outcome
 from vehicle_sim.disturbances import SensorNoise, WindModel
 from vehicle_sim.inbound import InboundHandlers
@@ -128,13 +137,24 @@ class VehicleCore(InboundHandlers):
         self.applied_q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
         self.applied_thrust = 0.0
         self.home_ned = np.zeros(3)  # where the vehicle was armed: the geofence's centre
-        self.senders = SenderPolicy(cfg.command_senders, signing=signing)
+        # The local NED origin on the globe (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION).
+        self.origin: geodetic.Origin = (cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_m)
+        self.failed_sensors: set[str] = set(cfg.failed_sensors)  # vehicle_sim/health.py
+        # The last estimate sent (noisy p, v, q): the global streams report the same estimate
+        # (and draw no noise of their own, so they shift no other stream's draws).
+        self.last_estimate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.missions = mission_protocol.MissionStore()  # mission, fence and rally plans
+        self.auto: auto_mission.AutoMission | None = None  # AUTO.MISSION under way
+        self.senders = SenderPolicy(
+            cfg.command_senders, signing, cfg.vehicle_clock_senders, cfg.command_access
+        )
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.modes = OnboardModes()
         # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
         # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
         self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
         self.stream_rate_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL, Hz (0 = off)
+        self.rates = streams.StreamRates(self.p.physics_rate_hz)  # asked for every tick
         self.hb_key: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self.step_index = 0
         # Telemetry streams fall due this many ticks later than on tick 0's grid: vehicles
@@ -222,6 +242,10 @@ class VehicleCore(InboundHandlers):
         command to fly (also kept as applied_q / applied_thrust)."""
         self._update_failsafe(self.t_sim_s)
         modes.update_requested(self)
+        if self.modes.requested is Requested.MISSION:
+            self._out.extend(auto_mission.advance(self))
+        elif self.auto is not None:  # another mode took over: the mission stops where it is
+            self.auto = None
         if self._heartbeat_key() != self.hb_key:
             self._out.append(self.beat())  # a mode change shows at once, not up to 1 s later
         q_cmd, thrust = modes.command_for_mode(self)
@@ -285,7 +309,7 @@ class VehicleCore(InboundHandlers):
         if self.emission.heartbeat:
             rates.insert(1, self.cfg.heartbeat_rate_hz)
         if self.emission.streams:
-            rates += [self.stream_rate_hz(m) for m in telemetry.STREAMS]
+            rates += [self.stream_rate_hz(m) for m in streams.STREAMS]
         return rates
 
     def emits_due(self, k_first: int, n: int) -> list[bool]:
@@ -321,6 +345,7 @@ class VehicleCore(InboundHandlers):
             # Position and attitude of one tick share one noise draw when both are due.
             s = self.state
             p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+            self.last_estimate = (p, v, q)
             stamp = int(round(self.t_sim_s * 1000))
             self._out.append(LocalPositionNed(stamp, tuple(p), tuple(v)))
             if due(k, rate(MSG_ID_ATTITUDE)):
@@ -329,9 +354,9 @@ class VehicleCore(InboundHandlers):
             self.counters.telemetry_sent += 1
         elif due(k, rate(MSG_ID_ATTITUDE)):
             self._out.append(self.stream_message(MSG_ID_ATTITUDE))
-        for msg_id in (MSG_ID_ATTITUDE_TARGET, MSG_ID_SYS_STATUS, MSG_ID_EXTENDED_SYS_STATE):
-            if due(k, rate(msg_id)):
-                self._out.append(self.stream_message(msg_id))
+        for msg_id in self.rates.due(k, self.cfg, self.stream_rate_override):
+            if (msg := self.stream_message(msg_id)) is not None:
+                self._out.append(msg)
         return stamp
 
     # ---- records ---------------------------------------------------------------------------
@@ -348,6 +373,9 @@ class VehicleCore(InboundHandlers):
             self.log.log(topic, payload, publish_time_ns=t_ns, schema=schema)
 
     def log_counters(self, link: dict[str, Any]) -> None:
+        t_ns = int(self.t_sim_s * 1e9)
+        for tf in frame_transforms(self.t_sim_s):  # 1 Hz: a reader that seeks finds one
+            self.log.log("/tf", tf, publish_time_ns=t_ns, schema=FRAME_TRANSFORM)
         self.log.log(
             "/vehicle/counters",
             telemetry.counters_record(self.t_sim_s, self.counters, link),
@@ -356,11 +384,24 @@ class VehicleCore(InboundHandlers):
 
     # ---- what the vehicle says it is -------------------------------------------------------
     def stream_rate_hz(self, msg_id: int) -> float:
-        return telemetry.stream_rate_hz(self.cfg, self.stream_rate_override, msg_id)
+        return self.rates.table(self.cfg, self.stream_rate_override)[msg_id]
 
     def stream_message(self, msg_id: int) -> Message | None:
         """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
         return telemetry.stream_message(self, msg_id)
+
+    def outside_geofence(self) -> bool:
+        return self._outside_geofence()
+
+    def start_mission(self) -> Outcome:
+        return auto_mission.start(self)
+
+    def inject_failure(self, unit: float, kind: float) -> Outcome:
+        out = health.inject_failure(self.failed_sensors, unit, kind)
+        if out.result is MavResult.ACCEPTED:
+            self.status(out.reason)
+            out.reason = ""
+        return out
 
     def flight_mode(self) -> int:
         """PX4 custom_mode of what is flown now."""
@@ -381,7 +422,7 @@ class VehicleCore(InboundHandlers):
         return telemetry.autopilot_version(self.cfg.system_id)
 
     def home_position(self) -> HomePosition:
-        return telemetry.home_position(self.home_ned, self.t_sim_s)
+        return geodetic.home_position(self.home_ned, self.origin, int(round(self.t_sim_s * 1e6)))
 
     def status(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
         log.info("t=%.3f s %s", self.t_sim_s, text)
@@ -465,6 +506,7 @@ class VehicleCore(InboundHandlers):
         return modes.offboard(self)
 
     def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
-        return telemetry.set_message_interval(
+        self.rates.changed()
+        return streams.set_message_interval(
             self.stream_rate_override, msg_id, interval_us, self.p.physics_rate_hz
         )

@@ -22,16 +22,24 @@ from mavlink_bridge.messages import (
     CommandAck,
     CommandInt,
     CommandLong,
+    FileTransfer,
     Inbound,
     MavResult,
     Message,
+    MissionAck,
+    MissionClearAll,
+    MissionCount,
+    MissionItem,
+    MissionRequest,
+    MissionRequestList,
+    MissionSetCurrent,
     ParamRequestList,
     ParamRequestRead,
     ParamSet,
     SetAttitudeTarget,
     Timesync,
 )
-from vehicle_sim import commands, dynamics, modes, params_protocol
+from vehicle_sim import commands, dynamics, ftp, health, mission_protocol, modes, params_protocol
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
@@ -75,6 +83,8 @@ class InboundHandlers:
     armed: bool
     landed: bool
     home_ned: np.ndarray
+    failed_sensors: set[str]
+    missions: mission_protocol.MissionStore
     fs: FailsafeState
     modes: modes.OnboardModes
     invalid_streak: int
@@ -96,6 +106,15 @@ class InboundHandlers:
                 self._on_command(msg.command, params, msg, inbound)
             case ParamRequestList() | ParamRequestRead() | ParamSet():
                 self._on_param(msg, inbound)
+            case (
+                MissionRequestList() | MissionRequest() | MissionCount() | MissionItem()
+                | MissionClearAll() | MissionSetCurrent() | MissionAck()
+            ):  # fmt: skip
+                self._on_mission(msg, inbound)
+            case FileTransfer() if self._ours(msg.target_system, msg.target_component):
+                reply = ftp.nak(msg, (inbound.sysid, inbound.compid))
+                if reply is not None:
+                    self._out.append(reply)
             case Timesync() if msg.tc1_ns == 0:
                 t_rx_ns = int(t_rx_s * 1e9)
                 self._out.append(Timesync(tc1_ns=max(1, t_rx_ns), ts1_ns=msg.ts1_ns))
@@ -108,8 +127,8 @@ class InboundHandlers:
             self.cfg.component_id,
         )
 
-    def _sender_refusal(self, inbound: Inbound) -> str | None:
-        return self.senders.refusal(inbound.sysid, inbound.compid, inbound.signed)
+    def _sender_refusal(self, inbound: Inbound, group: str = "setpoints") -> str | None:
+        return self.senders.refusal(inbound.sysid, inbound.compid, inbound.signed, group)
 
     def _log_refusal(self, t_s: float, reason: str, inbound: Inbound, what: str) -> None:
         """Every refusal counted and logged with the sender's ids and what it asked for."""
@@ -202,7 +221,8 @@ class InboundHandlers:
         if not self._ours(msg.target_system, msg.target_component):
             self.counters.refuse("wrong_target")  # another system's or component's
             return
-        refusal = None if commands.is_read_only(command) else self._sender_refusal(inbound)
+        group = commands.command_group(command)
+        refusal = None if group is None else self._sender_refusal(inbound, group)
         if refusal is not None:
             # Answered (a client must not wait out retries) but not announced: a STATUSTEXT per
             # stranger's command would let anyone flood the link with our replies.
@@ -230,6 +250,9 @@ class InboundHandlers:
         if arm:
             if not self.armed and not self.landed and not force:
                 return denied("arm: not on the ground")
+            prearm = health.prearm_refusal(self.failed_sensors, self.fs.mode)
+            if not self.armed and prearm is not None and not force:
+                return denied(prearm)  # as PX4: a failed pre-arm check refuses arming
             if not self.armed:
                 self.home_ned = self.state[dynamics.POS].copy()
                 self.armed = True
@@ -257,6 +280,29 @@ class InboundHandlers:
             publish_time_ns=int(self.t_sim_s * 1e9),
         )  # fmt: skip
 
+    # ---- missions ------------------------------------------------------------------------------
+    def _on_mission(self, msg: mission_protocol.MissionMessage, inbound: Inbound) -> None:
+        """Reads answered for anyone (as on PX4); writes (upload, clear, set current) only
+        for the senders the policy lets through, the rest answered MISSION_ACK(DENIED)."""
+        if not self._ours(msg.target_system, msg.target_component):
+            return
+        sender = (inbound.sysid, inbound.compid)
+        if mission_protocol.is_write(msg):
+            refusal = self._sender_refusal(inbound, "missions")
+            if refusal is not None:
+                self._log_refusal(self.t_sim_s, refusal, inbound, type(msg).__name__)
+                self._out.extend(mission_protocol.refused(msg, sender))
+                return
+        version = self.missions.version
+        self._out.extend(mission_protocol.handle(self.missions, msg, sender))
+        if self.missions.version != version:
+            self.log.log(
+                "/vehicle/mission",
+                {"t_vehicle_s": self.t_sim_s, "items": len(self.missions.mission),
+                 "sysid": sender[0], "compid": sender[1]},
+                publish_time_ns=int(self.t_sim_s * 1e9),
+            )  # fmt: skip
+
     # ---- parameters --------------------------------------------------------------------------
     def _on_param(
         self, msg: ParamRequestList | ParamRequestRead | ParamSet, inbound: Inbound
@@ -264,7 +310,8 @@ class InboundHandlers:
         if not self._ours(msg.target_system, msg.target_component):
             return
         settings = params_protocol.Settings(self.cfg, self.fs_cfg)
-        refusal = self._sender_refusal(inbound) if isinstance(msg, ParamSet) else None
+        write = isinstance(msg, ParamSet)
+        refusal = self._sender_refusal(inbound, "parameters") if write else None
         if refusal is not None:
             # As for a refused value: the current one goes back, so the client sees no change.
             self._log_refusal(self.t_sim_s, refusal, inbound, f"PARAM_SET {msg.param_id}")

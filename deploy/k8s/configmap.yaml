@@ -49,6 +49,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
@@ -60,6 +67,15 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
 
     [params]
     physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
@@ -153,6 +169,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
@@ -164,6 +187,15 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
 
     [params]
     physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
@@ -231,6 +263,13 @@ data:
     heartbeat_rate_hz = 1.0
     truth_log_rate_hz = 100.0
     extended_sys_state_rate_hz = 2.0
+    global_position_rate_hz = 5.0  # GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION: PX4's rates
+    gps_raw_rate_hz = 1.0
+    home_position_rate_hz = 0.5
+    home_lat_deg = 47.397742      # the local NED origin on the globe (PX4 SITL's default home)
+    home_lon_deg = 8.545594
+    home_alt_m = 488.0            # AMSL
+    failed_sensors = []           # gyro, accel, mag, baro, gps: failed from boot (health, arming)
     seed = 0
     # Who may command it: setpoints, arming and disarming, modes, take-off and landing, stream rates
     # and parameter writes (reads are open to anyone, as on PX4). Our edge (255, 191), MAVSDK's
@@ -242,6 +281,15 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+
+    [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
+    setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
+    arming = "listed"             # with signing on, only signed senders, whatever the access
+    modes = "listed"              # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, MISSION_START, ...
+    parameters = "listed"         # PARAM_SET (reads are open to anyone)
+    missions = "listed"           # upload, clear, set current (downloads are open to anyone)
+    streams = "listed"            # SET_MESSAGE_INTERVAL
+    faults = "listed"             # INJECT_FAILURE
 
     [params]
     physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
