@@ -31,6 +31,9 @@ from mavlink_bridge.messages import (
 SETTLE_S = 0.3
 
 
+# Dialling a listening vehicle: we speak first, this often, until it answers (s).
+ANNOUNCE_S = 0.05
+
 # Real time: a disarm refused as "in the air" is asked again this often, this many times.
 DISARM_RETRY_S = 1.0
 DISARM_TRIES = 4
@@ -61,12 +64,11 @@ class Handshake:
         self.period_ns = int(round(1e9 / cfg.rate_hz))
         self.armed_ns: int | None = None  # when our arm command was accepted
 
-    def connect(self) -> None:
-        """Heard, clock-synced and with a full state: ready to arm."""
+    def connect(self, heard: Callable[[], bool] | None = None) -> None:
+        """Heard (by default: a HEARTBEAT), clock-synced and with a full state: ready to arm."""
         inbox = self.inbox
-        self.wait_for(
-            "HEARTBEAT", lambda: inbox.heartbeat is not None, self.cfg.heartbeat_timeout_s
-        )
+        heard = heard or (lambda: inbox.heartbeat is not None)
+        self.wait_for("HEARTBEAT", self._announcing(heard), self.cfg.heartbeat_timeout_s)
         self.sync_clock()
         self.wait_for(
             "LOCAL_POSITION_NED and ATTITUDE",
@@ -80,6 +82,26 @@ class Handshake:
         )
         self.armed_ns = self.clock()
         self.request_offboard()
+
+    def _announcing(self, heard: Callable[[], bool]) -> Callable[[], bool]:
+        """`heard`, and meanwhile a TIMESYNC request every ANNOUNCE_S when we dial (udpout): a
+        listening vehicle (udpin) knows no one until someone speaks, and takes the first valid
+        (signed) sender as its peer. A listening edge has no one to say it to."""
+        link = self.ep.link
+        if self.lockstep or getattr(link, "peer_lock", None) is not None:
+            return heard
+        next_ns = [0]
+
+        def check() -> bool:
+            if heard():
+                return True
+            now = self.clock()
+            if now >= next_ns[0]:
+                next_ns[0] = now + int(ANNOUNCE_S * 1e9)
+                self.ep.send(self.sync.request(now))
+            return False
+
+        return check
 
     def wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         deadline = self.clock() + int(timeout_s * 1e9)

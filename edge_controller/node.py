@@ -20,6 +20,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge_controller.clock_sync import ClockSync
 from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.handshake import EdgeError, Handshake
@@ -28,6 +30,7 @@ from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
+from edge_controller.standby import TakeOver
 from edge_controller.step import ControlStep
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import MavEndpoint
@@ -71,6 +74,7 @@ class EdgeNode:
         self.clock = clock
         self.result = EdgeResult(False, "not started", mission_cut_s=cut_s)
         self._stop = threading.Event()
+        self._warm = False
         mpc_settings = cfg.mpc
         if lockstep_delays_s is not None:
             # Sim time waits for the solver, so a slow solve is not late: and a deadline on
@@ -125,9 +129,22 @@ class EdgeNode:
             out["link_sent"] = getattr(inner, "sent", None)
         return out
 
-    def run(self) -> EdgeResult:
+    def warmup(self) -> None:
+        """The solver's first solves, once (a standby does it before it may be needed)."""
+        if not self._warm:
+            self.progress(
+                f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})"
+            )
+            self.mpc.warmup()
+            self._warm = True
+
+    def run(self, takeover: TakeOver | None = None) -> EdgeResult:
+        """Fly the mission from the ground, or with `takeover` the flight another edge began."""
         try:
-            self._fly()
+            if takeover is None:
+                self._fly()
+            else:
+                self._take_over(takeover)
         except EdgeError as exc:
             self.result.reason = str(exc)
             self.progress(f"edge: {exc}")
@@ -143,8 +160,7 @@ class EdgeNode:
         return self.result
 
     def _fly(self) -> None:
-        self.progress(f"edge: warming up the {self.cfg.mpc.solver} NMPC (N={self.cfg.mpc.horizon})")
-        self.mpc.warmup()
+        self.warmup()
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
         self.handshake.arm_and_offboard()
@@ -169,6 +185,46 @@ class EdgeNode:
         }
         self.telemetry.record("/edge/mission", self.telemetry.start_event, self.clock())
         self.runner.flight = Flight(mission, t0)
+        self._fly_to_the_end()
+
+    def _take_over(self, t: TakeOver) -> None:
+        """The flight another edge began, from where the vehicle is now: no arming and no
+        OFFBOARD request (the vehicle is flying, holding since that edge went quiet); the
+        mission and its t0 are that edge's, so it resumes at the vehicle's mission time."""
+        self.warmup()
+        self.progress("edge: taking over the flight: waiting for the vehicle")
+        inbox = self.inbox
+
+        def heard() -> bool:
+            if t.yield_to():
+                raise EdgeError(f"yielded: {t.yield_to()} flies the vehicle again")
+            return inbox.pos is not None  # the vehicle took us as its peer: its states come
+
+        self.handshake.connect(heard)
+        hb = inbox.heartbeat
+        if hb is not None and not hb.armed:
+            raise EdgeError("the vehicle is disarmed: no flight to take over")
+        self.handshake.armed_ns = self.clock()  # from here a disarmed heartbeat is news
+        mission, t0 = t.mission, t.t0_vehicle_s
+        self.result.t0_vehicle_s = t0
+        if t.last_u is not None:  # the first command goes on from the last one flown
+            self.control.u_prev = np.asarray(t.last_u, dtype=float)
+        now = self.clock()
+        for event in t.events:  # the dead edge's start (and switch): the report's segments
+            self.telemetry.record("/edge/mission", event, now)
+        self.telemetry.start_event = t.events[0]
+        here = inbox.pos.msg.time_boot_ms / 1000.0
+        self.telemetry.record(
+            "/edge/mission",
+            {"event": "takeover", "t_takeover_vehicle_s": here, "t_mission_s": here - t0,
+             "t0_vehicle_s": t0, "from_edges": sorted(t.from_edges)},
+            now,
+        )  # fmt: skip
+        self.progress(f"edge: took the flight over at mission time {here - t0:.2f} s")
+        self.runner.flight = Flight(mission, t0)
+        self._fly_to_the_end()
+
+    def _fly_to_the_end(self) -> None:
         if self.lockstep_delays_s is not None:
             scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
         else:

@@ -191,6 +191,9 @@ def _parser() -> argparse.ArgumentParser:
     edge.add_argument("--bus-config", help="Zenoh bus TOML (default configs/bus.toml)")
     edge.add_argument("--bus", choices=("on", "off"), help="publish on / steer from the Zenoh bus")
     edge.add_argument("--vehicle-id", help="name on the bus (default vehicle<target_system>)")
+    from edgempc.failover import add_edge_arguments as add_failover_arguments
+
+    add_failover_arguments(edge)
     _add_settings_arg(edge)
 
     from edgempc import record as record_tool
@@ -201,6 +204,13 @@ def _parser() -> argparse.ArgumentParser:
     watch_tool.add_arguments(wat)
     rec = sub.add_parser("record", help="record the Zenoh bus into an MCAP file")
     record_tool.add_arguments(rec)
+
+    from edgempc import mission_cmd, router
+
+    rtr = sub.add_parser("router", help="a Zenoh router for the bus across hosts")
+    router.add_arguments(rtr)
+    mis = sub.add_parser("mission", help="offer a vehicle's edge a new mission over the bus")
+    mission_cmd.add_arguments(mis)
 
     swp = sub.add_parser("sweep", help="the paper's two latency experiments, with its tables")
     add_sweep_arguments(swp)
@@ -260,6 +270,14 @@ def main(argv: list[str] | None = None) -> int:
                 from edgempc.edge_cmd import main as edge
 
                 return edge(args)
+            case "router":
+                from edgempc import router
+
+                return router.main(args)
+            case "mission":
+                from edgempc import mission_cmd
+
+                return mission_cmd.main(args)
             case "report":
                 from edgempc.report import ReportWriteError, write_report
 

@@ -6,6 +6,8 @@ import argparse
 import platform
 import signal
 import sys
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from configs.loader import ConfigError
@@ -17,7 +19,26 @@ from edgempc.settings_io import as_metadata, versions
 
 def main(args: argparse.Namespace) -> int:
     settings = settings_of(args)
-    return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings)
+    role = Role(args.standby, args.edge_id, args.link_id)
+    return run_edge(settings, args.connect, args.out, _peer_address(args.peer), args.settings, role)
+
+
+@dataclass(frozen=True)
+class Role:
+    """Which edge this is (edgempc/failover.py): a hot standby or not, its name on the bus
+    (None: "edge", the log edge.mcap) and its signing link id (None: 0, or 1 for a standby)."""
+
+    standby: bool = False
+    edge_id: str | None = None
+    link_id: int | None = None
+
+    @property
+    def name(self) -> str:
+        return self.edge_id or "edge"
+
+    @property
+    def signing_link_id(self) -> int:
+        return self.link_id if self.link_id is not None else int(self.standby)
 
 
 def _peer_address(text: str | None) -> tuple[str, int] | None:
@@ -30,14 +51,25 @@ def _peer_address(text: str | None) -> tuple[str, int] | None:
     return host, int(port)
 
 
-def _open_bus(settings: RunSettings):
-    """The Zenoh bus if enabled; a failure to open it is an error, not a hang."""
+def _open_bus(settings: RunSettings, role: Role = Role()):
+    """The Zenoh bus if enabled, holding our "active" token; None when it is off, or when
+    another edge already flies the vehicle (then we stand by). A failure to open is an error."""
     if not settings.bus.enabled:
         return None
+    from edgempc import failover
     from edgempc.bus import EdgeBus
 
     name = settings.vehicle_id or f"vehicle{settings.controller.target_system}"
-    return EdgeBus(name, settings.bus)
+    bus = EdgeBus(name, settings.bus, source=role.name)
+    prefix = settings.bus.key_prefix
+    others = failover.active_edges(bus.session, prefix, name) - {role.name}
+    if others:
+        print(f"edge {role.name}: {sorted(others)[0]} flies {name}: standing by",
+              file=sys.stderr, flush=True)  # fmt: skip
+        bus.close()
+        return None
+    bus.token = failover.declare(bus.session, prefix, name, failover.ACTIVE, role.name)
+    return bus
 
 
 def run_edge(
@@ -46,46 +78,82 @@ def run_edge(
     out: str | Path | None = None,
     peer: tuple[str, int] | None = None,
     settings_file: str | Path | None = None,
+    role: Role = Role(),
 ) -> int:
-    from edge_controller.node import EdgeNode
+    from edgempc import failover
     from edgempc.runs import ensure_dir
+
+    if out:
+        ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
+    stop = threading.Event()
+    current: list = []
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+        for node in current:
+            node.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+    def build(bus=None):
+        node, close = _build_node(settings, connect, out, peer, settings_file, role, bus)
+        current[:] = [node]
+        return node, close
+
+    bus = None
+    if role.standby:
+        failover.check_standby_bus(settings.bus)
+    else:
+        bus = _open_bus(settings, role)
+    if role.standby or (settings.bus.enabled and bus is None):
+        return failover.run_standby(settings, build, role.name, stop, _progress)
+    node, close = build(bus)
+    freeze_heap()
+    try:
+        result = node.run()
+    finally:
+        if bus is not None:
+            failover.publish_end(bus, node.result)
+            bus.close()
+    close()
+    return 0 if result.completed else EXIT_FLIGHT
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _build_node(settings, connect, out, peer, settings_file, role: Role, bus):
+    """The edge's node on its own link and log, and how to close both."""
+    from edge_controller.node import EdgeNode
+    from edgempc.failover import log_path
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faulty_link import FaultyLink
     from mavlink_bridge.link import open_link
     from runlog.writer import McapLog
 
     cfg, mission, faults = settings.controller, settings.mission, settings.link
-    if out:
-        ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
     link = open_link(connect, peer=peer)
     lockstep_delays = lockstep_delays_s(settings)
     if lockstep_delays is None and faults.enabled:
         link = FaultyLink(link, faults)
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings))
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings, role))
     metadata = edge_metadata(settings, connect, settings_file)
-    run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
-    bus = _open_bus(settings)
+    metadata["run"] |= {"edge_id": role.name, "standby": str(role.standby).lower()}
+    run_log = McapLog(log_path(out, role.edge_id), metadata=metadata) if out else None
     node = EdgeNode(
         cfg, mission, ep, run_log,
         cut_s=settings.duration_cut_s, bus=bus, bus_metadata=metadata,
         lockstep_delays_s=lockstep_delays,
     )  # fmt: skip
 
-    def _on_signal(signum: int, _frame: object) -> None:
-        node.stop()
+    def close() -> None:
+        if run_log is not None:
+            run_log.close()
+        ep.close()
 
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
-    freeze_heap()
-    try:
-        result = node.run()
-    finally:
-        if bus is not None:
-            bus.close()
-    if run_log is not None:
-        run_log.close()
-    ep.close()
-    return 0 if result.completed else EXIT_FLIGHT
+    return node, close
 
 
 def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | None:
@@ -101,10 +169,13 @@ def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | Non
     )
 
 
-def edge_signing(settings: RunSettings):
+def edge_signing(settings: RunSettings, role: Role = Role()):
+    """The run's key with this edge's own link id (two edges of one vehicle: two streams)."""
     from mavlink_bridge.signing import SigningKey, load_key
 
-    return SigningKey(load_key(settings.signing_key)) if settings.signing_key else None
+    if not settings.signing_key:
+        return None
+    return SigningKey(load_key(settings.signing_key), link_id=role.signing_link_id)
 
 
 def edge_metadata(

@@ -34,7 +34,7 @@ def run_vehicle(
     if out:
         ensure_dir(Path(out))  # not cleared: under `fly` the edge writes there too
     signing = vehicle_signing(settings)
-    link = open_link(connect, max_batch=64)
+    link = open_link(connect, max_batch=64, peer_silence_s=cfg.peer_silence_s)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
     print(
         f"vehicle: sysid {cfg.system_id} on {connect}, local UDP port "

@@ -248,6 +248,7 @@ class MavCodec:
                     t_rx_ns=t_rx_ns,
                     signed=bool(getattr(mav_msg, "_signed", False)),
                     seq=mav_msg.get_seq(),
+                    link_id=mav_msg.get_link_id(),
                 )
             )
         return out

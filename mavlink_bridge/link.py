@@ -321,15 +321,21 @@ def _resolve(scheme: str, host: str, port: int) -> Address:
         raise ConnectionError(f"{scheme}:{host}:{port}: {exc}") from exc
 
 
-def open_link(conn: str, max_batch: int = 256, peer: Address | None = None) -> UdpLink | TcpLink:
-    """`peer`: for udpin, the one address to talk to (else the first valid sender)."""
+def open_link(
+    conn: str,
+    max_batch: int = 256,
+    peer: Address | None = None,
+    peer_silence_s: float = PEER_SILENCE_S,
+) -> UdpLink | TcpLink:
+    """`peer`: for udpin, the one address to talk to (else the first valid sender, replaced
+    only after `peer_silence_s` of its silence)."""
     endpoint = parse_connection(conn)
     if endpoint.scheme == "tcp":
         if peer is not None:
             raise ConnectionError(f"{conn}: a configured peer is for udpin links only")
         return TcpLink(endpoint)
     try:
-        return UdpLink(endpoint, max_batch, peer)
+        return UdpLink(endpoint, max_batch, peer, peer_silence_s)
     except ConnectionError:
         raise
     except OSError as exc:

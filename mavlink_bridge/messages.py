@@ -308,6 +308,7 @@ class Inbound:
     t_rx_ns: int
     signed: bool = False
     seq: int = 0  # MAVLink header sequence number (8-bit, per sender)
+    link_id: int | None = None  # a signed frame's link id (which of a system's links sent it)
 
 
 @dataclass

@@ -170,6 +170,8 @@ class InboundHandlers:
                 "t_vehicle_s": t_rx_s,  # applied on arrival (used from the next physics step on)
                 "t_rx_mono_ns": inbound.t_rx_ns,
                 "seq": inbound.seq,
+                # Which edge sent it, when signed (a standby signs with its own link id).
+                "link_id": inbound.link_id,
                 "state_stamp_ms": msg.time_boot_ms,
                 "q_ned": self.cmd_q,
                 "thrust_norm": self.cmd_thrust,

@@ -37,6 +37,10 @@ class VehicleConfig:
     # When the process falls further behind wall-clock time than this (a stalled machine), it
     # stops catching up and lets sim time slip instead of running a burst of physics steps.
     max_catchup_s: float = 0.1
+    # A listening (udpin) vehicle talks to one peer: another sender is taken only after the
+    # peer was silent this long. Set it just above the failsafe's link_timeout_s where a hot
+    # standby edge is to take over (deploy/README.md); the default keeps a stranger out longer.
+    peer_silence_s: float = 2.0
     # Onboard take-off (NAV_TAKEOFF): height above home when the command gives none (PX4's
     # MIS_TAKEOFF_ALT), and the climb rate of the ramped height target (PX4's MPC_TKO_SPEED).
     takeoff_alt_m: float = 2.5
@@ -57,6 +61,7 @@ class VehicleConfig:
         check_range("truth_log_rate_hz", self.truth_log_rate_hz, 1.0, rate, "Hz")
         check_range("extended_sys_state_rate_hz", self.extended_sys_state_rate_hz, 0.2, 10.0, "Hz")
         check_range("max_catchup_s", self.max_catchup_s, 0.0, 5.0, "s")
+        check_range("peer_silence_s", self.peer_silence_s, 0.05, 60.0, "s")
         check_range("takeoff_alt_m", self.takeoff_alt_m, 0.5, 100.0, "m")
         check_range(
             "takeoff_speed_mps", self.takeoff_speed_mps, 0.1, self.hold.max_speed_z_mps, "m/s"
