@@ -64,12 +64,13 @@ class Handshake:
         self.period_ns = int(round(1e9 / cfg.rate_hz))
         self.armed_ns: int | None = None  # when our arm command was accepted
 
-    def connect(self, heard: Callable[[], bool] | None = None) -> None:
-        """Heard (by default: a HEARTBEAT), clock-synced and with a full state: ready to arm."""
+    def connect(self, heard: Callable[[], bool] | None = None, sync_rounds: int = 10) -> None:
+        """Heard (by default: a HEARTBEAT), clock-synced and with a full state: ready to arm.
+        A take-over, in a hurry, syncs on fewer rounds: more come in flight."""
         inbox = self.inbox
         heard = heard or (lambda: inbox.heartbeat is not None)
         self.wait_for("HEARTBEAT", self._announcing(heard), self.cfg.heartbeat_timeout_s)
-        self.sync_clock()
+        self.sync_clock(sync_rounds)
         self.wait_for(
             "LOCAL_POSITION_NED and ATTITUDE",
             lambda: inbox.pos is not None and inbox.att is not None,
@@ -116,8 +117,8 @@ class Handshake:
                 )
             self.inbox.pump(0.05)
 
-    def sync_clock(self) -> None:
-        for _ in range(10):
+    def sync_clock(self, rounds: int = 10) -> None:
+        for _ in range(rounds):
             self.ep.send(self.sync.request(self.clock()))
             self.inbox.pump_until(self.clock() + 20_000_000, self.stop.is_set)
         self.wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)

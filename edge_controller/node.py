@@ -200,7 +200,7 @@ class EdgeNode:
                 raise EdgeError(f"yielded: {t.yield_to()} flies the vehicle again")
             return inbox.pos is not None  # the vehicle took us as its peer: its states come
 
-        self.handshake.connect(heard)
+        self.handshake.connect(heard, sync_rounds=1)
         hb = inbox.heartbeat
         if hb is not None and not hb.armed:
             raise EdgeError("the vehicle is disarmed: no flight to take over")

@@ -14,7 +14,7 @@ from configs.loader import ConfigError
 from edgempc.exit_codes import EXIT_FLIGHT
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
-from edgempc.settings_io import as_metadata, versions
+from edgempc.settings_io import as_metadata, boot_id, versions
 
 
 def main(args: argparse.Namespace) -> int:
@@ -189,6 +189,7 @@ def edge_metadata(
         "run_settings": as_metadata(settings),
         "run": {
             "host": platform.node(),
+            "boot_id": boot_id(),
             "connect": connect,
             "duration_cut_s": str(settings.duration_cut_s),
             "lockstep": str(settings.lockstep.enabled).lower(),

@@ -34,6 +34,7 @@ from edge_controller.standby import (
     flight_of,
 )
 from edgempc.bus_config import BusConfig, check_vehicle_id
+from edgempc.exit_codes import EXIT_FLIGHT
 
 ACTIVE, STANDBY = "edge/active", "edge/standby"
 
@@ -189,25 +190,30 @@ def run_standby(settings, build, edge_id: str, stop: threading.Event, progress) 
             takeover = None
             if what != FLY_FROM_START:
                 mission, t0 = flight_of(f, settings.mission)
-                others = lambda: next(iter(follower.snapshot().active - {edge_id}), None)  # noqa: E731
                 events = [f.start] + ([f.switch] if f.switch else [])
-                takeover = TakeOver(mission, t0, events, f.last_u, f.active, others)
+                takeover = TakeOver(
+                    mission, t0, events, f.last_u, f.active, lambda: _other(follower, edge_id)
+                )
                 progress(f"edge {edge_id}: the active edge is gone: taking the flight over")
             result = node.run(takeover)
-            if result.reason.startswith("yielded"):
-                token.undeclare()
+            if not result.reason.startswith("yielded"):
+                publish_end(bus, result)
                 bus.close()
-                close()
-                node, close = build()
-                node.warmup()
-                continue
-            publish_end(bus, result)
+                return 0 if result.completed else EXIT_FLIGHT
+            token.undeclare()  # stepped back: follow again, on a fresh link and log
             bus.close()
             close()
-            return 0 if result.completed else 3
-        return 130
+            node, close = build()
+            node.warmup()
+        return EXIT_FLIGHT  # stopped by a signal while standing by
     finally:
+        close()
         session.close()
+
+
+def _other(follower: Follower, edge_id: str) -> str | None:
+    """Another edge that holds the active token now, if any."""
+    return next(iter(follower.snapshot().active - {edge_id}), None)
 
 
 def publish_end(bus, result) -> None:

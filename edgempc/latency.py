@@ -112,13 +112,37 @@ def timesync_offset_ns(edge: RunLog) -> tuple[int | None, float]:
     return int(np.median(off[keep]) * 1e6), float(np.median(rtt))
 
 
+def timesync_error_ms(edge: RunLog, clock: ClockInfo) -> float | None:
+    """How far TIMESYNC's estimate is from the exact offset (ms, median over the samples the
+    estimate keeps), each sample against the exact offset of its own moment: the vehicle lets
+    its clock slip when its host stalls it, and the samples follow. None without a shared
+    clock (then the estimate is all there is) or without samples."""
+    samples = edge.topic("/edge/timesync")
+    if clock.source != "shared_monotonic" or not samples:
+        return None
+    rtt = np.array([s["rtt_ms"] for s in samples])
+    keep = rtt <= rtt.min() + max(1.0, 0.1 * rtt.min())
+    errors = []
+    for s, kept in zip(samples, keep, strict=True):
+        if kept:
+            t_vehicle_s = (s["_publish_ns"] + clock.offset_ns) / 1e9  # near enough for a step
+            errors.append(s["offset_ms"] - clock.offset_at(t_vehicle_s) / 1e6)
+    return float(np.median(errors))
+
+
+def one_clock(vehicle: RunLog, edge: RunLog) -> bool:
+    """Both processes read one CLOCK_MONOTONIC: one kernel (its boot id, when both logs have
+    it: hosts as network namespaces or containers share it), else one host name."""
+    v, e = vehicle.metadata.get("run", {}), edge.metadata.get("run", {})
+    if v.get("boot_id") and e.get("boot_id"):
+        return v["boot_id"] == e["boot_id"]
+    return v.get("host") == e.get("host")
+
+
 def clock_info(vehicle: RunLog, edge: RunLog) -> ClockInfo:
     ts_offset, rtt_med = timesync_offset_ns(edge)
-    same_host = vehicle.metadata.get("run", {}).get("host") == edge.metadata.get("run", {}).get(
-        "host"
-    )
     clocks = vehicle.topic("/vehicle/clock")
-    if same_host and clocks:
+    if one_clock(vehicle, edge) and clocks:
         steps = tuple(sorted((c["t_vehicle_s"], -int(c["boot_mono_ns"])) for c in clocks))
         ts_ms = None if ts_offset is None else ts_offset / 1e6
         return ClockInfo(steps[0][1], "shared_monotonic", rtt_med, ts_ms, steps)

@@ -26,7 +26,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
-from edgempc import latency
+from edgempc import latency, report_parts
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
@@ -210,15 +210,15 @@ def refusals(vehicle: RunLog) -> dict[str, int]:
 
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     vehicle = read_log(run_dir / "vehicle.mcap")
-    edge = read_log(run_dir / "edge.mcap")
-    for log in (vehicle, edge):
+    edges = report_parts.edge_logs(run_dir)  # more than one: a standby took the flight over
+    edge = edges[0]
+    for log in (vehicle, *edges):
         if log.truncated:  # the figures hold only what is there: say so, not only in the JSON
             _log.warning(log.truncation_warning("reporting on"))
     ctrl = _meta_json(edge, "controller_config")
     mission = _meta_json(edge, "mission")
-    results = edge.topic("/edge/result")
-    result = results[-1] if results else {}
-    commands = edge.topic("/edge/command")
+    result = report_parts.final_result(edges)
+    commands = report_parts.commands(edges)
     solve = _percentiles([c["solve_ms"] for c in commands])
     track, series = tracking(vehicle, edge)
     failsafe = failsafe_summary(vehicle)
@@ -250,13 +250,16 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
+    if len(edges) > 1:
+        summary["edges"] = report_parts.parts(vehicle, edges)
+        summary["senders"] = report_parts.applied_by_sender(vehicle)
     for key in ("waypoints_reached", "waypoints_total"):
         if key in track:
             summary["tracking"][key] = track[key]
     lat = None
     if commands:
         clock = latency.clock_info(vehicle, edge)
-        lat = latency.latency_series(vehicle, edge, clock)
+        lat = report_parts.latency_series(vehicle, edges)
         if summary["lockstep"]:
             # Sim time and wall time are unrelated here: d1 and d_down were simulated (the
             # link model), not measured; L_total and the interval are on the vehicle's clock.
@@ -271,7 +274,7 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             "rtt_ms_median": clock.rtt_ms_median,
             "source": clock.source,
             "timesync_offset_ms": ts,
-            "timesync_error_ms": None if ts is None else ts - clock.offset_ns / 1e6,
+            "timesync_error_ms": report_parts.timesync_error_ms(edge, clock),
         }
         ident = lat.identity_error
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
@@ -354,6 +357,13 @@ def write_report(run_dir: Path) -> dict[str, Any]:
             f"{summary['latency_identity_max_error_ms']:.3f} ms):",
             "",
         ]
+        if c.get("timesync_offset_ms") is not None:
+            lines += [
+                f"Clock offset (vehicle - edge): {c['offset_ms']:.3f} ms from {c['source']}; "
+                f"TIMESYNC's estimate {c['timesync_offset_ms']:.3f} ms "
+                f"(off by {c['timesync_error_ms']:+.3f} ms).",
+                "",
+            ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
         parts = summary["d1_parts_ms"]
         if parts["vehicle"]["n"]:
@@ -363,6 +373,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
+    lines += report_parts.markdown(summary)
     fs = summary["failsafe"]
     if fs["transitions"]:
         lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]

@@ -119,6 +119,15 @@ def link_faults(
     )
 
 
+def boot_id() -> str:
+    """This kernel's boot id: processes that show the same one read the same CLOCK_MONOTONIC,
+    whatever their host name or network namespace ("" where the kernel does not say)."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
 def versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for pkg in ("edgempc", "casadi", "pymavlink", "numpy", "mcap", "filterpy", "eclipse-zenoh"):

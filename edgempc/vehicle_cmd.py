@@ -10,7 +10,7 @@ from pathlib import Path
 from configs.loader import ConfigError
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
-from edgempc.settings_io import as_metadata, versions
+from edgempc.settings_io import as_metadata, boot_id, versions
 
 
 def main(args: argparse.Namespace) -> int:
@@ -77,6 +77,7 @@ def vehicle_metadata(
         "run_settings": as_metadata(settings),
         "run": {
             "host": platform.node(),
+            "boot_id": boot_id(),
             "connect": connect,
             "seed": str(settings.vehicle.seed),
             "settings_file": str(settings_file or ""),
