@@ -70,7 +70,10 @@ def test_circle_between_hosts_via_router(netns_hosts, tmp_path):  # noqa: F811
 
     s = write_report(run)
     assert s["completed"], s["reason"]
-    assert s["tracking"]["missions"] == ["hover_wait", "circle_put"], s["tracking"]
+    flown = [
+        m for m in read_log(run / "edge.mcap").topic("/edge/mission") if m["event"] == "switch"
+    ]
+    assert [m["mission"]["name"] for m in flown] == ["circle_put"]  # the put, flown
     assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10, s["tracking"]
     lat, parts = s["latency_ms"], s["d1_parts_ms"]
     # d1 is the trip plus how late the vehicle sent the state (its share on a loaded host):

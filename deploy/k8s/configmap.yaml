@@ -54,6 +54,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
 
     [params]
     physics_rate_hz = 400.0
@@ -156,6 +157,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
 
     [params]
     physics_rate_hz = 400.0
@@ -226,6 +228,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
 
     [params]
     physics_rate_hz = 400.0
