@@ -6,13 +6,15 @@ import argparse
 import platform
 import signal
 import sys
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from configs.loader import ConfigError
 from edgempc.exit_codes import EXIT_FLIGHT
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
-from edgempc.settings_io import as_metadata, versions
+from edgempc.settings_io import as_metadata, boot_id, versions
 
 
 def main(args: argparse.Namespace) -> int:
@@ -29,12 +31,32 @@ def main(args: argparse.Namespace) -> int:
     if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         if args.peer is not None:
             raise ConfigError("--peer names one vehicle's address: not with --vehicles")
+        if args.standby:
+            raise ConfigError("--standby follows one vehicle's edge: not with --vehicles")
         return run_edges(settings, k, args.connect, args.out, args.settings)
-    peer = _peer_address(args.peer)
+    role = Role(args.standby, args.edge_id, args.link_id)
     return run_edge(
-        settings, args.connect, args.out, peer, args.settings,
+        settings, args.connect, args.out, _peer_address(args.peer), args.settings, role,
         mission_from_vehicle=from_vehicle, foxglove_port=getattr(args, "foxglove", None),
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Role:
+    """Which edge this is (edgempc/failover.py): a hot standby or not, its name on the bus
+    (None: "edge", the log edge.mcap) and its signing link id (None: 0, or 1 for a standby)."""
+
+    standby: bool = False
+    edge_id: str | None = None
+    link_id: int | None = None
+
+    @property
+    def name(self) -> str:
+        return self.edge_id or "edge"
+
+    @property
+    def signing_link_id(self) -> int:
+        return self.link_id if self.link_id is not None else int(self.standby)
 
 
 def _peer_address(text: str | None) -> tuple[str, int] | None:
@@ -47,14 +69,25 @@ def _peer_address(text: str | None) -> tuple[str, int] | None:
     return host, int(port)
 
 
-def _open_bus(settings: RunSettings):
-    """The Zenoh bus if enabled; a failure to open it is an error, not a hang."""
+def _open_bus(settings: RunSettings, role: Role = Role()):
+    """The Zenoh bus if enabled, holding our "active" token; None when it is off, or when
+    another edge already flies the vehicle (then we stand by). A failure to open is an error."""
     if not settings.bus.enabled:
         return None
+    from edgempc import failover
     from edgempc.bus import EdgeBus
 
     name = settings.vehicle_id or f"vehicle{settings.controller.target_system}"
-    return EdgeBus(name, settings.bus)
+    bus = EdgeBus(name, settings.bus, source=role.name)
+    prefix = settings.bus.key_prefix
+    others = failover.active_edges(bus.session, prefix, name) - {role.name}
+    if others:
+        print(f"edge {role.name}: {sorted(others)[0]} flies {name}: standing by",
+              file=sys.stderr, flush=True)  # fmt: skip
+        bus.close()
+        return None
+    bus.token = failover.declare(bus.session, prefix, name, failover.ACTIVE, role.name)
+    return bus
 
 
 def run_edge(
@@ -63,57 +96,106 @@ def run_edge(
     out: str | Path | None = None,
     peer: tuple[str, int] | None = None,
     settings_file: str | Path | None = None,
+    role: Role = Role(),
     mission_from_vehicle: bool = False,
     foxglove_port: int | None = None,
 ) -> int:
-    from edge_controller.node import EdgeNode
+    from edgempc import failover
     from edgempc.runs import ensure_dir
+
+    if out:
+        ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
+    stop = threading.Event()
+    current: list = []
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+        for node in current:
+            node.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+    def build(bus=None):
+        node, close = _build_node(
+            settings, connect, out, peer, settings_file, role, bus, mission_from_vehicle,
+            foxglove_port,
+        )  # fmt: skip
+        current[:] = [node]
+        return node, close
+
+    bus = None
+    if role.standby:
+        failover.check_standby_bus(settings.bus)
+    else:
+        bus = _open_bus(settings, role)
+    if role.standby or (settings.bus.enabled and bus is None):
+        return failover.run_standby(settings, build, role.name, stop, _progress)
+    node, close = build(bus)
+    freeze_heap()
+    try:
+        result = node.run()
+    finally:
+        if bus is not None:
+            failover.publish_end(bus, node.result)
+            bus.close()
+    close()
+    if out and not (Path(out) / "vehicle.mcap").exists():
+        _write_summary(Path(out))  # beside a vehicle log, the report joining both writes it
+    return 0 if result.completed else EXIT_FLIGHT
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _build_node(
+    settings,
+    connect,
+    out,
+    peer,
+    settings_file,
+    role: Role,
+    bus,
+    mission_from_vehicle=False,
+    foxglove_port=None,
+):
+    """The edge's node on its own link and log, and how to close both."""
+    from edge_controller.node import EdgeNode
+    from edgempc.failover import log_path
     from mavlink_bridge.endpoint import MavEndpoint
     from mavlink_bridge.faulty_link import FaultyLink
     from mavlink_bridge.link import open_link
     from runlog.writer import McapLog
 
     cfg, mission, faults = settings.controller, settings.mission, settings.link
-    if out:
-        ensure_dir(Path(out))  # not cleared: under `fly` the vehicle writes there too
     link = open_link(connect, peer=peer)
     lockstep_delays = lockstep_delays_s(settings)
     if lockstep_delays is None and faults.enabled:
         link = FaultyLink(link, faults)
-    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings))
+    ep = MavEndpoint(link, cfg.system_id, cfg.component_id, edge_signing(settings, role))
     if mission_from_vehicle:
         settings = _with_vehicle_mission(settings, ep)
         mission = settings.mission
     metadata = edge_metadata(settings, connect, settings_file)
-    run_log = McapLog(Path(out) / "edge.mcap", metadata=metadata) if out else None
+    metadata["run"] |= {"edge_id": role.name, "standby": str(role.standby).lower()}
+    run_log = McapLog(log_path(out, role.edge_id), metadata=metadata) if out else None
     if foxglove_port is not None:
         from edgempc.foxglove_live import serving
 
         run_log = serving(run_log, foxglove_port)
-    bus = _open_bus(settings)
     node = EdgeNode(
         cfg, mission, ep, run_log,
         cut_s=settings.duration_cut_s, bus=bus, bus_metadata=metadata,
         lockstep_delays_s=lockstep_delays,
     )  # fmt: skip
 
-    def _on_signal(signum: int, _frame: object) -> None:
-        node.stop()
+    def close() -> None:
+        if run_log is not None:
+            run_log.close()
+        ep.close()
 
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
-    freeze_heap()
-    try:
-        result = node.run()
-    finally:
-        if bus is not None:
-            bus.close()
-    if run_log is not None:
-        run_log.close()
-    ep.close()
-    if out and not (Path(out) / "vehicle.mcap").exists():
-        _write_summary(Path(out))  # beside a vehicle log, the report joining both writes it
-    return 0 if result.completed else EXIT_FLIGHT
+    return node, close
 
 
 def _write_summary(out: Path) -> None:
@@ -237,10 +319,13 @@ def lockstep_delays_s(settings: RunSettings) -> tuple[float, float, float] | Non
     )
 
 
-def edge_signing(settings: RunSettings):
+def edge_signing(settings: RunSettings, role: Role = Role()):
+    """The run's key with this edge's own link id (two edges of one vehicle: two streams)."""
     from mavlink_bridge.signing import SigningKey, load_key
 
-    return SigningKey(load_key(settings.signing_key)) if settings.signing_key else None
+    if not settings.signing_key:
+        return None
+    return SigningKey(load_key(settings.signing_key), link_id=role.signing_link_id)
 
 
 def edge_metadata(
@@ -254,6 +339,7 @@ def edge_metadata(
         "run_settings": as_metadata(settings),
         "run": {
             "host": platform.node(),
+            "boot_id": boot_id(),
             "connect": connect,
             "duration_cut_s": str(settings.duration_cut_s),
             "lockstep": str(settings.lockstep.enabled).lower(),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from edgempc import latency
+from edgempc import latency, report_parts
 from edgempc.hover_report import hover_thrust_lines
 
 
@@ -47,6 +47,13 @@ def lines(
             f"{c['rtt_ms_median']:.3f} ms{within}):",
             "",
         ]
+        if c.get("timesync_offset_ms") is not None and c.get("timesync_error_ms") is not None:
+            lines += [
+                f"Clock offset (vehicle - edge): {c['offset_ms']:.3f} ms from {c['source']}; "
+                f"TIMESYNC's estimate {c['timesync_offset_ms']:.3f} ms "
+                f"(off by {c['timesync_error_ms']:+.3f} ms).",
+                "",
+            ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
         parts = summary.get("d1_parts_ms")
         if parts and parts["vehicle"]["n"]:
@@ -57,6 +64,7 @@ def lines(
                 "",
             ]
     lines += hover_thrust_lines(summary.get("hover_thrust"))
+    lines += report_parts.markdown(summary)
     fs = summary.get("failsafe", {"transitions": []})
     if fs["transitions"]:
         lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]

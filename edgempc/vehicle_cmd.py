@@ -10,7 +10,7 @@ from pathlib import Path
 from configs.loader import ConfigError
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
-from edgempc.settings_io import as_metadata, versions
+from edgempc.settings_io import as_metadata, boot_id, versions
 
 
 def main(args: argparse.Namespace) -> int:
@@ -104,7 +104,7 @@ def run_vehicle(
     if out:
         ensure_dir(Path(out))  # not cleared: under `fly` the edge writes there too
     signing = vehicle_signing(settings)
-    link = open_link(connect, max_batch=64)
+    link = open_link(connect, max_batch=64, peer_silence_s=cfg.peer_silence_s)
     ep = MavEndpoint(link, cfg.system_id, cfg.component_id, signing)
     print(
         f"vehicle: sysid {cfg.system_id} on {connect}, local UDP port "
@@ -151,6 +151,7 @@ def vehicle_metadata(
         "run_settings": as_metadata(settings),
         "run": {
             "host": platform.node(),
+            "boot_id": boot_id(),
             "connect": connect,
             "seed": str(settings.vehicle.seed),
             "settings_file": str(settings_file or ""),
