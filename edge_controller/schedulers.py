@@ -15,6 +15,8 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge_controller.clock_sync import ClockSync
 from edge_controller.handshake import Handshake
 from edge_controller.measurement import Measurement, VehicleInbox
@@ -23,7 +25,12 @@ from edge_controller.settings import ControllerConfig
 from edge_controller.step import ControlStep, plan_switch
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
-from mavlink_bridge.messages import PX4_MAIN_MODE_OFFBOARD, SetAttitudeTarget, px4_main_mode
+from mavlink_bridge.messages import (
+    PX4_MAIN_MODE_OFFBOARD,
+    SetAttitudeTarget,
+    TrajectoryWaypoints,
+    px4_main_mode,
+)
 
 # Telemetry silent this long (CLOCK_MONOTONIC, ns) is said on stderr: far beyond a lossy link's
 # gaps at 50 Hz, short of any vehicle_lost_s.
@@ -36,6 +43,24 @@ class Flight:
 
     mission: Mission
     t0_vehicle_s: float
+
+
+def plan_message(
+    plan: tuple[float, np.ndarray, np.ndarray, np.ndarray], yaw_ned_rad: float
+) -> TrajectoryWaypoints:
+    """A step's plan (StepOutcome.plan) as the message that carries it."""
+    t0_vehicle_s, pos, vel, acc = plan
+
+    def rows(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+        return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
+
+    return TrajectoryWaypoints(
+        time_usec=max(0, int(round(t0_vehicle_s * 1e6))),
+        pos_ned_m=rows(pos),
+        vel_ned_mps=rows(vel),
+        acc_ned_mps2=rows(acc),
+        yaw_rad=(float(yaw_ned_rad),) * len(pos),
+    )
 
 
 class StepRunner:
@@ -91,7 +116,10 @@ class StepRunner:
         # Stamped before the send call: once the datagram is out this thread may wait for
         # the GIL, and the vehicle's kernel stamp would then precede ours.
         t_send = self.clock()
-        self.ep.send(msg)
+        if out.plan is None:
+            self.ep.send(msg)
+        else:  # one datagram: the plan is lost or arrives with its command
+            self.ep.send_many((msg, plan_message(out.plan, cfg.yaw_ned_rad)))
         self.result.commands_sent += 1
         self.telemetry.flush_states()
         t_apply = send_time_vehicle(t_send) + d_down_s

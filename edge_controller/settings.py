@@ -36,6 +36,11 @@ class ControllerConfig:
     offboard_prestream_s: float = 0.5
     offboard_wait_s: float = 12.0
     landed_height_m: float = 0.06  # at the end: below this height and still, the edge disarms
+    # The MPC's plan sent beside the commands (TRAJECTORY_REPRESENTATION_WAYPOINTS, five points
+    # over plan_length_s), which the vehicle flies through a blackout; 0 Hz = none. The length
+    # must be the vehicle's failsafe plan_length_s (the message carries no per-point times).
+    plan_rate_hz: float = 10.0
+    plan_length_s: float = 2.0
     model: ModelParams = field(default_factory=ModelParams)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcSettings = field(default_factory=MpcSettings)
@@ -54,3 +59,5 @@ class ControllerConfig:
         check_range("offboard_prestream_s", self.offboard_prestream_s, 0.0, 10.0, "s")
         check_range("offboard_wait_s", self.offboard_wait_s, 0.5, 3600.0, "s")
         check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")
+        check_range("plan_rate_hz", self.plan_rate_hz, 0.0, self.rate_hz, "Hz")
+        check_range("plan_length_s", self.plan_length_s, 0.1, 10.0, "s")

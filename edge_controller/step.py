@@ -25,6 +25,7 @@ from edge_controller.mpc import Mpc
 from edge_controller.settings import ControllerConfig
 from geometry import rotation
 from mavlink_bridge import frames
+from mavlink_bridge.messages import TRAJECTORY_MAX_POINTS
 from runlog.schemas import pose_in_frame
 
 # Landed: still (vertical speed below this, m/s) and low, from a second before landing ends.
@@ -103,6 +104,24 @@ class StepOutcome:
     command: dict | None = None  # /edge/command; the stamps are filled in by `committed`
     pose: dict | None = None  # /edge/pose
     prediction: dict | None = None  # /edge/prediction, every prediction_log_every steps
+    # The plan to send beside the command (every plan_every steps): the vehicle-clock time of
+    # its first point, then NED positions, velocities and input accelerations, (n, 3) each.
+    plan: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def plan_points(
+    x_plan: np.ndarray, u_plan: np.ndarray, dt_pred_s: float, interval_s: float, max_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The MPC's plan (states at 0, dt, .., N dt; inputs over each step) at 0, interval, ..:
+    as many points as the horizon holds, at most max_points. States are interpolated linearly
+    between prediction steps; the input is the one in force at the point."""
+    n_u = len(u_plan)
+    count = min(max_points, int(n_u * dt_pred_s / interval_s + 1e-9) + 1)
+    j = np.arange(count) * (interval_s / dt_pred_s)
+    lo = np.minimum(np.floor(j + 1e-9).astype(int), n_u - 1)
+    w = np.clip(j - lo, 0.0, 1.0)[:, None]
+    x = (1.0 - w) * x_plan[lo] + w * x_plan[lo + 1]
+    return x, u_plan[np.minimum(np.floor(j + 1e-9).astype(int), n_u - 1)]
 
 
 # The expected state-to-send time before any solve has been timed, about a warm solve at the
@@ -125,6 +144,7 @@ class ControlStep:
         # The whole predicted plan is large (N+1 states); logging it at about 5 Hz keeps the
         # edge log small while still showing how the plan evolves.
         self.prediction_log_every = max(1, round(cfg.rate_hz / 5))
+        self.plan_every = round(cfg.rate_hz / cfg.plan_rate_hz) if cfg.plan_rate_hz > 0 else 0
 
     def observe(self, m: Measurement) -> None:
         """A measurement, as it arrives: fused by the estimator (stored when it is disabled)."""
@@ -154,6 +174,7 @@ class ControlStep:
         self, m: Measurement, t_x0_vehicle_s: float, mission: Mission, t0_vehicle_s: float
     ) -> StepOutcome:
         """The command for measurement `m`, to act at vehicle time `t_x0_vehicle_s`."""
+        cfg = self.cfg
         t_state_s = m.t_vehicle_s
         t_m = t_state_s - t0_vehicle_s
         out = StepOutcome("fly", m.time_boot_ms)
@@ -217,6 +238,12 @@ class ControlStep:
         out.pose = pose_in_frame(
             t_state_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)
         )
+        if self.plan_every and self._n_flown % self.plan_every == 0 and res.source == "solve":
+            x_pts, u_pts = plan_points(
+                res.x_plan, res.u_plan, self.mpc.settings.dt_pred_s,
+                cfg.plan_length_s / (TRAJECTORY_MAX_POINTS - 1), TRAJECTORY_MAX_POINTS,
+            )  # fmt: skip
+            out.plan = (t_x0, *frames.model_plan_to_ned(x_pts, u_pts, cfg.yaw_ned_rad))
         self._n_flown += 1
         if self._n_flown % self.prediction_log_every == 0:
             out.prediction = {

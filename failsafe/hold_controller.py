@@ -194,6 +194,36 @@ def hold_command(
     return _velocity_to_command((vx_sp, vy_sp, vz_sp), state_v_ned, yaw, params)
 
 
+def track_command(
+    state_p_ned: Sequence[float],
+    state_v_ned: Sequence[float],
+    yaw: float,
+    ref_p_ned: Sequence[float],
+    ref_v_ned: Sequence[float],
+    ff_accel_ned: Sequence[float],
+    params: HoldParams,
+) -> tuple[np.ndarray, float]:
+    """Fly along a moving reference (the edge's plan): its acceleration fed forward, the same
+    position and velocity loops correcting towards its position and velocity. The correction
+    (not the reference's own speed) is what the speed limits clip."""
+    px, py, pz = (float(v) for v in state_p_ned)
+    rx, ry, rz = (float(v) for v in ref_p_ned)
+    cx, cy = _clip_norm(
+        params.kp_pos_xy_per_s * (rx - px),
+        params.kp_pos_xy_per_s * (ry - py),
+        params.max_speed_xy_mps,
+    )
+    lim_z = params.max_speed_z_mps
+    cz = min(lim_z, max(-lim_z, params.kp_pos_z_per_s * (rz - pz)))
+    rvx, rvy, rvz = (float(v) for v in ref_v_ned)
+    vx, vy, vz = (float(v) for v in state_v_ned)
+    fx, fy, fz = (float(v) for v in ff_accel_ned)
+    ax = fx + params.kp_vel_xy_per_s * (rvx + cx - vx)
+    ay = fy + params.kp_vel_xy_per_s * (rvy + cy - vy)
+    az = fz + params.kp_vel_z_per_s * (rvz + cz - vz)
+    return attitude_for_accel((ax, ay, az), yaw, params)
+
+
 def land_descent_speed_mps(height_m: float, params: HoldParams) -> float:
     """Commanded descent speed at a height above ground: fast, a linear ramp, then slow.
 

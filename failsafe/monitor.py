@@ -10,6 +10,10 @@ second copy of the numbers.
     DISARMED -arm-> IDLE -valid command-> EDGE
     EDGE -(no valid command for link_timeout_s | max_invalid_streak invalid in a row |
            outside the geofence)-> HOLD            (on the ground: -> IDLE instead)
+    EDGE -no valid command for link_timeout_s, a plan of the edge's covering now (ride-through
+          on)-> RIDE_THROUGH: the vehicle flies the edge's last plan itself
+    RIDE_THROUGH -(the plan ended | ride_through_max_s | invalid streak | geofence)-> HOLD
+    RIDE_THROUGH -valid commands streamed for recover_s, as from HOLD-> EDGE (bumpless)
     HOLD -valid commands streamed for recover_s since the HOLD began (and since the last
            invalid one), inside the fence, the edge's command not leaving it within
            fence_lookahead_s-> EDGE (bumpless: the vehicle blends from the hold command to the
@@ -38,6 +42,7 @@ class Mode(StrEnum):
     DISARMED = "DISARMED"  # motors off
     IDLE = "IDLE"  # armed on the ground, waiting for the edge's first command
     EDGE = "EDGE"  # edge commands applied
+    RIDE_THROUGH = "RIDE_THROUGH"  # the edge went quiet: the vehicle flies the edge's last plan
     HOLD = "HOLD"  # onboard position hold: the edge went quiet or misbehaved
     LAND = "LAND"  # onboard landing after a hold that lasted too long
     LANDED = "LANDED"  # on the ground after an onboard landing; disarms next
@@ -60,6 +65,12 @@ class FailsafeConfig:
     fence_lookahead_s: float = 1.0
     # A HOLD this soon after a hand-back is the same HOLD again: its timer counts on.
     flap_window_s: float = 2.0
+    # A quiet link is ridden through on the edge's last plan (failsafe/plan.py) for as long as
+    # the plan lasts, at most this long, before HOLD; 0 = off (HOLD at once, as without plans).
+    ride_through_max_s: float = 5.0
+    # The span of the edge's plans of five points (fewer: as far as they go), points evenly
+    # spaced: the message carries no per-point times, so both sides read this one value.
+    plan_length_s: float = 2.0
 
     def __post_init__(self) -> None:
         check_range("link_timeout_s", self.link_timeout_s, 0.02, 10.0, "s")
@@ -73,6 +84,8 @@ class FailsafeConfig:
         check_range("geofence_max_alt_m", self.geofence_max_alt_m, 0.5, 10_000.0, "m")
         check_range("fence_lookahead_s", self.fence_lookahead_s, 0.0, 10.0, "s")
         check_range("flap_window_s", self.flap_window_s, 0.0, 600.0, "s")
+        check_range("ride_through_max_s", self.ride_through_max_s, 0.0, 60.0, "s")
+        check_range("plan_length_s", self.plan_length_s, 0.1, 10.0, "s")
 
     @property
     def geofence(self) -> Geofence:
@@ -99,6 +112,8 @@ class Inputs:
     outside_geofence: bool = False
     # The edge's latest command, flown from here, leaves the fence within fence_lookahead_s.
     cmd_leaves_fence: bool = False
+    # Vehicle time the latest valid plan of the edge's ends (None: no plan kept).
+    plan_end_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -137,26 +152,30 @@ def evaluate(
                     return go(Mode.IDLE, f"{cause}, on the ground")
                 if inp.t_s - s.since_s >= cfg.flap_window_s:  # not a flap: a fresh hold timer
                     s = replace(s, held_s=0.0)
+                # Only a quiet link is ridden through: a misbehaving edge's plan is not flown.
+                quiet_only = _edge_fault(inp, 0.0, cfg) is None
+                if quiet_only and ride_through_left_s(inp.t_s, inp.t_s, inp.plan_end_s, cfg) > 0:
+                    return go(Mode.RIDE_THROUGH, cause)
                 return go(Mode.HOLD, cause)
+        case Mode.RIDE_THROUGH:
+            if inp.invalid_streak > 0:
+                s = replace(s, last_invalid_s=inp.t_s)
+            if _recovered(s, inp, quiet_s, cfg):
+                s = replace(s, last_invalid_s=None)
+                return go(Mode.EDGE, f"valid edge commands streamed for {cfg.recover_s} s")
+            cause = _edge_fault(inp, 0.0, cfg)  # the link is quiet: that is why we are here
+            if cause is not None:
+                return go(Mode.HOLD, cause)
+            left_s = ride_through_left_s(inp.t_s, s.since_s, inp.plan_end_s, cfg)
+            if left_s <= 0.0:
+                capped = inp.plan_end_s is not None and inp.t_s < inp.plan_end_s + cfg.link_timeout_s
+                why = f"rode through for {cfg.ride_through_max_s} s" if capped else "plan ended"
+                return go(Mode.HOLD, f"{why} without the edge")
         case Mode.HOLD:
             if inp.invalid_streak > 0:
                 s = replace(s, last_invalid_s=inp.t_s)
             held_s = s.held_s + (inp.t_s - s.since_s)
-            # recover_s of valid commands, counted from the latest of: the stream's start, the
-            # HOLD's start and the last invalid command (a stream from before the HOLD, or one
-            # with refusals in it, does not count).
-            since = max(s.since_s, s.last_invalid_s if s.last_invalid_s is not None else -1.0)
-            streaming = (
-                s.stream_start_s is not None
-                and quiet_s <= cfg.recover_gap_s
-                and inp.t_s - max(since, s.stream_start_s) >= cfg.recover_s
-            )
-            if (
-                streaming
-                and not inp.outside_geofence
-                and not inp.cmd_leaves_fence
-                and inp.invalid_streak == 0
-            ):
+            if _recovered(s, inp, quiet_s, cfg):
                 s = replace(s, held_s=held_s, last_invalid_s=None)
                 return go(Mode.EDGE, f"valid edge commands streamed for {cfg.recover_s} s")
             if held_s >= cfg.hold_timeout_s:
@@ -167,6 +186,36 @@ def evaluate(
         case Mode.LANDED:
             pass
     return s, None
+
+
+def ride_through_left_s(
+    t_s: float, since_s: float, plan_end_s: float | None, cfg: FailsafeConfig
+) -> float:
+    """How much longer a ride-through that began at since_s may last at t_s: to the plan's end,
+    at most ride_through_max_s from its start (0 with ride-through off or no plan). The plan's
+    end is held for link_timeout_s as an edge command is: the edge's next plan, after a
+    blackout as long as the plan, comes a control period or so after the old one ended."""
+    if plan_end_s is None or cfg.ride_through_max_s <= 0.0:
+        return 0.0
+    return min(plan_end_s + cfg.link_timeout_s, since_s + cfg.ride_through_max_s) - t_s
+
+
+def _recovered(s: FailsafeState, inp: Inputs, quiet_s: float, cfg: FailsafeConfig) -> bool:
+    """Out of HOLD or RIDE_THROUGH: recover_s of valid commands, counted from the latest of the
+    stream's start, the mode's start and the last invalid command (a stream from before, or one
+    with refusals in it, does not count); inside the fence, the command not leaving it."""
+    since = max(s.since_s, s.last_invalid_s if s.last_invalid_s is not None else -1.0)
+    streaming = (
+        s.stream_start_s is not None
+        and quiet_s <= cfg.recover_gap_s
+        and inp.t_s - max(since, s.stream_start_s) >= cfg.recover_s
+    )
+    return (
+        streaming
+        and not inp.outside_geofence
+        and not inp.cmd_leaves_fence
+        and inp.invalid_streak == 0
+    )
 
 
 def _edge_fault(inp: Inputs, quiet_s: float, cfg: FailsafeConfig) -> str | None:

@@ -52,6 +52,9 @@ MSG_ID_ATTITUDE_TARGET = 83
 MSG_ID_AUTOPILOT_VERSION = 148
 MSG_ID_HOME_POSITION = 242
 MSG_ID_EXTENDED_SYS_STATE = 245
+MSG_ID_TRAJECTORY_REPRESENTATION_WAYPOINTS = 332
+# TRAJECTORY_REPRESENTATION_WAYPOINTS holds at most this many points.
+TRAJECTORY_MAX_POINTS = 5
 
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_ON_GROUND = 1
@@ -268,6 +271,20 @@ class ParamValue:
 
 
 @dataclass(frozen=True)
+class TrajectoryWaypoints:
+    """TRAJECTORY_REPRESENTATION_WAYPOINTS: the edge's plan beside its commands. `time_usec` is
+    the vehicle-clock time of the first point (microseconds since the vehicle started); the
+    points follow evenly spaced in time (failsafe plan_length_s). Per point: NED position,
+    velocity, and acceleration = the planned input's thrust plus gravity (no drag)."""
+
+    time_usec: int
+    pos_ned_m: tuple[tuple[float, float, float], ...]
+    vel_ned_mps: tuple[tuple[float, float, float], ...]
+    acc_ned_mps2: tuple[tuple[float, float, float], ...]
+    yaw_rad: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class Unhandled:
     """A well-formed MAVLink message of a type we do not model."""
 
@@ -293,6 +310,7 @@ Message = (
     | ParamRequestRead
     | ParamSet
     | ParamValue
+    | TrajectoryWaypoints
     | Unhandled
 )
 

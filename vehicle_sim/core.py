@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
+from failsafe.plan import Plan
 from failsafe.senders import SenderPolicy
 from geometry import rotation
 from mavlink_bridge.messages import (
@@ -119,6 +120,8 @@ class VehicleCore(InboundHandlers):
         self.senders = SenderPolicy(cfg.command_senders, signing=signing)
         self.invalid_streak = 0  # commands from the edge refused in a row
         self.modes = OnboardModes()
+        # The edge's latest valid plan (failsafe/plan.py): what RIDE_THROUGH flies.
+        self.plan: Plan | None = None
         # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
         # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
         self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
@@ -320,7 +323,7 @@ class VehicleCore(InboundHandlers):
         )
 
     def _update_failsafe(self, t: float) -> None:
-        holding = self.armed and self.fs.mode is Mode.HOLD
+        holding = self.armed and self.fs.mode in (Mode.HOLD, Mode.RIDE_THROUGH)
         inputs = Inputs(
             t_s=t,
             armed=self.armed,
@@ -329,6 +332,7 @@ class VehicleCore(InboundHandlers):
             invalid_streak=self.invalid_streak,
             outside_geofence=self.armed and self._outside_geofence(),
             cmd_leaves_fence=holding and self._cmd_leaves_fence(),
+            plan_end_s=None if self.plan is None else self.plan.end_s,
         )
         self.cmd_arrived = False
         self.fs, transition = evaluate(self.fs, inputs, self.fs_cfg)
@@ -350,7 +354,7 @@ class VehicleCore(InboundHandlers):
         m = self.modes
         if tr.new is Mode.HOLD:
             m.hold_pos_ned = modes.inside_fence(self, self.state[dynamics.POS].copy())
-        if tr.old is Mode.HOLD and tr.new is Mode.EDGE:
+        if tr.old in (Mode.HOLD, Mode.RIDE_THROUGH) and tr.new is Mode.EDGE:
             m.handback_start_s = tr.t_s
         if tr.new is Mode.LANDED:
             self.armed = False
@@ -363,7 +367,8 @@ class VehicleCore(InboundHandlers):
             {"t_vehicle_s": tr.t_s, "from": tr.old.value, "to": tr.new.value, "cause": tr.cause},
             publish_time_ns=int(tr.t_s * 1e9),
         )
-        severity = MAV_SEVERITY_WARNING if tr.new in (Mode.HOLD, Mode.LAND) else MAV_SEVERITY_INFO
+        warn = tr.new in (Mode.RIDE_THROUGH, Mode.HOLD, Mode.LAND)
+        severity = MAV_SEVERITY_WARNING if warn else MAV_SEVERITY_INFO
         self._out.append(StatusText(severity, text[:50]))
         self._transitions.append(tr)
 

@@ -16,8 +16,10 @@ import numpy as np
 
 from failsafe import commands as command_rules
 from failsafe.monitor import FailsafeConfig, FailsafeState, Mode
+from failsafe.plan import Plan, plan_refusal
 from failsafe.senders import SenderPolicy, listed
 from mavlink_bridge.messages import (
+    TRAJECTORY_MAX_POINTS,
     CommandAck,
     CommandInt,
     CommandLong,
@@ -29,6 +31,7 @@ from mavlink_bridge.messages import (
     ParamSet,
     SetAttitudeTarget,
     Timesync,
+    TrajectoryWaypoints,
 )
 from vehicle_sim import commands, dynamics, modes, params_protocol
 from vehicle_sim.commands import Outcome, accepted, denied
@@ -38,6 +41,20 @@ from vehicle_sim.telemetry import VehicleCounters
 
 log = logging.getLogger("edgempc.vehicle")
 MAV_SEVERITY_WARNING = 4
+
+
+def plan_of(msg: TrajectoryWaypoints, plan_length_s: float) -> Plan:
+    """A TRAJECTORY_REPRESENTATION_WAYPOINTS as the failsafe's plan: its points evenly spaced
+    over plan_length_s (as if all five were sent), from time_usec on the vehicle clock."""
+    n = len(msg.pos_ned_m)
+    return Plan(
+        t0_s=msg.time_usec / 1e6,
+        interval_s=plan_length_s / (TRAJECTORY_MAX_POINTS - 1),
+        pos_ned_m=np.array(msg.pos_ned_m, dtype=float).reshape(n, 3),
+        vel_ned_mps=np.array(msg.vel_ned_mps, dtype=float).reshape(-1, 3),
+        acc_ned_mps2=np.array(msg.acc_ned_mps2, dtype=float).reshape(-1, 3),
+        yaw_rad=msg.yaw_rad[0] if msg.yaw_rad else float("nan"),
+    )
 
 
 def attitude_command(msg: SetAttitudeTarget) -> command_rules.AttitudeCommand:
@@ -74,12 +91,15 @@ class InboundHandlers:
     cmd_thrust: float
     cmd_state_stamp_ms: int
     cmd_arrived: bool
+    plan: Plan | None
 
     def handle_inbound(self, t_rx_s: float, inbound: Inbound) -> None:
         msg = inbound.msg
         match msg:
             case SetAttitudeTarget():
                 self._on_attitude_target(msg, inbound, t_rx_s)
+            case TrajectoryWaypoints():
+                self._on_plan(msg, inbound, t_rx_s)
             case CommandLong():
                 self._on_command(msg.command, msg.params, msg, inbound)
             case CommandInt():
@@ -178,6 +198,34 @@ class InboundHandlers:
             },
             publish_time_ns=int(t_rx_s * 1e9),
         )
+
+    def _on_plan(self, msg: TrajectoryWaypoints, inbound: Inbound, t_rx_s: float) -> None:
+        """The edge's plan, kept for RIDE_THROUGH if every number of it passes
+        (failsafe/plan.py). Only the edge's protocol stamps it on our clock; a refusal from the
+        edge also drops the plan kept (its intent has changed), a stranger's drops nothing."""
+        reason = self._sender_refusal(inbound)
+        if reason is None and not listed(
+            inbound.sysid, inbound.compid, self.cfg.vehicle_clock_senders
+        ):
+            reason = "plan_not_vehicle_clock"
+        plan = None
+        if reason is None:
+            plan = plan_of(msg, self.fs_cfg.plan_length_s)
+            reason = plan_refusal(
+                plan,
+                self.cmd_state_stamp_ms / 1000.0 if self.cmd_state_stamp_ms else None,
+                t_rx_s,
+                self.fs_cfg.max_command_age_s,
+                self.fs_cfg.geofence,
+                self.home_ned,
+            )
+            if reason is not None:
+                self.plan = None
+        if reason is not None:
+            self._log_refusal(t_rx_s, reason, inbound, "TRAJECTORY_REPRESENTATION_WAYPOINTS")
+            return
+        self.plan = plan
+        self.counters.plans_kept += 1
 
     # ---- COMMAND_LONG / COMMAND_INT ----------------------------------------------------------
     def _on_command(

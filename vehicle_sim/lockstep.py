@@ -34,7 +34,13 @@ from failsafe.monitor import FailsafeConfig
 from geometry import rotation
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
 from mavlink_bridge.fault_settings import LinkFaults
-from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed, SetAttitudeTarget
+from mavlink_bridge.messages import (
+    Attitude,
+    Inbound,
+    LocalPositionNed,
+    SetAttitudeTarget,
+    TrajectoryWaypoints,
+)
 from mavlink_bridge.simulated_link import SimulatedLink
 from runlog.writer import McapLog, NullLog
 from vehicle_sim import dynamics
@@ -276,10 +282,15 @@ class LockstepVehicle(CompiledPeriods, Runner):
             self.unanswered += 1
         self._awaiting = None
         if answer is not None:
+            # The plan sent with the answer (one datagram) travels and is lost with it.
+            riders = [answer]
+            while self._arrived and isinstance(self._arrived[0].msg, TrajectoryWaypoints):
+                riders.append(self._arrived.popleft())
             d_down = self.link.downlink_delay_s(t_k + self.d2_s)
             if d_down is not None:
                 t_effect = t_k + self.d2_s + d_down
-                heapq.heappush(self._pending, (t_effect, next(self._order), answer))
+                for inbound in riders:
+                    heapq.heappush(self._pending, (t_effect, next(self._order), inbound))
         return True
 
     def _advance(self) -> None:

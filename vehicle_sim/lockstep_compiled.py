@@ -9,6 +9,7 @@ import numpy as np
 
 from failsafe.commands import unit_quaternion
 from failsafe.monitor import Mode, edge_steady
+from mavlink_bridge.messages import SetAttitudeTarget
 from vehicle_sim import dynamics
 from vehicle_sim.px4 import Requested
 
@@ -141,6 +142,8 @@ class CompiledPeriods:
             while arrives_by(due, t):
                 t_effect, _, inbound = due.pop(0)
                 msg = inbound.msg
+                if not isinstance(msg, SetAttitudeTarget):
+                    continue  # a plan rides with its command: nothing to fly in EDGE
                 reason, _, vehicle_clock = core.judge_attitude_target(msg, inbound, t_effect)
                 if reason is None and core.flies_setpoints(vehicle_clock):
                     cmd = (unit_quaternion(msg.q_ned), float(msg.thrust_norm))

@@ -13,8 +13,9 @@ from typing import Protocol
 
 import numpy as np
 
-from failsafe.hold_controller import hold_command, land_command
+from failsafe.hold_controller import hold_command, land_command, track_command
 from failsafe.monitor import FailsafeConfig, FailsafeState, Mode
+from failsafe.plan import Plan
 from geometry import rotation
 from mavlink_bridge.messages import MavResult
 from vehicle_sim import dynamics
@@ -54,6 +55,7 @@ class ModeHost(Protocol):
     cmd_thrust: float
     cmd_arrived: bool
     pending_cmd: tuple[tuple[float, ...], float, float] | None
+    plan: Plan | None
 
     @property
     def t_sim_s(self) -> float: ...
@@ -132,9 +134,27 @@ def command_for_mode(v: ModeHost) -> Cmd:
         q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, v.cfg.hold)
         m.hold_q, m.hold_thrust = tuple(q), float(thr)
         return m.hold_q, m.hold_thrust
+    if mode is Mode.RIDE_THROUGH:
+        # The hand-back blends from it. Without a plan (the edge's next one refused), hold
+        # here for the step until the failsafe decides HOLD.
+        plan = v.plan
+        cmd = ride_through(v, plan) if plan is not None else _hold(v, v.state[dynamics.POS])
+        m.hold_q, m.hold_thrust = cmd
+        return cmd
     if mode is Mode.LAND:
         return _land(v)
     return tuple(rotation.euler_to_quat(0.0, 0.0, _yaw(v))), 0.0
+
+
+def ride_through(v: ModeHost, plan: Plan) -> Cmd:
+    """The edge's plan flown on board: its acceleration fed forward, the hold cascade's position
+    and velocity loops correcting towards its states, at the plan's heading."""
+    s = v.state
+    p_ref, v_ref, a_ff = plan.sample(v.t_sim_s)
+    q, thr = track_command(
+        s[dynamics.POS], s[dynamics.VEL], plan.yaw_rad, p_ref, v_ref, a_ff, v.cfg.hold
+    )
+    return tuple(q), float(thr)
 
 
 def update_requested(v: ModeHost) -> None:

@@ -36,6 +36,7 @@ MAIN_AUTO = 4
 MAIN_OFFBOARD = 6
 SUB_AUTO_TAKEOFF = 2
 SUB_AUTO_LOITER = 3
+SUB_AUTO_MISSION = 4
 SUB_AUTO_LAND = 6
 
 
@@ -49,6 +50,7 @@ OFFBOARD = custom_mode(MAIN_OFFBOARD)
 AUTO_TAKEOFF = custom_mode(MAIN_AUTO, SUB_AUTO_TAKEOFF)
 AUTO_LOITER = custom_mode(MAIN_AUTO, SUB_AUTO_LOITER)
 AUTO_LAND = custom_mode(MAIN_AUTO, SUB_AUTO_LAND)
+AUTO_MISSION = custom_mode(MAIN_AUTO, SUB_AUTO_MISSION)
 
 NAMES = {
     POSCTL: "POSCTL",
@@ -56,6 +58,7 @@ NAMES = {
     AUTO_TAKEOFF: "AUTO.TAKEOFF",
     AUTO_LOITER: "AUTO.LOITER",
     AUTO_LAND: "AUTO.LAND",
+    AUTO_MISSION: "AUTO.MISSION",
 }
 
 
@@ -70,12 +73,14 @@ class Requested(StrEnum):
 
 
 # The failsafe's modes as PX4 modes: the edge flying is offboard, the failsafe hold is a loiter,
+# its ride-through on the edge's plan is AUTO.MISSION (PX4 flying a stored path on its own);
 # its landing is AUTO.LAND; armed or not on the ground waiting, the vehicle idles in POSCTL
 # (PX4's default mode; there is no stick input here, so it is only ever shown on the ground).
 FAILSAFE_MODE = {
     Mode.DISARMED: POSCTL,
     Mode.IDLE: POSCTL,
     Mode.EDGE: OFFBOARD,
+    Mode.RIDE_THROUGH: AUTO_MISSION,
     Mode.HOLD: AUTO_LOITER,
     Mode.LAND: AUTO_LAND,
     Mode.LANDED: AUTO_LAND,

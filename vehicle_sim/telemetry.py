@@ -76,6 +76,7 @@ class VehicleCounters:
     steps: int = 0
     overruns: int = 0  # real time: ticks where the loop fell behind by more than max_catchup_s
     compiled_steps: int = 0  # lockstep: physics steps integrated by the compiled period
+    plans_kept: int = 0  # the edge's plans taken (failsafe/plan.py), for RIDE_THROUGH
 
     def refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
@@ -95,6 +96,7 @@ def counters_record(t_s: float, c: VehicleCounters, link: dict[str, Any]) -> dic
         "overruns": c.overruns,
         "steps": c.steps,
         "compiled_steps": c.compiled_steps,
+        "plans_kept": c.plans_kept,
     }
 
 
@@ -198,7 +200,7 @@ def heartbeat_key(fs_mode: Mode, requested: Requested, armed: bool) -> tuple[int
     """(base_mode, custom_mode, system_status): what a HEARTBEAT says."""
     mode = px4.flight_mode(fs_mode, requested)
     status = MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY
-    if fs_mode in (Mode.HOLD, Mode.LAND):
+    if fs_mode in (Mode.RIDE_THROUGH, Mode.HOLD, Mode.LAND):
         status = MAV_STATE_CRITICAL
     return px4.base_mode(mode, armed), mode, status
 

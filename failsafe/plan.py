@@ -1,0 +1,107 @@
+"""The edge's plan as the vehicle keeps it: the next seconds of the MPC's prediction, which the
+vehicle flies on its own when the edge's commands stop (RIDE_THROUGH, failsafe/monitor.py).
+
+A plan is a few points evenly spaced in time on the vehicle clock, each a NED position,
+velocity and the acceleration the planned input gives (thrust and gravity, no drag: what
+`hold_controller.attitude_for_accel` turns back into that input). Between points the position
+is the cubic Hermite curve through the positions and velocities, the acceleration is linear.
+
+A plan is refused whole (`plan_refusal`), never half-flown: a non-finite number, a number out
+of range, a plan older than the edge command it came with, or one that leaves the geofence.
+Plain numbers in, a reason out; no transport types.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from failsafe.commands import MAX_FUTURE_S
+from failsafe.geofence import Geofence
+
+# Limits on what a plan may ask of the vehicle: beyond them it is not a plan this vehicle flies.
+MAX_PLAN_SPEED_MPS = 15.0
+MAX_PLAN_ACCEL_MPS2 = 30.0
+MAX_PLAN_POS_M = 10_000.0
+MIN_POINTS = 2
+
+
+@dataclass(frozen=True)
+class Plan:
+    t0_s: float  # vehicle clock: the time of the first point
+    interval_s: float  # between points
+    pos_ned_m: np.ndarray  # (n, 3)
+    vel_ned_mps: np.ndarray  # (n, 3)
+    acc_ned_mps2: np.ndarray  # (n, 3): the planned input as an acceleration (no drag)
+    yaw_rad: float  # heading to fly (the edge's is constant)
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.interval_s * (len(self.pos_ned_m) - 1)
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) at vehicle time t_s; before the plan its start,
+        after its end the last point flown on at its velocity (monitor: briefly)."""
+        n = len(self.pos_ned_m)
+        h = self.interval_s
+        if t_s > self.end_s:
+            dt = t_s - self.end_s
+            v_end = self.vel_ned_mps[-1]
+            return self.pos_ned_m[-1] + v_end * dt, v_end.copy(), self.acc_ned_mps2[-1].copy()
+        s = min(max((t_s - self.t0_s) / h, 0.0), n - 1.0)
+        k = min(int(s), n - 2)
+        u = s - k
+        p0, p1 = self.pos_ned_m[k], self.pos_ned_m[k + 1]
+        v0, v1 = self.vel_ned_mps[k] * h, self.vel_ned_mps[k + 1] * h
+        u2, u3 = u * u, u * u * u
+        pos = (
+            (2 * u3 - 3 * u2 + 1) * p0
+            + (u3 - 2 * u2 + u) * v0
+            + (-2 * u3 + 3 * u2) * p1
+            + (u3 - u2) * v1
+        )
+        vel = ((6 * u2 - 6 * u) * p0 + (3 * u2 - 4 * u + 1) * v0 + (-6 * u2 + 6 * u) * p1
+               + (3 * u2 - 2 * u) * v1) / h  # fmt: skip
+        acc = (1.0 - u) * self.acc_ned_mps2[k] + u * self.acc_ned_mps2[k + 1]
+        return pos, vel, acc
+
+
+def plan_refusal(
+    plan: Plan,
+    cmd_stamp_s: float | None,
+    t_rx_s: float,
+    max_age_s: float,
+    fence: Geofence,
+    home_ned: np.ndarray,
+) -> str | None:
+    """Why this plan must not be kept, or None. `cmd_stamp_s`: the state stamp (vehicle clock)
+    of the latest edge command taken; `t_rx_s`: the plan's arrival (vehicle clock)."""
+    arrays = (plan.pos_ned_m, plan.vel_ned_mps, plan.acc_ned_mps2)
+    if not (math.isfinite(plan.t0_s) and math.isfinite(plan.yaw_rad)):
+        return "plan_non_finite"
+    if not all(np.isfinite(a).all() for a in arrays):
+        return "plan_non_finite"
+    n = len(plan.pos_ned_m)
+    if n < MIN_POINTS or any(a.shape != (n, 3) for a in arrays):
+        return "plan_malformed"
+    if not (math.isfinite(plan.interval_s) and 0.0 < plan.interval_s <= 10.0):
+        return "plan_malformed"
+    if (
+        np.abs(plan.pos_ned_m).max() > MAX_PLAN_POS_M
+        or np.linalg.norm(plan.vel_ned_mps, axis=1).max() > MAX_PLAN_SPEED_MPS
+        or np.linalg.norm(plan.acc_ned_mps2, axis=1).max() > MAX_PLAN_ACCEL_MPS2
+        or abs(plan.yaw_rad) > 2 * math.pi
+    ):
+        return "plan_out_of_range"
+    # The plan starts where the command it came with acts: never before that command's state.
+    if cmd_stamp_s is not None and plan.t0_s < cmd_stamp_s:
+        return "plan_older_than_command"
+    if t_rx_s - plan.t0_s > max_age_s:
+        return "plan_stale"
+    if plan.t0_s - t_rx_s > max_age_s + MAX_FUTURE_S:
+        return "plan_future_stamp"
+    if not fence.well_inside(plan.pos_ned_m - home_ned, tol_m=0.0).all():
+        return "plan_leaves_fence"
+    return None
