@@ -168,8 +168,8 @@ def evaluate(
                 return go(Mode.HOLD, cause)
             left_s = ride_through_left_s(inp.t_s, s.since_s, inp.plan_end_s, cfg)
             if left_s <= 0.0:
-                capped = inp.plan_end_s is not None and inp.t_s < inp.plan_end_s + cfg.link_timeout_s
-                why = f"rode through for {cfg.ride_through_max_s} s" if capped else "plan ended"
+                ended = inp.plan_end_s is None or inp.t_s >= inp.plan_end_s + cfg.link_timeout_s
+                why = "plan ended" if ended else f"rode through for {cfg.ride_through_max_s} s"
                 return go(Mode.HOLD, f"{why} without the edge")
         case Mode.HOLD:
             if inp.invalid_streak > 0:
