@@ -168,7 +168,8 @@ def estimator_summary(vehicle: RunLog, edge: RunLog, ctrl: dict, series: dict) -
 
 
 def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
-    """Every transition with its cause, and the time spent in HOLD (vehicle clock)."""
+    """Every transition with its cause, and the time spent in RIDE_THROUGH and in HOLD
+    (vehicle clock)."""
     events = vehicle.topic("/vehicle/failsafe")
     transitions = [
         {"t_s": m["t_vehicle_s"], "from": m["from"], "to": m["to"], "cause": m.get("cause", "")}
@@ -176,12 +177,16 @@ def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
     ]
     truth = vehicle.topic("/vehicle/truth")
     t_end = truth[-1]["t_vehicle_s"] if truth else 0.0
-    hold_s = 0.0
+    time_in = {"HOLD": 0.0, "RIDE_THROUGH": 0.0}
     for i, tr in enumerate(transitions):
-        if tr["to"] == "HOLD":
+        if tr["to"] in time_in:
             t_out = transitions[i + 1]["t_s"] if i + 1 < len(transitions) else t_end
-            hold_s += max(0.0, t_out - tr["t_s"])
-    return {"transitions": transitions, "hold_s": hold_s}
+            time_in[tr["to"]] += max(0.0, t_out - tr["t_s"])
+    return {
+        "transitions": transitions,
+        "hold_s": time_in["HOLD"],
+        "ride_through_s": time_in["RIDE_THROUGH"],
+    }
 
 
 def flight_verdict(result: dict[str, Any], failsafe: dict[str, Any]) -> tuple[bool, str]:
@@ -365,7 +370,12 @@ def write_report(run_dir: Path) -> dict[str, Any]:
             ]
     fs = summary["failsafe"]
     if fs["transitions"]:
-        lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
+        rode = fs.get("ride_through_s", 0.0)
+        lines += [
+            f"Failsafe transitions (RIDE_THROUGH for {rode:.2f} s, HOLD for "
+            f"{fs['hold_s']:.2f} s in all):",
+            "",
+        ]
         lines += [
             f"- {t['t_s']:.3f} s {t['from']} -> {t['to']}: {t['cause']}" for t in fs["transitions"]
         ]

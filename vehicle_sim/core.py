@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from failsafe.light_mpc import LightMpc
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
 from failsafe.plan import Plan
 from failsafe.senders import SenderPolicy
@@ -122,6 +123,9 @@ class VehicleCore(InboundHandlers):
         self.modes = OnboardModes()
         # The edge's latest valid plan (failsafe/plan.py): what RIDE_THROUGH flies.
         self.plan: Plan | None = None
+        self.onboard_mpc = (
+            LightMpc(cfg.light_mpc, cfg.hold) if cfg.onboard_controller == "light_mpc" else None
+        )
         # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
         # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
         self.pending_cmd: tuple[tuple[float, ...], float, float] | None = None
@@ -354,6 +358,8 @@ class VehicleCore(InboundHandlers):
         m = self.modes
         if tr.new is Mode.HOLD:
             m.hold_pos_ned = modes.inside_fence(self, self.state[dynamics.POS].copy())
+        if tr.new in (Mode.HOLD, Mode.RIDE_THROUGH) and self.onboard_mpc is not None:
+            self.onboard_mpc.reset(modes.accel_now_ned(self))
         if tr.old in (Mode.HOLD, Mode.RIDE_THROUGH) and tr.new is Mode.EDGE:
             m.handback_start_s = tr.t_s
         if tr.new is Mode.LANDED:

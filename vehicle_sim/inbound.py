@@ -43,6 +43,10 @@ log = logging.getLogger("edgempc.vehicle")
 MAV_SEVERITY_WARNING = 4
 
 
+# Refusals of a plan for its time alone: the plan kept stays.
+LATE_PLAN = ("plan_stale", "plan_older_than_command", "plan_future_stamp")
+
+
 def plan_of(msg: TrajectoryWaypoints, plan_length_s: float) -> Plan:
     """A TRAJECTORY_REPRESENTATION_WAYPOINTS as the failsafe's plan: its points evenly spaced
     over plan_length_s (as if all five were sent), from time_usec on the vehicle clock."""
@@ -201,8 +205,9 @@ class InboundHandlers:
 
     def _on_plan(self, msg: TrajectoryWaypoints, inbound: Inbound, t_rx_s: float) -> None:
         """The edge's plan, kept for RIDE_THROUGH if every number of it passes
-        (failsafe/plan.py). Only the edge's protocol stamps it on our clock; a refusal from the
-        edge also drops the plan kept (its intent has changed), a stranger's drops nothing."""
+        (failsafe/plan.py). Only the edge's protocol stamps it on our clock. A bad plan from
+        the edge also drops the plan kept (the edge is not to be trusted with it); a late one
+        (a delay spike) says nothing new, and a stranger's drops nothing."""
         reason = self._sender_refusal(inbound)
         if reason is None and not listed(
             inbound.sysid, inbound.compid, self.cfg.vehicle_clock_senders
@@ -219,7 +224,7 @@ class InboundHandlers:
                 self.fs_cfg.geofence,
                 self.home_ned,
             )
-            if reason is not None:
+            if reason not in (None, *LATE_PLAN):
                 self.plan = None
         if reason is not None:
             self._log_refusal(t_rx_s, reason, inbound, "TRAJECTORY_REPRESENTATION_WAYPOINTS")

@@ -14,6 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from failsafe.hold_controller import hold_command, land_command, track_command
+from failsafe.light_mpc import LightMpc
 from failsafe.monitor import FailsafeConfig, FailsafeState, Mode
 from failsafe.plan import Plan
 from geometry import rotation
@@ -56,6 +57,7 @@ class ModeHost(Protocol):
     cmd_arrived: bool
     pending_cmd: tuple[tuple[float, ...], float, float] | None
     plan: Plan | None
+    onboard_mpc: LightMpc | None
 
     @property
     def t_sim_s(self) -> float: ...
@@ -130,15 +132,14 @@ def command_for_mode(v: ModeHost) -> Cmd:
     if mode is Mode.EDGE:
         return handback(v, v.t_sim_s)
     if mode is Mode.HOLD:
-        s = v.state
-        q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), m.hold_pos_ned, v.cfg.hold)
-        m.hold_q, m.hold_thrust = tuple(q), float(thr)
+        m.hold_q, m.hold_thrust = _failsafe_hold(v, m.hold_pos_ned)  # the hand-back's start
         return m.hold_q, m.hold_thrust
     if mode is Mode.RIDE_THROUGH:
         # The hand-back blends from it. Without a plan (the edge's next one refused), hold
         # here for the step until the failsafe decides HOLD.
         plan = v.plan
         cmd = ride_through(v, plan) if plan is not None else _hold(v, v.state[dynamics.POS])
+
         m.hold_q, m.hold_thrust = cmd
         return cmd
     if mode is Mode.LAND:
@@ -146,9 +147,35 @@ def command_for_mode(v: ModeHost) -> Cmd:
     return tuple(rotation.euler_to_quat(0.0, 0.0, _yaw(v))), 0.0
 
 
+def accel_now_ned(v: ModeHost) -> np.ndarray:
+    """The acceleration the rotors give now (thrust along body up, plus gravity), NED."""
+    s, h = v.state, v.cfg.hold
+    bx, by, bz = rotation.body_z_axis(s[dynamics.QUAT])
+    t = float(s[dynamics.THRUST]) / h.hover_thrust * h.gravity_mps2
+    return np.array([-t * bx, -t * by, h.gravity_mps2 - t * bz])
+
+
+def _onboard_mpc(v: ModeHost, yaw: float, reference) -> Cmd:
+    s = v.state
+    q, thr = v.onboard_mpc.command(
+        v.t_sim_s, s[dynamics.POS], s[dynamics.VEL], accel_now_ned(v), yaw, reference
+    )
+    return tuple(q), float(thr)
+
+
+def _failsafe_hold(v: ModeHost, target_ned: np.ndarray) -> Cmd:
+    """HOLD by the onboard controller selected (the cascade, or the light MPC)."""
+    if v.onboard_mpc is None:
+        return _hold(v, target_ned)
+    rest = np.zeros(3)
+    return _onboard_mpc(v, _yaw(v), lambda _t: (target_ned, rest, rest))
+
+
 def ride_through(v: ModeHost, plan: Plan) -> Cmd:
-    """The edge's plan flown on board: its acceleration fed forward, the hold cascade's position
-    and velocity loops correcting towards its states, at the plan's heading."""
+    """The edge's plan flown on board, at the plan's heading: by the cascade, its acceleration
+    fed forward and the hold loops correcting towards its states, or by the light MPC."""
+    if v.onboard_mpc is not None:
+        return _onboard_mpc(v, plan.yaw_rad, plan.sample)
     s = v.state
     p_ref, v_ref, a_ff = plan.sample(v.t_sim_s)
     q, thr = track_command(

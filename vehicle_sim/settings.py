@@ -6,8 +6,11 @@ from dataclasses import dataclass, field
 
 from configs.loader import check_range
 from failsafe.hold_controller import HoldParams
+from failsafe.light_mpc import LightMpcParams
 from vehicle_sim.disturbances import SensorNoiseConfig, WindConfig
 from vehicle_sim.params import VehicleParams
+
+ONBOARD_CONTROLLERS = ("cascaded", "light_mpc")
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,10 @@ class VehicleConfig:
     takeoff_speed_mps: float = 1.0
     params: VehicleParams = field(default_factory=VehicleParams)
     hold: HoldParams = field(default_factory=HoldParams)
+    # What flies RIDE_THROUGH and HOLD on board: the cascade (failsafe/hold_controller.py) or
+    # the light MPC (failsafe/light_mpc.py, with the cascade's limits). LAND is the cascade's.
+    onboard_controller: str = "cascaded"
+    light_mpc: LightMpcParams = field(default_factory=LightMpcParams)
     wind: WindConfig = field(default_factory=WindConfig)
     noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
 
@@ -61,6 +68,11 @@ class VehicleConfig:
         check_range(
             "takeoff_speed_mps", self.takeoff_speed_mps, 0.1, self.hold.max_speed_z_mps, "m/s"
         )
+        if self.onboard_controller not in ONBOARD_CONTROLLERS:
+            raise ValueError(
+                f"onboard_controller must be one of {list(ONBOARD_CONTROLLERS)}, "
+                f"got {self.onboard_controller!r}"
+            )
         for name in ("command_senders", "vehicle_clock_senders"):
             pairs = tuple(tuple(s) for s in getattr(self, name))
             object.__setattr__(self, name, pairs)
