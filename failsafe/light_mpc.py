@@ -10,7 +10,7 @@ over the inputs of the horizon:
              + r_acc |u_k - a_ff,k|^2 + r_dacc |u_k - u_k-1|^2
     s.t. horizontal |u| per axis within the tilt limit, vertical within the thrust limits
 
-solved by CasADi's qpOASES interface. Its Hessian is constant (an LTI model): built once. The
+solved by CasADi's own active-set QP solver (qrqp: no library banner, nothing to install). Its Hessian is constant (an LTI model): built once. The
 first input is held until the next solve and turned into attitude and thrust by the cascade's
 own `attitude_for_accel`, which also applies the exact tilt and thrust limits. The reference
 comes from the caller: the edge's plan (RIDE_THROUGH) or the hold point at rest (HOLD).
@@ -104,9 +104,14 @@ class LightMpc:
         self._h_dm = casadi.DM(h)
         self._solver = casadi.conic(
             "light_mpc",
-            "qpoases",
+            "qrqp",
             {"h": casadi.DM(h).sparsity(), "a": casadi.Sparsity(0, 3 * n)},
-            {"printLevel": "none", "error_on_fail": False},
+            {
+                "print_iter": False,
+                "print_header": False,
+                "print_info": False,
+                "error_on_fail": False,
+            },
         )
         g = hold.gravity_mps2
         xy = g * math.tan(hold.max_tilt_rad) / math.sqrt(2.0)  # per axis: both at once fit
