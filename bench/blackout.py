@@ -12,8 +12,9 @@ from `--start` s on the vehicle clock (mid-trajectory: the trajectories begin at
 Columns: the tracking error (truth against the mission's reference), max and RMS, during the
 blackout (its start to the link's return) and after it (the link's return + `--after` s); the
 time spent in RIDE_THROUGH and in HOLD; the hand-back (the link's return to EDGE) and the
-recovery (the link's return until the error stays within the flight's error before the
-blackout plus 2 cm). `vs off`: the max error during and after over the `off` cell's.
+recovery (from the link's return to the last time, in the window after it, that the error is
+above the largest of the 5 s before the blackout plus 2 cm; 0: never). `vs off`: the max error
+during and after over the `off` cell's.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def blackout_metrics(run: Path, start_s: float, length_s: float, after_s: float)
     transitions = fs["transitions"]
     to_edge = [tr["t_s"] for tr in transitions if tr["to"] == "EDGE" and tr["t_s"] >= start_s]
     level = (float(err[before].max()) if before.any() else 0.0) + SETTLE_MARGIN_M
-    late = traj & (t_v >= t_back) & (err > level)
+    late = after & (err > level)
     settle = float(t_v[late].max() - t_back) if late.any() else 0.0
 
     def stat(mask: np.ndarray) -> tuple[float, float]:
@@ -103,7 +104,8 @@ def blackout_metrics(run: Path, start_s: float, length_s: float, after_s: float)
 def fly_blackout(
     out: Path, mission: str, start_s: float, length_s: float, variant: str, after_s: float = 5.0
 ) -> dict[str, Any]:
-    duration_s = max(10.0, start_s + length_s + after_s + 2.0 - 7.0)
+    # The trajectory (from 7 s) runs on 3 s past the window after the blackout.
+    duration_s = max(10.0, start_s + length_s + after_s + 3.0 - 7.0)
     settings = settings_for(mission, start_s, length_s, variant, duration_s)
     flight = fly_in_process(settings, out, progress=lambda _line: None)
     if flight.code != 0:

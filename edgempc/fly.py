@@ -136,8 +136,9 @@ def _fly_in_process(settings, run_dir: Path, settings_file: Path) -> _Flight:
 
 def _failsafe_landing_bound_s(fs_cfg, vcfg, mission_cfg) -> float:
     """How long the vehicle's failsafe may take, once the edge has gone, to hold, land and
-    disarm: HOLD after link_timeout_s, LAND after hold_timeout_s, then a descent from the
-    mission's highest point at the hold controller's speeds, and a margin (a loaded CI)."""
+    disarm: the take-over after link_timeout_s, the edge's last plan ridden through (at most
+    ride_through_max_s), LAND after hold_timeout_s, then a descent from the mission's highest
+    point at the hold controller's speeds, and a margin (a loaded CI)."""
     from edge_controller.missions import Mission
 
     m = Mission(mission_cfg, np.zeros(3))
@@ -145,7 +146,8 @@ def _failsafe_landing_bound_s(fs_cfg, vcfg, mission_cfg) -> float:
     height_m = float(np.max(z)) + 0.5
     hold = vcfg.hold
     descent_s = height_m / hold.land_speed_mps + hold.land_slow_height_m / hold.land_slow_speed_mps
-    return fs_cfg.link_timeout_s + fs_cfg.hold_timeout_s + descent_s + 5.0
+    ride_s = min(fs_cfg.ride_through_max_s, fs_cfg.plan_length_s + fs_cfg.link_timeout_s)
+    return fs_cfg.link_timeout_s + ride_s + fs_cfg.hold_timeout_s + descent_s + 5.0
 
 
 class _VehicleStderr(threading.Thread):
@@ -317,7 +319,7 @@ def _after_the_edge(
     # Worth waiting for: an edge that died, or a failsafe that holds or lands the vehicle. An
     # edge that ended on purpose left it disarmed (it exits at once) or to a ground station.
     last = tee.failsafe[-1].split("->")[-1] if tee.failsafe else ""
-    landing = died or last in ("HOLD", "LAND", "LANDED")
+    landing = died or last in ("RIDE_THROUGH", "HOLD", "LAND", "LANDED")
     with contextlib.suppress(ProcessLookupError):
         vehicle.send_signal(signal.SIGUSR1)
     if _wait_any({"vehicle": vehicle}, landing_bound_s if landing else 2.0) is None and not landing:

@@ -10,11 +10,12 @@ over the inputs of the horizon:
              + r_acc |u_k - a_ff,k|^2 + r_dacc |u_k - u_k-1|^2
     s.t. horizontal |u| per axis within the tilt limit, vertical within the thrust limits
 
-solved by CasADi's own active-set QP solver (qrqp: no library banner, nothing to install). Its Hessian is constant (an LTI model): built once. The
-first input is held until the next solve and turned into attitude and thrust by the cascade's
-own `attitude_for_accel`, which also applies the exact tilt and thrust limits. The reference
-comes from the caller: the edge's plan (RIDE_THROUGH) or the hold point at rest (HOLD).
-Needs nothing of the edge: it runs in the vehicle process, on the vehicle's own state.
+solved by CasADi's own active-set QP solver (qrqp: no library banner, nothing to install). Its
+Hessian is constant (an LTI model): built once. The first input is held until the next solve and
+turned into attitude and thrust by the cascade's own `attitude_for_accel`, which also applies
+the exact tilt and thrust limits. The reference comes from the caller: the edge's plan
+(RIDE_THROUGH) or the hold point at rest (HOLD). Needs nothing of the edge: it runs in the
+vehicle process, on the vehicle's own state.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """The onboard failsafe over real UDP: blackouts, random and burst loss, and a delay spike.
 
 Blackout and spike windows are in mission time (from take-off), on the edge's side of the link.
+The vehicle takes over (RIDE_THROUGH on the edge's plan while it lasts, else HOLD) on time,
+keeps its height and hands back once the link is back.
 """
 
 import json
@@ -20,6 +22,7 @@ FS = FailsafeConfig()
 DT = 1 / 400
 HOLD_S = 3.0  # the long blackout's hold_timeout_s
 LOOP_LAG_S = 4 * DT  # how far behind the wall clock the vehicle's loop is allowed here
+ONBOARD = ("RIDE_THROUGH", "HOLD")  # what the vehicle flies without the edge
 
 
 def fly(tmp_path, mission, *args, expect_rc=0):
@@ -53,11 +56,11 @@ def t0_of(e):
 
 
 def check_hold_engagement(s, v, t_from, t_to):
-    """The HOLD entered in [t_from, t_to]: on time after the last applied command, and level."""
+    """The take-over from the edge in [t_from, t_to]: on time after the last applied command."""
     holds = [
         tr
         for tr in s["failsafe"]["transitions"]
-        if tr["to"] == "HOLD" and t_from <= tr["t_s"] <= t_to
+        if tr["from"] == "EDGE" and tr["to"] in ONBOARD and t_from <= tr["t_s"] <= t_to
     ]
     assert len(holds) == 1, s["failsafe"]["transitions"]
     t_hold = holds[0]["t_s"]
@@ -83,7 +86,7 @@ def test_short_blackouts_in_hover_and_mid_trajectory_hold_then_recover(tmp_path)
     assert s["completed"], s["reason"]
     t0 = t0_of(e)
     back = [
-        tr for tr in s["failsafe"]["transitions"] if tr["from"] == "HOLD" and tr["to"] == "EDGE"
+        tr for tr in s["failsafe"]["transitions"] if tr["from"] in ONBOARD and tr["to"] == "EDGE"
     ]
     assert len(back) == len(windows)
     err = np.linalg.norm(series["pos_m"] - series["ref_m"], axis=1)
@@ -114,17 +117,22 @@ def test_a_blackout_longer_than_the_hold_mid_trajectory_lands_and_disarms(tmp_pa
         tmp_path, mission, "--blackout", "6:10", "--failsafe-config", str(fs), expect_rc=3
     )
     chain = [(tr["from"], tr["to"]) for tr in s["failsafe"]["transitions"]]
-    assert chain[-4:] == [
-        ("EDGE", "HOLD"),
+    assert chain[-5:] == [
+        ("EDGE", "RIDE_THROUGH"),
+        ("RIDE_THROUGH", "HOLD"),
         ("HOLD", "LAND"),
         ("LAND", "LANDED"),
         ("LANDED", "DISARMED"),
     ]
     t0 = t0_of(e)
-    t_hold = check_hold_engagement(s, v, t0 + 6.0, t0 + 6.5)
+    t_take = check_hold_engagement(s, v, t0 + 6.0, t0 + 6.5)
+    t_hold = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD")
+    # The edge's plan, flown to its end (plan_length_s from its last command, then its end
+    # for link_timeout_s), then HOLD for hold_timeout_s.
+    assert t_hold - t_take == pytest.approx(FS.plan_length_s, abs=0.1)
     t_land = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "LAND")
     assert t_land - t_hold == pytest.approx(HOLD_S, abs=0.01)
-    assert altitude_excursion(v, t_hold, t_land) <= 0.3
+    assert altitude_excursion(v, t_take, t_land) <= 0.3
     assert v.topic("/vehicle/truth")[-1]["landed"] is True
     assert "failsafe landed it" in s["reason"] and "disarmed" in s["reason"]
     assert s["completed"] is False
@@ -137,13 +145,13 @@ def circle30(tmp_path):
     return write_mission(tmp_path / "c.toml", name="circle30", kind="circle", duration_s=30.0)
 
 
-def test_thirty_percent_loss_each_way_flies_the_circle_without_hold(tmp_path):
+def test_thirty_percent_loss_each_way_flies_the_circle_without_a_take_over(tmp_path):
     circle = write_mission(tmp_path / "c.toml", name="circle18", kind="circle", duration_s=18.0)
     out, s, *_ = fly(
         tmp_path, circle, "--uplink-loss", "0.3", "--downlink-loss", "0.3", "--seed", "3"
     )
     assert s["completed"], s["reason"]
-    assert not [tr for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD"]
+    assert not [tr for tr in s["failsafe"]["transitions"] if tr["to"] in ONBOARD]
     assert s["tracking"]["max_m"] <= 0.25
     assert 0.25 < s["commands_lost"] / s["commands"] < 0.35
 
@@ -163,16 +171,16 @@ def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circl
         if b - a > FS.link_timeout_s + DT
     ]
     transitions = s["failsafe"]["transitions"]
-    holds = [tr["t_s"] for tr in transitions if tr["to"] == "HOLD"]
+    holds = [tr["t_s"] for tr in transitions if tr["from"] == "EDGE" and tr["to"] in ONBOARD]
     assert gaps, "the seed should give at least one burst longer than the timeout"
 
     def mode_at(t):
         return [tr["to"] for tr in transitions if tr["t_s"] <= t][-1]
 
-    # Every burst longer than the timeout ends with the vehicle holding (it entered HOLD in
-    # that gap, on time, or was still holding from the previous one) ...
+    # Every burst longer than the timeout ends with the vehicle on its own (it took over in
+    # that gap, on time, or was still on its own from the previous one) ...
     for a, b in gaps:
-        assert mode_at(b - 1e-6) == "HOLD", (a, b)
+        assert mode_at(b - 1e-6) in ONBOARD, (a, b)
         entered = [h for h in holds if a < h < b]
         if entered:
             # A command counts from the physics step that handles it: one step after its
@@ -181,7 +189,7 @@ def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circl
             # Never late: the timeout fires within a step of its due time.
             assert a + FS.link_timeout_s - LOOP_LAG_S < entered[0]
             assert entered[0] <= a + FS.link_timeout_s + DT + 1e-6
-    # ... and every HOLD began inside such a burst: none without one.
+    # ... and every take-over began inside such a burst: none without one.
     for h in holds:
         assert any(a < h < b for a, b in gaps), h
 

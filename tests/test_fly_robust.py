@@ -159,14 +159,17 @@ def test_an_edge_killed_mid_flight_is_landed_by_the_vehicles_failsafe(tmp_path, 
     t_kill = time.monotonic()
     t_said, _ = fly.wait_line(r"the edge process exited with code -9 \(SIGKILL\) at t=")
     assert t_said - t_kill < 2.0
-    fly.wait_line(r"the vehicle's failsafe landed and disarmed it \(EDGE->HOLD, HOLD->LAND")
+    fly.wait_line(
+        r"the vehicle's failsafe landed and disarmed it \(EDGE->RIDE_THROUGH, RIDE_THROUGH->HOLD"
+    )
     rc, t_exit = fly.finish()
     assert rc == EXIT_PROCESS, fly.text[-3000:]
     vehicle = read_log(out / "vehicle.mcap")
     assert not vehicle.truncated  # the vehicle was not stopped: it closed its own log
     chain = [(m["from"], m["to"], m["t_vehicle_s"]) for m in vehicle.topic("/vehicle/failsafe")]
-    assert [c[:2] for c in chain[-4:]] == [
-        ("EDGE", "HOLD"),
+    assert [c[:2] for c in chain[-5:]] == [
+        ("EDGE", "RIDE_THROUGH"),  # the edge's last plan flown, then HOLD
+        ("RIDE_THROUGH", "HOLD"),
         ("HOLD", "LAND"),
         ("LAND", "LANDED"),
         ("LANDED", "DISARMED"),

@@ -81,7 +81,9 @@ def test_the_edges_plan_is_kept_and_flown_when_its_commands_stop():
     while core.t_sim_s < t_rt + 1.5:
         core.step()
         assert core.fs.mode is Mode.RIDE_THROUGH
-    assert core.state[dynamics.PX] - x0 == pytest.approx(0.5 * (core.t_sim_s - t_rt + 0.25), abs=0.1)
+    assert core.state[dynamics.PX] - x0 == pytest.approx(
+        0.5 * (core.t_sim_s - t_rt + 0.25), abs=0.1
+    )
     while core.fs.mode is Mode.RIDE_THROUGH:
         core.step()
     assert core.fs.mode is Mode.HOLD

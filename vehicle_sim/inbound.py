@@ -231,6 +231,12 @@ class InboundHandlers:
             return
         self.plan = plan
         self.counters.plans_kept += 1
+        self.log.log(
+            "/vehicle/plan",
+            {"t_vehicle_s": t_rx_s, "t0_s": plan.t0_s, "end_s": plan.end_s,
+             "points": len(plan.pos_ned_m), "pos_ned_m": plan.pos_ned_m},
+            publish_time_ns=int(t_rx_s * 1e9),
+        )  # fmt: skip
 
     # ---- COMMAND_LONG / COMMAND_INT ----------------------------------------------------------
     def _on_command(
