@@ -241,6 +241,17 @@ def read_settings(path: str | Path) -> RunSettings:
 
 
 # ---- checks before a flight ----------------------------------------------------------------
+def check_plan_length(settings: RunSettings) -> None:
+    """The edge's plans are read with the vehicle's plan_length_s (the message carries no
+    per-point times): the two must agree when plans are sent."""
+    ctrl, fs = settings.controller, settings.failsafe
+    if ctrl.plan_rate_hz > 0 and abs(ctrl.plan_length_s - fs.plan_length_s) > 1e-9:
+        raise ConfigError(
+            f"controller plan_length_s ({ctrl.plan_length_s:g} s) must equal the failsafe's "
+            f"plan_length_s ({fs.plan_length_s:g} s): the vehicle reads the edge's plans with it"
+        )
+
+
 def check_flyable(settings: RunSettings, failsafe_file: str | Path | None = None) -> None:
     """What `fly` refuses before any process starts: a lockstep the rates cannot step, a
     mission that leaves the geofence, a key file that cannot be used."""
@@ -259,6 +270,7 @@ def check_flyable(settings: RunSettings, failsafe_file: str | Path | None = None
         except LockstepError as exc:
             raise ConfigError(f"--lockstep-d2-ms: {exc}") from None
     check_geofence(settings.mission, settings.failsafe, failsafe_file, settings.duration_cut_s)
+    check_plan_length(settings)
     if settings.signing_key:
         from mavlink_bridge.signing import load_key
 

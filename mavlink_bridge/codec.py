@@ -12,8 +12,8 @@ from collections.abc import Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.codec_trajectory import trajectory_decode, trajectory_encode
 from mavlink_bridge.messages import (
-    TRAJECTORY_MAX_POINTS,
     Attitude,
     AttitudeTarget,
     AutopilotVersion,
@@ -182,7 +182,7 @@ class MavCodec:
                     msg.param_index,
                 )  # fmt: skip
             case TrajectoryWaypoints():
-                return _trajectory_encode(m, msg)
+                return trajectory_encode(m, msg)
         raise TypeError(f"cannot encode {type(msg).__name__}")
 
     # ---- decoding -------------------------------------------------------------------------
@@ -269,44 +269,6 @@ class MavCodec:
         self._mav.buf_index = 0
         self._mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         self._mav.have_prefix_error = False
-
-
-_UINT64_MAX = 2**64 - 1
-_UINT16_MAX = 2**16 - 1
-_NAN = float("nan")
-
-
-def _trajectory_encode(m: mavlink2.MAVLink, msg: TrajectoryWaypoints) -> mavlink2.MAVLink_message:
-    """Points beyond the message's five are dropped; unused slots are NaN (MAVLink: unused),
-    the command ids UINT16_MAX (not a mission item)."""
-    n = min(len(msg.pos_ned_m), TRAJECTORY_MAX_POINTS)
-
-    def axis(rows: tuple[tuple[float, float, float], ...], i: int) -> list[float]:
-        return [float(r[i]) for r in rows[:n]] + [_NAN] * (TRAJECTORY_MAX_POINTS - n)
-
-    yaw = [float(y) for y in msg.yaw_rad[:n]] + [_NAN] * (TRAJECTORY_MAX_POINTS - n)
-    return m.trajectory_representation_waypoints_encode(
-        max(0, min(_UINT64_MAX, int(msg.time_usec))), n,
-        axis(msg.pos_ned_m, 0), axis(msg.pos_ned_m, 1), axis(msg.pos_ned_m, 2),
-        axis(msg.vel_ned_mps, 0), axis(msg.vel_ned_mps, 1), axis(msg.vel_ned_mps, 2),
-        axis(msg.acc_ned_mps2, 0), axis(msg.acc_ned_mps2, 1), axis(msg.acc_ned_mps2, 2),
-        yaw, [0.0] * TRAJECTORY_MAX_POINTS, [_UINT16_MAX] * TRAJECTORY_MAX_POINTS,
-    )  # fmt: skip
-
-
-def _trajectory_decode(m: mavlink2.MAVLink_message) -> TrajectoryWaypoints:
-    n = max(0, min(int(m.valid_points), TRAJECTORY_MAX_POINTS))
-
-    def rows(x: list, y: list, z: list) -> tuple[tuple[float, float, float], ...]:
-        return tuple((float(x[i]), float(y[i]), float(z[i])) for i in range(n))
-
-    return TrajectoryWaypoints(
-        time_usec=int(m.time_usec),
-        pos_ned_m=rows(m.pos_x, m.pos_y, m.pos_z),
-        vel_ned_mps=rows(m.vel_x, m.vel_y, m.vel_z),
-        acc_ned_mps2=rows(m.acc_x, m.acc_y, m.acc_z),
-        yaw_rad=tuple(float(m.pos_yaw[i]) for i in range(n)),
-    )
 
 
 def _param_id(name: str) -> bytes:
@@ -414,5 +376,5 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
                 _text(m.param_id), m.param_value, m.param_type, m.param_count, m.param_index
             )
         case "TRAJECTORY_REPRESENTATION_WAYPOINTS":
-            return _trajectory_decode(m)
+            return trajectory_decode(m)
     return Unhandled(m.get_type())

@@ -76,3 +76,14 @@ def test_plan_points_sample_the_mpc_plan_at_the_plan_interval():
     np.testing.assert_allclose(x[:, 0], [0.0, 0.5, 1.0])
     x, _ = plan_points(x_plan, u_plan, dt, 0.33, 5)
     np.testing.assert_allclose(x[:, 0], [0.0, 0.33, 0.66, 0.99, 1.32])
+
+
+def test_fly_refuses_plan_lengths_the_two_sides_read_differently(tmp_path):
+    from configs.loader import ConfigError
+    from edgempc.run_settings import check_flyable, resolve
+
+    ctrl = tmp_path / "c.toml"
+    ctrl.write_text("plan_length_s = 1.0\n")
+    with pytest.raises(ConfigError, match="plan_length_s"):
+        check_flyable(resolve(controller_file=ctrl))
+    check_flyable(resolve())  # the defaults agree

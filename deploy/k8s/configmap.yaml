@@ -11,6 +11,8 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
 
     [model]                      # the paper's 8-state prediction model (z up)
     drag_x = 0.10
@@ -54,6 +56,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
     physics_rate_hz = 400.0
@@ -66,6 +69,10 @@ data:
     [hold]                        # onboard failsafe hold/land controller
     hover_thrust = 0.5
     land_speed_mps = 0.5
+
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
 
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
@@ -84,6 +91,12 @@ data:
     link_timeout_s = 0.25
     hold_timeout_s = 10.0
     recover_s = 0.5
+    # A quiet link (no valid command for link_timeout_s) is first ridden through: the vehicle flies
+    # the edge's last plan itself (RIDE_THROUGH) for as long as it lasts, at most ride_through_max_s
+    # (0 = off: HOLD at once), then HOLD where it got to. plan_length_s: the span the edge's plans
+    # are read with; it must equal the controller's plan_length_s.
+    ride_through_max_s = 5.0
+    plan_length_s = 2.0
   link.toml: |
     # Network fault injection on the edge's side of the link (mavlink_bridge/fault_settings.py).
     # uplink = vehicle -> edge (telemetry), downlink = edge -> vehicle (commands). All zero: a clean
@@ -156,6 +169,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
     physics_rate_hz = 400.0
@@ -168,6 +182,10 @@ data:
     [hold]                        # onboard failsafe hold/land controller
     hover_thrust = 0.5
     land_speed_mps = 0.5
+
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
 
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
@@ -182,6 +200,8 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 1
 
     [model]                      # the paper's 8-state prediction model (z up)
@@ -226,6 +246,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
     physics_rate_hz = 400.0
@@ -238,6 +259,10 @@ data:
     [hold]                        # onboard failsafe hold/land controller
     hover_thrust = 0.5
     land_speed_mps = 0.5
+
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
 
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
@@ -252,6 +277,8 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 2
 
     [model]                      # the paper's 8-state prediction model (z up)
