@@ -52,7 +52,7 @@ def plan_message(
     t0_vehicle_s, pos, vel, acc = plan
 
     def rows(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
-        return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
+        return tuple(map(tuple, a.tolist()))
 
     return TrajectoryWaypoints(
         time_usec=max(0, int(round(t0_vehicle_s * 1e6))),

@@ -117,11 +117,14 @@ def plan_points(
     between prediction steps; the input is the one in force at the point."""
     n_u = len(u_plan)
     count = min(max_points, int(n_u * dt_pred_s / interval_s + 1e-9) + 1)
-    j = np.arange(count) * (interval_s / dt_pred_s)
+    stride = interval_s / dt_pred_s
+    if abs(stride - round(stride)) < 1e-9:  # on the prediction grid (the default): rows
+        k = np.arange(count) * round(stride)
+        return x_plan[k], u_plan[np.minimum(k, n_u - 1)]
+    j = np.arange(count) * stride
     lo = np.minimum(np.floor(j + 1e-9).astype(int), n_u - 1)
     w = np.clip(j - lo, 0.0, 1.0)[:, None]
-    x = (1.0 - w) * x_plan[lo] + w * x_plan[lo + 1]
-    return x, u_plan[np.minimum(np.floor(j + 1e-9).astype(int), n_u - 1)]
+    return (1.0 - w) * x_plan[lo] + w * x_plan[lo + 1], u_plan[lo]
 
 
 # The expected state-to-send time before any solve has been timed, about a warm solve at the

@@ -79,19 +79,21 @@ def plan_refusal(
     """Why this plan must not be kept, or None. `cmd_stamp_s`: the state stamp (vehicle clock)
     of the latest edge command taken; `t_rx_s`: the plan's arrival (vehicle clock)."""
     arrays = (plan.pos_ned_m, plan.vel_ned_mps, plan.acc_ned_mps2)
+    n = len(plan.pos_ned_m)
+    if any(a.shape != (n, 3) for a in arrays):
+        return "plan_malformed"
     if not (math.isfinite(plan.t0_s) and math.isfinite(plan.yaw_rad)):
         return "plan_non_finite"
-    if not all(np.isfinite(a).all() for a in arrays):
+    pva = np.stack(arrays)  # one pass over the numbers below, not one per array
+    if not np.isfinite(pva).all():
         return "plan_non_finite"
-    n = len(plan.pos_ned_m)
-    if n < MIN_POINTS or any(a.shape != (n, 3) for a in arrays):
+    if n < MIN_POINTS or not (math.isfinite(plan.interval_s) and 0.0 < plan.interval_s <= 10.0):
         return "plan_malformed"
-    if not (math.isfinite(plan.interval_s) and 0.0 < plan.interval_s <= 10.0):
-        return "plan_malformed"
+    squares = (pva[1:] ** 2).sum(axis=2).max(axis=1)  # the largest speed^2 and accel^2
     if (
-        np.abs(plan.pos_ned_m).max() > MAX_PLAN_POS_M
-        or np.linalg.norm(plan.vel_ned_mps, axis=1).max() > MAX_PLAN_SPEED_MPS
-        or np.linalg.norm(plan.acc_ned_mps2, axis=1).max() > MAX_PLAN_ACCEL_MPS2
+        np.abs(pva[0]).max() > MAX_PLAN_POS_M
+        or squares[0] > MAX_PLAN_SPEED_MPS**2
+        or squares[1] > MAX_PLAN_ACCEL_MPS2**2
         or abs(plan.yaw_rad) > 2 * math.pi
     ):
         return "plan_out_of_range"

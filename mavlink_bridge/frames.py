@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.rotation import GRAVITY_MPS2, body_z_axis, euler_to_quat, quat_to_euler
+from geometry.rotation import GRAVITY_MPS2, euler_to_quat, quat_to_euler
 
 # NED <-> NWU: the same matrix both ways (it is its own inverse).
 _C = np.array([1.0, -1.0, -1.0])
@@ -101,13 +101,17 @@ def attitude_target_to_model_input(
 def model_input_to_accel_ned(
     u_model: np.ndarray, yaw_ned: float = 0.0, g: float = GRAVITY_MPS2
 ) -> np.ndarray:
-    """The acceleration an input [T, roll_d, pitch_d] gives once the attitude has settled, drag
-    left out: thrust along body up plus gravity, NED (m/s^2). The onboard controller turns it
-    back into the same attitude and thrust (failsafe.hold_controller.attitude_for_accel)."""
-    t_mps2, roll_m, pitch_m = (float(c) for c in u_model)
-    roll_ned, pitch_ned, _ = model_to_ned_euler(roll_m, pitch_m, 0.0)
-    bx, by, bz = body_z_axis(euler_to_quat(roll_ned, pitch_ned, yaw_ned))
-    return np.array([-t_mps2 * bx, -t_mps2 * by, g - t_mps2 * bz])
+    """The acceleration inputs [T, roll_d, pitch_d] (one, or rows of them) give once the
+    attitude has settled, drag left out: thrust along body up plus gravity, NED (m/s^2). The
+    onboard controller turns it back into the same attitude and thrust
+    (failsafe.hold_controller.attitude_for_accel)."""
+    u = np.asarray(u_model, dtype=float)
+    t, roll, pitch = u[..., 0], u[..., 1], -u[..., 2]  # model -> NED Euler (model_to_ned_euler)
+    cy, sy = np.cos(yaw_ned), np.sin(yaw_ned)
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    # Body z (FRD down) in NED for ZYX Euler: the third column of Rz(yaw) Ry(pitch) Rx(roll).
+    bx, by, bz = cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr
+    return np.stack([-t * bx, -t * by, g - t * bz], axis=-1)
 
 
 def model_plan_to_ned(
@@ -116,5 +120,4 @@ def model_plan_to_ned(
     """Plan points in the model frame (states (n, 8), inputs (n, 3)) -> NED positions,
     velocities and input accelerations, each (n, 3)."""
     x_rows = np.asarray(x_rows, dtype=float)
-    acc = np.array([model_input_to_accel_ned(u, yaw_ned) for u in u_rows])
-    return x_rows[:, 0:3] * _C, x_rows[:, 3:6] * _C, acc
+    return x_rows[:, 0:3] * _C, x_rows[:, 3:6] * _C, model_input_to_accel_ned(u_rows, yaw_ned)

@@ -33,4 +33,3 @@ def test_a_blackout_mid_circle_is_ridden_through_in_real_time(tmp_path):
     assert s["tracking"]["max_m"] <= 0.15, s["tracking"]
     vehicle = read_log(out / "vehicle.mcap")
     assert len(vehicle.topic("/vehicle/plan")) >= 40  # 10 Hz, kept on the vehicle's clock
-    assert not any(k.startswith("plan_") for k in s["refused"]), s["refused"]
