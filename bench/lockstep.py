@@ -12,7 +12,11 @@ load falls on both alike: `--lockstep-processes two`, vehicle and edge as two pr
 UDP (the default flies them in one, edgempc.inprocess). `--physics compiled,python` adds the
 truth model stepped in Python. Every cell is flown `--repeats` times; the table shows the
 median factor and the range, and the ratio of the medians to the two-process cell of the same
-rate, compensation and physics. Beside them, where
+rate, compensation and physics. Last, the floor under the targets, timed in the same run: a
+target of F x at R Hz leaves 1e6 / (F R) us for a whole period (edge, vehicle, codec, logs), and
+two parts of it that every period pays whatever else is made faster: the RTI's QP alone (HPIPM
+at N = 20, `bench.micro`'s row) and the MAVLink codec's share (pymavlink: the command and the
+state encoded, the two datagrams decoded). Beside them, where
 a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
 edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
 its next state at the edge), and the tail: the wall time spent beyond the median period.
@@ -24,6 +28,7 @@ import argparse
 import json
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +36,39 @@ import numpy as np
 from edgempc.runs import fly_cell
 from runlog.reader import read_log
 
-# Issue 13: in one process, >= 100x real time at 50 Hz and >= 200x at 20 Hz, N = 20.
+# In one process, >= 100x real time at 50 Hz and >= 200x at 20 Hz, N = 20.
 TARGETS, TARGET_N = {50.0: 100.0, 20.0: 200.0}, 20
 PARTS = ("period_p50_us", "period_mean_us", "edge_p50_us", "uplink_p50_us", "vehicle_p50_us",
          "tail")  # fmt: skip
+
+
+def qp_floor_us(n: int = 1000) -> tuple[float, float]:
+    """(p50, p99) us of the RTI's QP alone at N = 20 on a circle point (bench.micro's row)."""
+    from bench.micro import qp_rows
+
+    buffered, _ = qp_rows(n)
+    return float(np.median(buffered)), float(np.percentile(buffered, 99))
+
+
+def codec_floor_us(n: int = 2000) -> tuple[float, float]:
+    """(p50, p99) us of one period's codec work: the edge's command and the vehicle's state
+    (LOCAL_POSITION_NED + ATTITUDE, one datagram) encoded, both datagrams decoded."""
+    from mavlink_bridge.codec import MavCodec
+    from mavlink_bridge.messages import Attitude, LocalPositionNed, SetAttitudeTarget
+
+    edge, vehicle = MavCodec(255, 190), MavCodec(1, 1)
+    times = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        stamp = 20 * i + 20
+        state = vehicle.encode(LocalPositionNed(stamp, (0.1, 0.2, -1.0), (0.3, 0.0, 0.0)))
+        state += vehicle.encode(Attitude(stamp, 0.01, -0.02, 0.0, (0.0, 0.0, 0.0)))
+        got = edge.decode_datagram(state, t0)
+        cmd = edge.encode(SetAttitudeTarget(stamp, (1.0, 0.0, 0.0, 0.0), 0.5))
+        got += vehicle.decode_datagram(cmd, t0)
+        times[i] = (time.perf_counter_ns() - t0) / 1e3
+        assert len(got) == 3
+    return float(np.median(times)), float(np.percentile(times, 99))
 
 
 def factor(run: Path) -> tuple[float, float, float]:
@@ -164,8 +198,23 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['rate_hz']:g} Hz, compensation {r['compensation']}, {r['physics']} physics: "
             f"median {r['factor_median']:.1f}x, {verdict}"
         )
+    floor = None
+    if any(r["processes"] == "one" for r in rows):
+        floor = {"qp": qp_floor_us(), "codec": codec_floor_us()}
+        qp, codec = floor["qp"][0], floor["codec"][0]
+        for rate, target in sorted(TARGETS.items()):
+            budget = 1e6 / (target * rate)
+            print(
+                f"floor: {target:g}x at {rate:g} Hz leaves {budget:.0f} us per period; the QP "
+                f"alone takes {qp:.0f} us (p50, N = {TARGET_N}) and the codec {codec:.0f} us: "
+                f"{(qp + codec) / budget:.0%} of it before the model, the estimator, the vehicle "
+                "and the logs"
+            )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows}, indent=2))
+        out = {"rows": rows}
+        if floor is not None:
+            out["floor_us"] = {k: {"p50": v[0], "p99": v[1]} for k, v in floor.items()}
+        Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
 
 
