@@ -43,6 +43,7 @@ from edge_controller.handshake import SETTLE_S
 from edge_controller.measurement import Measurement, measurement_of
 from edge_controller.missions import Mission
 from edge_controller.mpc import Mpc
+from edge_controller.schedulers import plan_message
 from edge_controller.step import ControlStep
 from edgempc.run_settings import RunSettings
 from geometry import rotation
@@ -57,6 +58,7 @@ from mavlink_bridge.messages import (
     MavResult,
     Message,
     SetAttitudeTarget,
+    TrajectoryWaypoints,
 )
 from mavlink_bridge.simulated_link import SimulatedLink
 from vehicle_sim import dynamics
@@ -223,7 +225,11 @@ def fly_pure(settings: RunSettings, max_periods: int = 100_000) -> PureFlight:
             return
         if out.decision == "give_up":
             return
-        send(target(out.time_boot_ms, tuple(out.q_ned), out.thrust_norm), t_ns)
+        cmd = target(out.time_boot_ms, tuple(out.q_ned), out.thrust_norm)
+        if out.plan is None:
+            send(cmd, t_ns)
+        else:  # the plan in the command's datagram (StepRunner.run_step)
+            arrived.extend(down.carry([cmd, plan_message(out.plan, ctrl.yaw_ned_rad)], t_ns))
         control.committed(out, ns(t_send_v), t_send_v + d_down_e, edge_codec.last_seq, 0.0)
         commands.append(as_logged(out.command))
 
@@ -270,9 +276,13 @@ def fly_pure(settings: RunSettings, max_periods: int = 100_000) -> PureFlight:
         if answer is None:
             flight.unanswered += 1
             continue
+        riders = [answer]  # the plan of its datagram goes and is lost with it
+        while arrived and isinstance(arrived[0].msg, TrajectoryWaypoints):
+            riders.append(arrived.popleft())
         d_down = link.downlink_delay_s(t_k + d2_s)
         if d_down is not None:
-            heapq.heappush(pending, (t_k + d2_s + d_down, next(order), answer))
+            for inbound in riders:
+                heapq.heappush(pending, (t_k + d2_s + d_down, next(order), inbound))
     flight.truth = records.topics["/vehicle/truth"]
     flight.vehicle_records = dict(records.topics)
     return flight

@@ -85,8 +85,10 @@ def test_the_in_process_lockstep_run_is_the_pure_flight_bit_for_bit(pure, missio
     assert len(truth) > 500 and truth == _records(pure.truth)
     commands = _records(edge.topic("/edge/command"), SEQ)
     assert len(commands) > 200 and commands == _records(pure.commands, SEQ)
-    # Each command applied at the same vehicle time, and the failsafe's path the same.
-    for topic, drop in (("/vehicle/command", SEQ), ("/vehicle/failsafe", set())):
+    # Each command applied at the same vehicle time, each plan kept at the same time, and the
+    # failsafe's path the same.
+    topics = (("/vehicle/command", SEQ), ("/vehicle/plan", set()), ("/vehicle/failsafe", set()))
+    for topic, drop in topics:
         ours = pure.vehicle_records[topic]
         assert len(ours) > 0 and _records(vehicle.topic(topic), drop) == _records(ours, drop)
 
