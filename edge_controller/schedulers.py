@@ -118,14 +118,14 @@ class StepRunner:
         t_send = self.clock()
         if out.plan is None:
             self.ep.send(msg)
+            seq = self.ep.codec.last_seq
         else:  # one datagram: the plan is lost or arrives with its command
             self.ep.send_many((msg, plan_message(out.plan, cfg.yaw_ned_rad)))
+            seq = (self.ep.codec.last_seq - 1) % 256  # the command's: it went first
         self.result.commands_sent += 1
         self.telemetry.flush_states()
         t_apply = send_time_vehicle(t_send) + d_down_s
-        self.control.committed(
-            out, t_send, t_apply, self.ep.codec.last_seq, self._last_step_ns / 1e6
-        )
+        self.control.committed(out, t_send, t_apply, seq, self._last_step_ns / 1e6)
         self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
         self._last_step_ns = self.clock() - t_step_ns
         return None

@@ -228,9 +228,11 @@ def fly_pure(settings: RunSettings, max_periods: int = 100_000) -> PureFlight:
         cmd = target(out.time_boot_ms, tuple(out.q_ned), out.thrust_norm)
         if out.plan is None:
             send(cmd, t_ns)
+            seq = edge_codec.last_seq
         else:  # the plan in the command's datagram (StepRunner.run_step)
             arrived.extend(down.carry([cmd, plan_message(out.plan, ctrl.yaw_ned_rad)], t_ns))
-        control.committed(out, ns(t_send_v), t_send_v + d_down_e, edge_codec.last_seq, 0.0)
+            seq = (edge_codec.last_seq - 1) % 256
+        control.committed(out, ns(t_send_v), t_send_v + d_down_e, seq, 0.0)
         commands.append(as_logged(out.command))
 
     # ---- the flight, one control period at a time ----

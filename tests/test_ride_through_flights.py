@@ -11,6 +11,7 @@ import pytest
 
 from bench.blackout import fly_blackout, settings_for
 from edgempc.inprocess import fly_in_process
+from edgempc.report import summarise
 from failsafe.monitor import FailsafeConfig
 from runlog.reader import read_log
 
@@ -31,6 +32,10 @@ def test_a_short_blackout_costs_no_hold(tmp_path):
     r = fly_blackout(tmp_path / "r", "circle", START_S, 0.3, "cascaded")
     assert r["completed"] and r["max_m"] <= 0.05, r
     assert "HOLD" not in r["modes"] and r["ride_through_s"] > 0.0
+    # The commands that carried a plan are joined to their arrival like the others (by their
+    # own MAVLink seq): none counts as lost but the one answer the blackout swallowed.
+    summary, _ = summarise(tmp_path / "r")
+    assert summary["commands_lost"] <= 1, summary["commands_lost"]
 
 
 def test_a_fast_circle_one_second_blackout(tmp_path):
