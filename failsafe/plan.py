@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from failsafe.commands import MAX_FUTURE_S
 from failsafe.geofence import Geofence
 
 # Limits on what a plan may ask of the vehicle: beyond them it is not a plan this vehicle flies.
@@ -42,15 +41,18 @@ class Plan:
         return self.t0_s + self.interval_s * (len(self.pos_ned_m) - 1)
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at vehicle time t_s; before the plan its start,
-        after its end the last point flown on at its velocity (monitor: briefly)."""
+        """(position, velocity, acceleration) at vehicle time t_s. Outside the plan, its first
+        or last point at that point's velocity: after its end (the monitor flies on for
+        link_timeout_s), and before its start (a plan the edge predicted from further ahead
+        than the vehicle's clock has got, its clock sync running ahead)."""
         n = len(self.pos_ned_m)
         h = self.interval_s
-        if t_s > self.end_s:
-            dt = t_s - self.end_s
-            v_end = self.vel_ned_mps[-1]
-            return self.pos_ned_m[-1] + v_end * dt, v_end.copy(), self.acc_ned_mps2[-1].copy()
-        s = min(max((t_s - self.t0_s) / h, 0.0), n - 1.0)
+        k_out = -1 if t_s > self.end_s else 0 if t_s < self.t0_s else None
+        if k_out is not None:
+            dt = t_s - (self.end_s if k_out else self.t0_s)
+            v = self.vel_ned_mps[k_out]
+            return self.pos_ned_m[k_out] + v * dt, v.copy(), self.acc_ned_mps2[k_out].copy()
+        s = min((t_s - self.t0_s) / h, n - 1.0)
         k = min(int(s), n - 2)
         u = s - k
         p0, p1 = self.pos_ned_m[k], self.pos_ned_m[k + 1]
@@ -102,7 +104,9 @@ def plan_refusal(
         return "plan_older_than_command"
     if t_rx_s - plan.t0_s > max_age_s:
         return "plan_stale"
-    if plan.t0_s - t_rx_s > max_age_s + MAX_FUTURE_S:
+    # Its start is a prediction time (the edge's clock sync may run ahead of ours): ahead of
+    # us is fine, but not further than the plan lasts (then it says nothing about now).
+    if plan.t0_s - t_rx_s > plan.end_s - plan.t0_s:
         return "plan_future_stamp"
     if not fence.well_inside(plan.pos_ned_m - home_ned, tol_m=0.0).all():
         return "plan_leaves_fence"

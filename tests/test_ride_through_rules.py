@@ -184,7 +184,10 @@ def test_one_nan_anywhere_refuses_the_plan():
 
 def test_a_late_plan_is_stale():
     assert refusal(plan(), t_rx_s=10.0 + CFG.max_command_age_s + 0.01) == "plan_stale"
-    assert refusal(plan(), t_rx_s=10.0 - CFG.max_command_age_s - 0.1) == "plan_future_stamp"
+    # Ahead of the vehicle's clock is a prediction from further on: kept, unless it begins
+    # further ahead than it lasts.
+    assert refusal(plan(), t_rx_s=10.0 - 1.9) is None
+    assert refusal(plan(), t_rx_s=10.0 - 2.1) == "plan_future_stamp"
 
 
 def test_the_plan_between_its_points_is_the_hermite_curve_and_flown_on_after_its_end():
@@ -200,3 +203,6 @@ def test_the_plan_between_its_points_is_the_hermite_curve_and_flown_on_after_its
     pos, vel, _ = p.sample(2.1)  # past the end: on at the last velocity
     np.testing.assert_allclose(pos, cub[-1] + 0.1 * dcub[-1], atol=1e-12)
     np.testing.assert_allclose(vel, dcub[-1])
+    pos, vel, _ = p.sample(-0.2)  # before the start: towards it at the first velocity
+    np.testing.assert_allclose(pos, cub[0] - 0.2 * dcub[0], atol=1e-12)
+    np.testing.assert_allclose(vel, dcub[0])
