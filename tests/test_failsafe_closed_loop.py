@@ -127,9 +127,11 @@ def test_a_blackout_longer_than_the_hold_mid_trajectory_lands_and_disarms(tmp_pa
     t0 = t0_of(e)
     t_take = check_hold_engagement(s, v, t0 + 6.0, t0 + 6.5)
     t_hold = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "HOLD")
-    # The edge's plan, flown to its end (plan_length_s from its last command, then its end
-    # for link_timeout_s), then HOLD for hold_timeout_s.
-    assert t_hold - t_take == pytest.approx(FS.plan_length_s, abs=0.1)
+    # The edge's last plan flown to its end, that end for link_timeout_s (within a physics
+    # step), then HOLD for hold_timeout_s.
+    last_plan = [p for p in v.topic("/vehicle/plan") if p["t_vehicle_s"] < t_take][-1]
+    assert last_plan["end_s"] - last_plan["t0_s"] == pytest.approx(FS.plan_length_s)
+    assert 0.0 <= t_hold - (last_plan["end_s"] + FS.link_timeout_s) <= DT + 1e-6
     t_land = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["to"] == "LAND")
     assert t_land - t_hold == pytest.approx(HOLD_S, abs=0.01)
     assert altitude_excursion(v, t_take, t_land) <= 0.3
