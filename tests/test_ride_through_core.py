@@ -10,8 +10,15 @@ import pytest
 
 from failsafe.monitor import FailsafeConfig, Mode
 from mavlink_bridge import messages as mm
-from mavlink_bridge.messages import CommandLong, Inbound, SetAttitudeTarget, TrajectoryWaypoints
-from vehicle_sim import dynamics
+from mavlink_bridge.messages import (
+    CommandLong,
+    Heartbeat,
+    Inbound,
+    SetAttitudeTarget,
+    StatusText,
+    TrajectoryWaypoints,
+)
+from vehicle_sim import dynamics, px4
 from vehicle_sim.core import VehicleCore
 from vehicle_sim.settings import VehicleConfig
 
@@ -76,8 +83,13 @@ def test_the_edges_plan_is_kept_and_flown_when_its_commands_stop():
     send(core, core.cfg.params.hover_thrust, hover_plan(core, vel=(0.5, 0.0, 0.0)))
     x0 = core.state[dynamics.PX]
     while core.fs.mode is not Mode.RIDE_THROUGH:
-        core.step()
+        out = core.step()
     t_rt = core.t_sim_s
+    # Shown at once, PX4-style: AUTO.MISSION (flying a stored path), critical; and said.
+    (hb,) = [m for m in out.messages if isinstance(m, Heartbeat)]
+    assert hb.custom_mode == px4.AUTO_MISSION and hb.system_status == mm.MAV_STATE_CRITICAL
+    texts = [m.text for m in out.messages if isinstance(m, StatusText)]
+    assert texts == ["EDGE->RIDE_THROUGH: no valid edge command for 0.25"]
     while core.t_sim_s < t_rt + 1.5:
         core.step()
         assert core.fs.mode is Mode.RIDE_THROUGH
