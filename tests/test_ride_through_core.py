@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from failsafe.monitor import FailsafeConfig, Mode
+from geometry import rotation
 from mavlink_bridge import messages as mm
 from mavlink_bridge.messages import (
     CommandLong,
@@ -160,3 +161,32 @@ def test_the_hand_back_from_ride_through_is_bumpless(controller):
     blend = np.abs(np.diff(thrusts[k:]))
     assert abs(thrusts[k] - target) > 0.05  # there was a step to avoid
     assert blend.max() <= abs(target - hover) * core.dt_s / core.fs_cfg.handback_s + 0.002
+
+
+def test_the_light_mpc_holds_a_point_a_metre_away_solving_at_its_rate():
+    fs = FailsafeConfig(ride_through_max_s=0.0)  # HOLD at once: the light MPC's hold alone
+    log = RecordingLog()
+    core = VehicleCore(VehicleConfig(onboard_controller="light_mpc"), fs, log_sink=log)
+    core.step([(0.0, inbound(ARM))])
+    core.state[dynamics.PZ] = -1.0
+    core.landed = False
+    for _ in range(100):
+        if core.step_index % 8 == 0:
+            send(core, core.cfg.params.hover_thrust, signed=False)
+        core.step()
+    while core.fs.mode is not Mode.HOLD:
+        core.step()
+    goal = core.modes.hold_pos_ned + np.array([1.0, -0.5, -0.3])
+    core.modes.hold_pos_ned = goal.copy()
+    mpc = core.onboard_mpc
+    solves0, t0 = mpc.solves, core.t_sim_s
+    worst_tilt = 0.0
+    while core.t_sim_s < t0 + 6.0:
+        core.step()
+        roll, pitch, _ = rotation.quat_to_euler(core.state[dynamics.QUAT])
+        worst_tilt = max(worst_tilt, abs(roll), abs(pitch))
+    np.testing.assert_allclose(core.state[dynamics.POS], goal, atol=0.05)
+    assert np.linalg.norm(core.state[dynamics.VEL]) < 0.05
+    assert worst_tilt <= core.cfg.hold.max_tilt_rad + 0.02
+    assert mpc.solves - solves0 == pytest.approx(6.0 * mpc.params.rate_hz, abs=1)
+    assert mpc.failures == 0
