@@ -26,8 +26,10 @@ from edge_controller.handshake import EdgeError, Handshake
 from edge_controller.measurement import VehicleInbox
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
+from edge_controller.mpc_problem import MpcSettings
 from edge_controller.schedulers import Flight, LockstepScheduler, RealtimeScheduler, StepRunner
 from edge_controller.settings import ControllerConfig
+from edge_controller.state_scheduler import StateScheduler
 from edge_controller.step import ControlStep
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import MavEndpoint
@@ -45,8 +47,18 @@ class EdgeResult:
     commands_sent: int = 0
     stale_skips: int = 0  # periods with no fresh state: nothing sent, the vehicle holds
     overruns: int = 0  # periods that started late by more than one period
+    fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
+    schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None
+
+
+def build_control(cfg: ControllerConfig, mpc_settings: MpcSettings) -> ControlStep:
+    """The control step of these settings: its MPC and its estimator, with the disturbance
+    states when the settings fly offset-free."""
+    mpc = Mpc(cfg.model, mpc_settings, cfg.offset_free)
+    disturbance = cfg.disturbance if cfg.offset_free else None
+    return ControlStep(cfg, mpc, DelayedStateEstimator(cfg.model, cfg.estimator, disturbance))
 
 
 class EdgeNode:
@@ -78,10 +90,9 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=None)
         elif mpc_settings.deadline_s is None:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
-        self.mpc = Mpc(cfg.model, mpc_settings)
+        self.control = build_control(cfg, mpc_settings)
+        self.mpc, self.estimator = self.control.mpc, self.control.estimator
         self.sync = ClockSync()
-        self.estimator = DelayedStateEstimator(cfg.model, cfg.estimator)
-        self.control = ControlStep(cfg, self.mpc, self.estimator)
         self.telemetry = Telemetry(self.log, bus, bus_metadata)
         self.inbox = VehicleInbox(
             endpoint, cfg.target_system, self.sync, self.telemetry, self.control.observe,
@@ -137,6 +148,7 @@ class EdgeNode:
                 "/edge/result",
                 dataclasses.asdict(self.result)
                 | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
+                | {"mpc_prepared_used": self.mpc.prepared_used}
                 | self._link_counters(),
                 publish_time_ns=self.clock(),
             )
@@ -147,6 +159,9 @@ class EdgeNode:
         self.mpc.warmup()
         self.progress("edge: waiting for the vehicle's HEARTBEAT")
         self.handshake.connect()
+        state_schedule = self.cfg.schedule == "state" and self.lockstep_delays_s is None
+        if state_schedule:
+            self.handshake.request_state_stream(self.cfg.rate_hz)
         self.handshake.arm_and_offboard()
         self.progress("edge: armed; taking off")
         # Take-off from the latest full state: the mission's start and its t0.
@@ -169,10 +184,15 @@ class EdgeNode:
         }
         self.telemetry.record("/edge/mission", self.telemetry.start_event, self.clock())
         self.runner.flight = Flight(mission, t0)
+        # Lockstep steps on each state the vehicle sends whatever the schedule: the vehicle sends
+        # one per period and waits for its answer, so no state waits for a tick there.
         if self.lockstep_delays_s is not None:
+            self.result.schedule = "state"
             scheduler = LockstepScheduler(self.runner, self.lockstep_delays_s, self._stop)
         else:
-            scheduler = RealtimeScheduler(self.runner, self.handshake, self.sync, self._stop)
+            kind = StateScheduler if state_schedule else RealtimeScheduler
+            self.result.schedule = self.cfg.schedule
+            scheduler = kind(self.runner, self.handshake, self.sync, self._stop)
         landed = scheduler.run()
         if self._stop.is_set():
             self.result.reason = "stopped by signal"

@@ -27,6 +27,7 @@ import numpy as np
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
 from edgempc import latency
+from edgempc.hover_report import hover_thrust_lines, hover_thrust_series, hover_thrust_summary
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
 from mavlink_bridge import frames
@@ -249,6 +250,9 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "reason": reason,
         "commands": len(commands),
         "stale_skips": int(result.get("stale_skips", 0)),
+        # When the edge stepped (a log from before schedules were chosen: on its tick).
+        "schedule": result.get("schedule", "tick"),
+        "fallback_steps": int(result.get("fallback_steps", 0)),
         "failsafe": failsafe,
         "estimator": estimator_summary(vehicle, edge, ctrl, series),
         "lockstep": edge.metadata.get("run", {}).get("lockstep", "false") == "true",
@@ -282,6 +286,8 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)
     series["latency"] = lat
+    series["hover_thrust"] = hover = hover_thrust_series(vehicle, edge)
+    summary["hover_thrust"] = hover_thrust_summary(hover)  # None: no disturbance model
     return summary, series
 
 
@@ -332,6 +338,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         "",
         f"Mission **{summary['mission']}**, N = {summary['horizon']} "
         f"(looks {summary['horizon_time_s']:.2f} s ahead), {summary['rate_hz']:g} Hz, "
+        f"{summary['schedule']} schedule ({summary['fallback_steps']} fallback steps), "
         f"solver {summary['solver']}; completed: **{summary['completed']}** ({summary['reason']}).",
         "",
         "| tracking (trajectory phase) | value |",
@@ -368,6 +375,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
+    lines += hover_thrust_lines(summary["hover_thrust"])
     fs = summary["failsafe"]
     if fs["transitions"]:
         rode = fs.get("ride_through_s", 0.0)

@@ -73,11 +73,22 @@ def _axis_model(dt: float, tau: float) -> tuple[np.ndarray, np.ndarray]:
     return e[:3, :3], e[:3, 3]
 
 
+def _bounds(hold: HoldParams, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Box limits on the inputs over the horizon: horizontal within the tilt limit (per axis,
+    so that both at once fit), vertical within the thrust limits at the hover thrust."""
+    g = hold.gravity_mps2
+    xy = g * math.tan(hold.max_tilt_rad) / math.sqrt(2.0)
+    t_max = hold.max_thrust_norm / hold.hover_thrust * g
+    t_min = hold.min_thrust_norm / hold.hover_thrust * g
+    lo, hi = np.array([-xy, -xy, g - t_max]), np.array([xy, xy, g - t_min])
+    return np.repeat(lo, n), np.repeat(hi, n)
+
+
 class LightMpc:
     """The onboard light MPC with its memory (the input held, when the next solve is due)."""
 
-    def __init__(self, params: LightMpcParams, hold: HoldParams) -> None:
-        self.params, self.hold = params, hold
+    def __init__(self, params: LightMpcParams) -> None:
+        self.params = params
         n, dt = params.horizon, 1.0 / params.rate_hz
         self.dt_s = dt
         a, b = _axis_model(dt, params.tau_s)
@@ -114,12 +125,6 @@ class LightMpc:
                 "error_on_fail": False,
             },
         )
-        g = hold.gravity_mps2
-        xy = g * math.tan(hold.max_tilt_rad) / math.sqrt(2.0)  # per axis: both at once fit
-        t_max = hold.max_thrust_norm / hold.hover_thrust * g
-        t_min = hold.min_thrust_norm / hold.hover_thrust * g
-        lo, hi = np.array([-xy, -xy, g - t_max]), np.array([xy, xy, g - t_min])
-        self._lbx, self._ubx = np.repeat(lo, n), np.repeat(hi, n)
         self.u_held = np.zeros(3)  # the acceleration command in force (NED, m/s^2)
         self._next_s: float | None = None  # vehicle time the next solve is due
         self.solves = 0
@@ -138,13 +143,15 @@ class LightMpc:
         accel_now_ned: np.ndarray,
         yaw_rad: float,
         reference: Reference,
+        hold: HoldParams,
     ) -> tuple[np.ndarray, float]:
         """(q_cmd, thrust_norm) at vehicle time t_s: a solve when one is due, else the held
-        input. `accel_now_ned`: the acceleration the vehicle produces now, gravity left out."""
+        input. `accel_now_ned`: the acceleration the vehicle produces now, gravity left out;
+        `hold`: the cascade's limits and the hover thrust the vehicle believes in now."""
         if self._next_s is None or t_s >= self._next_s - 1e-9:
             self._next_s = t_s + self.dt_s
-            self.u_held = self._solve(t_s, p_ned, v_ned, accel_now_ned, reference)
-        return attitude_for_accel(self.u_held, yaw_rad, self.hold)
+            self.u_held = self._solve(t_s, p_ned, v_ned, accel_now_ned, reference, hold)
+        return attitude_for_accel(self.u_held, yaw_rad, hold)
 
     def _solve(
         self,
@@ -153,9 +160,11 @@ class LightMpc:
         v_ned: np.ndarray,
         accel_now_ned: np.ndarray,
         reference: Reference,
+        hold: HoldParams,
     ) -> np.ndarray:
         pr = self.params
         n = pr.horizon
+        lbx, ubx = _bounds(hold, n)
         refs = [reference(t_s + k * self.dt_s) for k in range(n + 1)]
         g = np.zeros(3 * n)
         for ax in range(3):
@@ -168,7 +177,7 @@ class LightMpc:
             g[ax * n : (ax + 1) * n] = gx
         self.solves += 1
         try:
-            sol = self._solver(h=self._h_dm, g=g, lbx=self._lbx, ubx=self._ubx)
+            sol = self._solver(h=self._h_dm, g=g, lbx=lbx, ubx=ubx)
             u = np.asarray(sol["x"]).ravel()
         except RuntimeError:
             u = np.full(3 * n, np.nan)
@@ -179,7 +188,7 @@ class LightMpc:
                 np.concatenate(
                     [np.linalg.solve(self._h_axis, -g[ax * n : (ax + 1) * n]) for ax in range(3)]
                 ),
-                self._lbx,
-                self._ubx,
+                lbx,
+                ubx,
             )
         return np.array([u[0], u[n], u[2 * n]])

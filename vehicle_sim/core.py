@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from failsafe.hold_controller import HOVER_EST_EVERY, HoldParams, hover_estimate_step
 from failsafe.light_mpc import LightMpc
 from failsafe.monitor import FailsafeConfig, FailsafeState, Inputs, Mode, Transition, evaluate
 from failsafe.plan import Plan
@@ -108,6 +109,10 @@ class VehicleCore(InboundHandlers):
         self.noise = SensorNoise(cfg.noise, noise_rng)
         self.state = dynamics.make_state()
         self.landed = True
+        # The vehicle's belief of its hover thrust (what its hold flies with), learnt in flight.
+        self.hover_belief = cfg.hold.hover_thrust
+        self._hold = cfg.hold
+        self._hover_sample: tuple[int, float, float] | None = None  # (k, v_down, thrust)
         self.armed = False
         self.fs = FailsafeState()
         self.counters = telemetry.VehicleCounters()
@@ -124,7 +129,7 @@ class VehicleCore(InboundHandlers):
         # The edge's latest valid plan (failsafe/plan.py): what RIDE_THROUGH flies.
         self.plan: Plan | None = None
         self.onboard_mpc = (
-            LightMpc(cfg.light_mpc, cfg.hold) if cfg.onboard_controller == "light_mpc" else None
+            LightMpc(cfg.light_mpc) if cfg.onboard_controller == "light_mpc" else None
         )
         # The last valid setpoint from any command sender, flown or not: (q, thrust, t_rx_s).
         # DO_SET_MODE OFFBOARD needs a fresh one (PX4: setpoints must stream before offboard).
@@ -189,7 +194,7 @@ class VehicleCore(InboundHandlers):
         if wind is None:
             wind = self.wind.step(self.dt_s)
         cmd = dynamics.AttitudeCmd(self.applied_q, self.applied_thrust)
-        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind)
+        new_state, landed = dynamics.step(self.state, cmd, self.p, self.dt_s, wind, self.t_sim_s)
         if np.all(np.isfinite(new_state)):
             self.state, self.landed = new_state, landed
         else:  # never expected (inputs are validated); a NaN must not enter the truth state
@@ -198,6 +203,34 @@ class VehicleCore(InboundHandlers):
     def end_step(self) -> None:
         self.step_index += 1
         self.counters.steps += 1
+        if self.step_index % HOVER_EST_EVERY == 0:
+            self.sample_hover(self.step_index, self.state, self.landed)
+
+    @property
+    def hold_params(self) -> HoldParams:
+        """The hold controller's parameters with the vehicle's own hover-thrust estimate."""
+        if self._hold.hover_thrust != self.hover_belief:
+            self._hold = dataclasses.replace(self.cfg.hold, hover_thrust=self.hover_belief)
+        return self._hold
+
+    def sample_hover(self, k: int, state: np.ndarray, landed: bool) -> None:
+        """The hover-thrust estimate's sample at tick k (every HOVER_EST_EVERY ticks, whichever
+        runner integrated them): the window since the previous one."""
+        s = state
+        v_down, thrust = float(s[dynamics.VZ]), float(s[dynamics.THRUST])
+        prev, self._hover_sample = self._hover_sample, (k, v_down, thrust)
+        if landed or prev is None or prev[0] != k - HOVER_EST_EVERY:
+            return
+        dt = HOVER_EST_EVERY * self.dt_s
+        w, x, y, z = (float(v) for v in s[dynamics.QUAT])
+        self.hover_belief = hover_estimate_step(
+            self.hover_belief,
+            0.5 * (thrust + prev[2]),
+            w * w - x * x - y * y + z * z,
+            -(v_down - prev[1]) / dt,
+            dt,
+            self.cfg.hold,
+        )
 
     def stand(self, state: np.ndarray, k: int) -> None:
         """The state after tick k as integrated elsewhere (lockstep's compiled period, which
@@ -264,7 +297,11 @@ class VehicleCore(InboundHandlers):
     # ---- records ---------------------------------------------------------------------------
     def truth_snapshot(self) -> telemetry.TruthSnapshot:
         """What a truth record holds, taken now (it may be logged later)."""
-        return self.t_sim_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value
+        t_s = self.t_sim_s
+        return (
+            t_s, self.state, self.applied_thrust, self.landed, self.fs.mode.value,
+            self.p.hover_thrust_at(t_s), self.hover_belief,
+        )  # fmt: skip
 
     def log_truth(self, snapshot: telemetry.TruthSnapshot) -> None:
         for topic, payload, t_ns, schema in telemetry.truth_records(snapshot):
@@ -322,7 +359,7 @@ class VehicleCore(InboundHandlers):
             self.state[dynamics.VEL],
             self.cmd_q,
             self.cmd_thrust,
-            self.cfg.hold.hover_thrust,
+            self.hover_belief,
             self.fs_cfg.fence_lookahead_s,
         )
 

@@ -78,13 +78,13 @@ def _yaw(v: ModeHost) -> float:
 
 def _hold(v: ModeHost, target_ned: np.ndarray) -> Cmd:
     s = v.state
-    q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), target_ned, v.cfg.hold)
+    q, thr = hold_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), target_ned, v.hold_params)
     return tuple(q), float(thr)
 
 
 def _land(v: ModeHost) -> Cmd:
     s, xy = v.state, v.modes.hold_pos_ned[:2]
-    q, thr = land_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), xy, v.cfg.hold)
+    q, thr = land_command(s[dynamics.POS], s[dynamics.VEL], _yaw(v), xy, v.hold_params)
     return tuple(q), float(thr)
 
 
@@ -149,7 +149,7 @@ def command_for_mode(v: ModeHost) -> Cmd:
 
 def accel_now_ned(v: ModeHost) -> np.ndarray:
     """The acceleration the rotors give now (thrust along body up, plus gravity), NED."""
-    s, h = v.state, v.cfg.hold
+    s, h = v.state, v.hold_params
     bx, by, bz = rotation.body_z_axis(s[dynamics.QUAT])
     t = float(s[dynamics.THRUST]) / h.hover_thrust * h.gravity_mps2
     return np.array([-t * bx, -t * by, h.gravity_mps2 - t * bz])
@@ -158,8 +158,9 @@ def accel_now_ned(v: ModeHost) -> np.ndarray:
 def _onboard_mpc(v: ModeHost, yaw: float, reference) -> Cmd:
     s = v.state
     q, thr = v.onboard_mpc.command(
-        v.t_sim_s, s[dynamics.POS], s[dynamics.VEL], accel_now_ned(v), yaw, reference
-    )
+        v.t_sim_s, s[dynamics.POS], s[dynamics.VEL], accel_now_ned(v), yaw, reference,
+        v.hold_params,
+    )  # fmt: skip
     return tuple(q), float(thr)
 
 
@@ -179,7 +180,7 @@ def ride_through(v: ModeHost, plan: Plan) -> Cmd:
     s = v.state
     p_ref, v_ref, a_ff = plan.sample(v.t_sim_s)
     q, thr = track_command(
-        s[dynamics.POS], s[dynamics.VEL], plan.yaw_rad, p_ref, v_ref, a_ff, v.cfg.hold
+        s[dynamics.POS], s[dynamics.VEL], plan.yaw_rad, p_ref, v_ref, a_ff, v.hold_params
     )
     return tuple(q), float(thr)
 

@@ -11,6 +11,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
 
@@ -36,6 +37,11 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
   vehicle.toml: |
     # The simulated vehicle (vehicle_sim). Units are in the key names; see vehicle_sim/settings.py,
     # vehicle_sim/params.py and failsafe/hold_controller.py for what every key means.
@@ -59,15 +65,17 @@ data:
     onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
@@ -172,15 +180,17 @@ data:
     onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
@@ -200,6 +210,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 1
@@ -226,6 +237,11 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
   vehicle-2.toml: |
     # The simulated vehicle (vehicle_sim). Units are in the key names; see vehicle_sim/settings.py,
     # vehicle_sim/params.py and failsafe/hold_controller.py for what every key means.
@@ -249,15 +265,17 @@ data:
     onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [params]
-    physics_rate_hz = 400.0
+    physics_rate_hz = 1200.0     # a whole multiple of the control rate (lockstep)
     hover_thrust = 0.5           # normalised thrust that hovers (the edge assumes the same)
     tau_att_s = 0.114            # fitted first-order roll/pitch response: K = 1, tau = 0.12 s
     tau_rate_s = 0.023
     tau_thrust_s = 0.03
     drag_per_s = [0.10, 0.10, 0.20]
+    attitude_gain = 1.0          # tilt reached per radian commanded
+    hover_thrust_drift_per_s = 0.0   # battery sag: 0.001 = hover thrust +10 % over 100 s
 
     [hold]                        # onboard failsafe hold/land controller
-    hover_thrust = 0.5
+    hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
     [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
@@ -277,6 +295,7 @@ data:
     # The edge NMPC (edge_controller). See edge_controller/settings.py, model.py and mpc_problem.py.
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
+    schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 2
@@ -303,3 +322,8 @@ data:
     pos_std_m = 0.02             # measurement noise assumed (the simulator's --sensor-noise on)
     vel_std_mps = 0.05
     att_std_rad = 0.01
+
+    [disturbance]                # offset-free tracking (edge_controller/disturbance.py)
+    enabled = true               # false (or --disturbance-model off): the paper's formulation
+    scale_psd = 2e-3             # thrust-scale random walk, 1/s
+    force_psd = 0.05             # horizontal force random walk, m^2/s^5
