@@ -64,7 +64,8 @@ def send(core, thrust, plan=None, signed=True):
 
 
 def hover_plan(core, vel=(0.0, 0.0, 0.0), t0_s=None, **kw) -> TrajectoryWaypoints:
-    t0 = core.t_sim_s if t0_s is None else t0_s
+    # Where the command of this step acts: at its state's stamp (milliseconds) at the earliest.
+    t0 = round(core.t_sim_s * 1000) / 1000 if t0_s is None else t0_s
     p0 = core.state[dynamics.POS]
     pos = tuple(tuple(p0 + np.array(vel) * 0.5 * k) for k in range(5))
     base = {
