@@ -27,7 +27,12 @@ from edge_controller.settings import ControllerConfig
 from edge_controller.step import ControlStep, plan_switch
 from edge_controller.telemetry import Telemetry
 from mavlink_bridge.endpoint import LOCKSTEP_SPIN_S, MavEndpoint
-from mavlink_bridge.messages import PX4_MAIN_MODE_OFFBOARD, SetAttitudeTarget, px4_main_mode
+from mavlink_bridge.messages import (
+    PX4_MAIN_MODE_OFFBOARD,
+    SetAttitudeTarget,
+    TrajectoryWaypoints,
+    px4_main_mode,
+)
 
 # Telemetry silent this long (CLOCK_MONOTONIC, ns) is said on stderr: far beyond a lossy link's
 # gaps at 50 Hz, short of any vehicle_lost_s.
@@ -40,6 +45,24 @@ class Flight:
 
     mission: Mission
     t0_vehicle_s: float
+
+
+def plan_message(
+    plan: tuple[float, np.ndarray, np.ndarray, np.ndarray], yaw_ned_rad: float
+) -> TrajectoryWaypoints:
+    """A step's plan (StepOutcome.plan) as the message that carries it."""
+    t0_vehicle_s, pos, vel, acc = plan
+
+    def rows(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+        return tuple(map(tuple, a.tolist()))
+
+    return TrajectoryWaypoints(
+        time_usec=max(0, int(round(t0_vehicle_s * 1e6))),
+        pos_ned_m=rows(pos),
+        vel_ned_mps=rows(vel),
+        acc_ned_mps2=rows(acc),
+        yaw_rad=(float(yaw_ned_rad),) * len(pos),
+    )
 
 
 class StepRunner:
@@ -100,13 +123,16 @@ class StepRunner:
         # Stamped before the send call: once the datagram is out this thread may wait for
         # the GIL, and the vehicle's kernel stamp would then precede ours.
         t_send = self.clock()
-        self.ep.send(msg)
+        if out.plan is None:
+            self.ep.send(msg)
+            seq = self.ep.codec.last_seq
+        else:  # one datagram: the plan is lost or arrives with its command
+            self.ep.send_many((msg, plan_message(out.plan, cfg.yaw_ned_rad)))
+            seq = (self.ep.codec.last_seq - 1) % 256  # the command's: it went first
         self.result.commands_sent += 1
         self.telemetry.flush_states()
         t_apply = send_time_vehicle(t_send) + d_down_s
-        self.control.committed(
-            out, t_send, t_apply, self.ep.codec.last_seq, self._last_step_ns / 1e6
-        )
+        self.control.committed(out, t_send, t_apply, seq, self._last_step_ns / 1e6)
         self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
         self._last_step_ns = self.clock() - t_step_ns
         return None

@@ -46,6 +46,11 @@ class ControllerConfig:
     # State schedule: a state this late after it was due (one period after the last one, plus
     # the usual d1) is given up for this step: the step runs on the estimator's prediction.
     fallback_margin_s: float = 0.005
+    # The MPC's plan sent beside the commands (TRAJECTORY_REPRESENTATION_WAYPOINTS, five points
+    # over plan_length_s), which the vehicle flies through a blackout; 0 Hz = none. The length
+    # must be the vehicle's failsafe plan_length_s (the message carries no per-point times).
+    plan_rate_hz: float = 10.0
+    plan_length_s: float = 2.0
     model: ModelParams = field(default_factory=ModelParams)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcSettings = field(default_factory=MpcSettings)
@@ -74,3 +79,5 @@ class ControllerConfig:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {list(SCHEDULES)}, got {self.schedule!r}")
         check_range("fallback_margin_s", self.fallback_margin_s, 0.0005, 1.0, "s")
+        check_range("plan_rate_hz", self.plan_rate_hz, 0.0, self.rate_hz, "Hz")
+        check_range("plan_length_s", self.plan_length_s, 0.1, 10.0, "s")

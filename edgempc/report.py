@@ -183,7 +183,8 @@ def estimator_summary(vehicle: RunLog, edge: RunLog, ctrl: dict, series: dict) -
 
 
 def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
-    """Every transition with its cause, and the time spent in HOLD (vehicle clock)."""
+    """Every transition with its cause, and the time spent in RIDE_THROUGH and in HOLD
+    (vehicle clock)."""
     events = vehicle.topic("/vehicle/failsafe")
     transitions = [
         {"t_s": m["t_vehicle_s"], "from": m["from"], "to": m["to"], "cause": m.get("cause", "")}
@@ -191,12 +192,16 @@ def failsafe_summary(vehicle: RunLog) -> dict[str, Any]:
     ]
     truth = vehicle.topic("/vehicle/truth")
     t_end = truth[-1]["t_vehicle_s"] if truth else 0.0
-    hold_s = 0.0
+    time_in = {"HOLD": 0.0, "RIDE_THROUGH": 0.0}
     for i, tr in enumerate(transitions):
-        if tr["to"] == "HOLD":
+        if tr["to"] in time_in:
             t_out = transitions[i + 1]["t_s"] if i + 1 < len(transitions) else t_end
-            hold_s += max(0.0, t_out - tr["t_s"])
-    return {"transitions": transitions, "hold_s": hold_s}
+            time_in[tr["to"]] += max(0.0, t_out - tr["t_s"])
+    return {
+        "transitions": transitions,
+        "hold_s": time_in["HOLD"],
+        "ride_through_s": time_in["RIDE_THROUGH"],
+    }
 
 
 def flight_verdict(result: dict[str, Any], failsafe: dict[str, Any]) -> tuple[bool, str]:

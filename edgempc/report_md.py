@@ -67,7 +67,12 @@ def lines(
     lines += report_parts.markdown(summary)
     fs = summary.get("failsafe", {"transitions": []})
     if fs["transitions"]:
-        lines += [f"Failsafe transitions (HOLD for {fs['hold_s']:.2f} s in all):", ""]
+        rode = fs.get("ride_through_s", 0.0)
+        lines += [
+            f"Failsafe transitions (RIDE_THROUGH for {rode:.2f} s, HOLD for "
+            f"{fs['hold_s']:.2f} s in all):",
+            "",
+        ]
         lines += [
             f"- {t['t_s']:.3f} s {t['from']} -> {t['to']}: {t['cause']}" for t in fs["transitions"]
         ]

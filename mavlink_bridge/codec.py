@@ -12,6 +12,7 @@ from collections.abc import Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.codec_trajectory import trajectory_decode, trajectory_encode
 from mavlink_bridge.messages import (
     Attitude,
     AttitudeTarget,
@@ -46,6 +47,7 @@ from mavlink_bridge.messages import (
     StatusText,
     SysStatus,
     Timesync,
+    TrajectoryWaypoints,
     Unhandled,
 )
 from mavlink_bridge.signing import SigningKey, initial_timestamp, signature_valid
@@ -246,6 +248,8 @@ class MavCodec:
                     _param_id(msg.param_id), float(msg.value), msg.param_type, msg.param_count,
                     msg.param_index,
                 )  # fmt: skip
+            case TrajectoryWaypoints():
+                return trajectory_encode(m, msg)
         raise TypeError(f"cannot encode {type(msg).__name__}")
 
     # ---- decoding -------------------------------------------------------------------------
@@ -488,4 +492,6 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
             return ParamValue(
                 _text(m.param_id), m.param_value, m.param_type, m.param_count, m.param_index
             )
+        case "TRAJECTORY_REPRESENTATION_WAYPOINTS":
+            return trajectory_decode(m)
     return Unhandled(m.get_type())

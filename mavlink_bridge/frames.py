@@ -96,3 +96,28 @@ def attitude_target_to_model_input(
     roll_ned, pitch_ned, _ = quat_to_euler(q_ned)
     roll_m, pitch_m, _ = ned_to_model_euler(roll_ned, pitch_ned, 0.0)
     return np.array([thrust_norm_to_accel(thrust_norm, hover_thrust, g), roll_m, pitch_m])
+
+
+def model_input_to_accel_ned(
+    u_model: np.ndarray, yaw_ned: float = 0.0, g: float = GRAVITY_MPS2
+) -> np.ndarray:
+    """The acceleration inputs [T, roll_d, pitch_d] (one, or rows of them) give once the
+    attitude has settled, drag left out: thrust along body up plus gravity, NED (m/s^2). The
+    onboard controller turns it back into the same attitude and thrust
+    (failsafe.hold_controller.attitude_for_accel)."""
+    u = np.asarray(u_model, dtype=float)
+    t, roll, pitch = u[..., 0], u[..., 1], -u[..., 2]  # model -> NED Euler (model_to_ned_euler)
+    cy, sy = np.cos(yaw_ned), np.sin(yaw_ned)
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    # Body z (FRD down) in NED for ZYX Euler: the third column of Rz(yaw) Ry(pitch) Rx(roll).
+    bx, by, bz = cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr
+    return np.stack([-t * bx, -t * by, g - t * bz], axis=-1)
+
+
+def model_plan_to_ned(
+    x_rows: np.ndarray, u_rows: np.ndarray, yaw_ned: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plan points in the model frame (states (n, 8), inputs (n, 3)) -> NED positions,
+    velocities and input accelerations, each (n, 3)."""
+    x_rows = np.asarray(x_rows, dtype=float)
+    return x_rows[:, 0:3] * _C, x_rows[:, 3:6] * _C, model_input_to_accel_ned(u_rows, yaw_ned)

@@ -74,12 +74,14 @@ class Requested(StrEnum):
 
 
 # The failsafe's modes as PX4 modes: the edge flying is offboard, the failsafe hold is a loiter,
+# its ride-through on the edge's plan is AUTO.MISSION (PX4 flying a stored path on its own);
 # its landing is AUTO.LAND; armed or not on the ground waiting, the vehicle idles in POSCTL
 # (PX4's default mode; there is no stick input here, so it is only ever shown on the ground).
 FAILSAFE_MODE = {
     Mode.DISARMED: POSCTL,
     Mode.IDLE: POSCTL,
     Mode.EDGE: OFFBOARD,
+    Mode.RIDE_THROUGH: AUTO_MISSION,
     Mode.HOLD: AUTO_LOITER,
     Mode.LAND: AUTO_LAND,
     Mode.LANDED: AUTO_LAND,

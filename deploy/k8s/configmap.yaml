@@ -12,6 +12,8 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
 
     [model]                      # the paper's 8-state prediction model (z up)
     drag_x = 0.10
@@ -68,6 +70,7 @@ data:
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
     peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
     setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
@@ -92,6 +95,10 @@ data:
     hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
+
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
     sigma_mps = [0.0, 0.0, 0.0]
@@ -109,6 +116,12 @@ data:
     link_timeout_s = 0.25
     hold_timeout_s = 10.0
     recover_s = 0.5
+    # A quiet link (no valid command for link_timeout_s) is first ridden through: the vehicle flies
+    # the edge's last plan itself (RIDE_THROUGH) for as long as it lasts, at most ride_through_max_s
+    # (0 = off: HOLD at once), then HOLD where it got to. plan_length_s: the span the edge's plans
+    # are read with; it must equal the controller's plan_length_s.
+    ride_through_max_s = 5.0
+    plan_length_s = 2.0
   link.toml: |
     # Network fault injection on the edge's side of the link (mavlink_bridge/fault_settings.py).
     # uplink = vehicle -> edge (telemetry), downlink = edge -> vehicle (commands). All zero: a clean
@@ -189,6 +202,7 @@ data:
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
     peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
     setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
@@ -213,6 +227,10 @@ data:
     hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
+
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
     sigma_mps = [0.0, 0.0, 0.0]
@@ -227,6 +245,8 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 1
 
     [model]                      # the paper's 8-state prediction model (z up)
@@ -284,6 +304,7 @@ data:
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
     peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
     setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
@@ -308,6 +329,10 @@ data:
     hover_thrust = 0.5           # where the vehicle's own hover-thrust estimate starts (MPC_THR_HOVER)
     land_speed_mps = 0.5
 
+    [light_mpc]                   # the onboard light MPC (failsafe/light_mpc.py), if selected
+    rate_hz = 20.0
+    horizon = 12
+
     [wind]                        # off by default: zero mean, zero gusts
     mean_ned = [0.0, 0.0, 0.0]
     sigma_mps = [0.0, 0.0, 0.0]
@@ -322,6 +347,8 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
+    plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
     target_system = 2
 
     [model]                      # the paper's 8-state prediction model (z up)
