@@ -56,6 +56,8 @@ class FleetEdge:
         return [n.result for n in self.nodes]
 
     def _fly(self, nodes: list[EdgeNode]) -> None:
+        for n in nodes:  # the loop writes the logs itself (`_LogTurns`): no idle signal
+            n.ep.on_wait = None
         schedulers = {n: n.scheduler() for n in nodes}
         for s in schedulers.values():
             s.start()
@@ -65,10 +67,15 @@ class FleetEdge:
         preparations: dict[EdgeNode, Callable[[], object]] = {}
         active = list(nodes)
         period_ns = {n: schedulers[n].period_ns for n in nodes}
+        logs = _LogTurns(nodes)
         while active and not self._stop.is_set():
             now = self.clock()
             wake = min(schedulers[n].wake_ns for n in active)
-            timeout_s = 0.0 if preparations else max(0, wake - now) / 1e9
+            # Idle time writes the logs on this thread, a message at a time between looks at
+            # the sockets: a writer thread holding the interpreter when a state comes in
+            # would keep it for up to a switch interval (5 ms), a quarter of a period.
+            busy = bool(preparations) or logs.write_one()
+            timeout_s = 0.0 if busy else max(0, wake - now) / 1e9
             waiter.wait(timeout_s, active, self.clock)
             now = self.clock()
             due = [n for n in active if schedulers[n].due(now)]
@@ -102,9 +109,26 @@ class FleetEdge:
             t.join()
 
 
+class _LogTurns:
+    """The vehicles' logs written a message at a time, in turn (McapLog.write_some)."""
+
+    def __init__(self, nodes: Sequence[EdgeNode]) -> None:
+        self._logs = list({id(n.log): n.log for n in nodes}.values())
+        self._next = 0
+
+    def write_one(self) -> bool:
+        """One message (or a due flush) of the next log that has one; False if none has."""
+        for _ in range(len(self._logs)):
+            log = self._logs[self._next]
+            self._next = (self._next + 1) % len(self._logs)
+            if log.write_some():
+                return True
+        return False
+
+
 class _Waiter:
     """Waits for the first datagram on any of the vehicles' links, then reads each link that
-    has one (their estimators see the states at once). The logs are written while it waits."""
+    has one (their estimators see the states at once)."""
 
     def __init__(self, nodes: Sequence[EdgeNode]) -> None:
         self._selector = selectors.DefaultSelector()
@@ -113,7 +137,6 @@ class _Waiter:
             if sock is None:
                 raise ValueError("a fleet's edge needs UDP links to its vehicles")
             self._selector.register(sock, selectors.EVENT_READ, n)
-        self._logs = {id(n.log): n.log for n in nodes}.values()
 
     def drop(self, node: EdgeNode) -> None:
         self._selector.unregister(node.ep.link.sock)
@@ -123,15 +146,7 @@ class _Waiter:
         releases = [r for n in nodes if (r := _next_release_ns(n)) is not None]
         if releases:
             timeout_s = min(timeout_s, max(0, min(releases) - clock()) / 1e9)
-        if timeout_s > 0:
-            for log in self._logs:
-                log.set_idle(True)
-        try:
-            ready = self._selector.select(timeout_s)
-        finally:
-            if timeout_s > 0:
-                for log in self._logs:
-                    log.set_idle(False)
+        ready = self._selector.select(timeout_s)
         readers = {key.data for key, _ in ready}
         readers.update(n for n in nodes if _next_release_ns(n) is not None)
         for n in readers:

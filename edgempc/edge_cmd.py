@@ -285,6 +285,8 @@ def run_edges(
                 progress=lambda text, i=sysid: print(f"[{i}] {text}", file=sys.stderr, flush=True),
             )  # fmt: skip
         )
+    # Helper threads (log writers, landings) hand the interpreter back within 1 ms, not 5.
+    sys.setswitchinterval(0.001)
     fleet = FleetEdge(nodes)
 
     def _on_signal(signum: int, _frame: object) -> None:

@@ -67,6 +67,8 @@ def run_vehicles(
             flush=True,
         )
     stagger_streams([s.core for s in servers])
+    # Helper threads (log writers, landings) hand the interpreter back within 1 ms, not 5.
+    sys.setswitchinterval(0.001)
     freeze_heap()
     serve(VehicleFleet(servers), max_sim_s=max_sim_s)
     for s in servers:

@@ -175,6 +175,8 @@ class _Waiter:
                 if sock is None:
                     raise ValueError("a fleet of vehicles in one process needs UDP links")
                 self._selector.register(sock, selectors.EVENT_READ, s)
+        self._logs = list({id(s.log): s.log for s in servers}.values())
+        self._next_log = 0
 
     def drop(self, server: VehicleServer) -> None:
         if self._selector is not None:
@@ -184,15 +186,27 @@ class _Waiter:
         if self._selector is None:
             s = self.servers[0]
             return [(s, inbound) for inbound in s.ep.poll(timeout_s)]
-        idle = {id(s.log): s.log for s in self.servers}.values() if timeout_s > 0 else ()
-        for log in idle:  # the logs are written while we wait (one call for a group)
-            log.set_idle(True)
-        try:
-            ready = self._selector.select(timeout_s)
-        finally:
-            for log in idle:
-                log.set_idle(False)
+        # Time to spare writes the logs on this thread, a message at a time between looks at
+        # the sockets (a writer thread holding the interpreter when a tick is due would keep
+        # it for up to a switch interval, several ticks).
+        end = time.monotonic() + timeout_s - 0.0003
+        while time.monotonic() < end and self._write_one():
+            if self._selector.select(0):
+                timeout_s = 0.0  # something came: read it now
+                break
+        else:
+            timeout_s = max(0.0, end + 0.0003 - time.monotonic())
+        ready = self._selector.select(timeout_s)
         return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
+
+    def _write_one(self) -> bool:
+        logs = self._logs
+        for _ in range(len(logs)):
+            log = logs[self._next_log]
+            self._next_log = (self._next_log + 1) % len(logs)
+            if log.write_some():
+                return True
+        return False
 
 
 def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) -> None:
