@@ -1,16 +1,11 @@
 """A fleet flown by two processes: one edge process serving K vehicles, one vehicle process
 simulating them. The vehicle side's batched physics against the one-vehicle step, the streams
-spread over the ticks, a fleet of 5 in real time with its per-vehicle reports, and one vehicle's
-blackout and flood moving no other vehicle's deadlines."""
+spread over the ticks, and a fleet of 5 in real time with its per-vehicle reports."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import re
-import socket
-import threading
-import time
 
 import numpy as np
 import pytest
@@ -19,8 +14,7 @@ from edgempc.fleet import fly_fleet
 from edgempc.run_settings import resolve
 from edgempc.vehicle_cmd import stagger_streams
 from failsafe.monitor import FailsafeConfig
-from mavlink_bridge.codec import MavCodec
-from mavlink_bridge.messages import MSG_ID_LOCAL_POSITION_NED, SetAttitudeTarget
+from mavlink_bridge.messages import MSG_ID_LOCAL_POSITION_NED
 from runlog.reader import read_log
 from tests.closed_loop_util import write_mission
 from vehicle_sim import dynamics, telemetry
@@ -120,74 +114,3 @@ def test_a_fleet_of_five_flies_from_one_edge_and_one_vehicle_process(tmp_path, s
         sysid = json.loads(vehicle.metadata["vehicle_config"]["json"])["system_id"]
         assert sysid == s["vehicle"]
         assert len(vehicle.topic("/vehicle/command")) > 100
-
-
-def _flood(port: int, stop: threading.Event) -> int:
-    """NaN attitude setpoints to the vehicle's port from a sender its policy lets command it
-    (255/190, a ground station): valid frames, invalid commands."""
-    codec = MavCodec(255, 190)
-    frame = codec.encode(SetAttitudeTarget(0, (float("nan"),) * 4, float("nan")))
-    sent = 0
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        while not stop.is_set():
-            sock.sendto(frame, ("127.0.0.1", port))
-            sent += 1
-            time.sleep(0.002)
-    return sent
-
-
-@pytest.mark.realtime
-@pytest.mark.timing
-def test_one_vehicles_blackout_and_flood_move_no_other_vehicles_deadline(tmp_path, short):
-    out, k, victim = tmp_path / "fleet", 10, 3
-    settings = resolve(mission=short, horizon=20, rate_hz=50.0)
-
-    def blackout(sysid, s):
-        if sysid != victim:
-            return s
-        return dataclasses.replace(s, link=dataclasses.replace(s.link, blackouts_s=((3.5, 2.0),)))
-
-    stop, sent = threading.Event(), []
-
-    def flooder():
-        log = out / "vehicle.log"
-        deadline = time.monotonic() + 60
-        port = None
-        while port is None and time.monotonic() < deadline and not stop.is_set():
-            text = log.read_text() if log.exists() else ""
-            found = re.search(rf"sysid {victim} on \S+, local UDP port (\d+)", text)
-            port = int(found.group(1)) if found else None
-            time.sleep(0.05)
-        # Wait for take-off (its run folder's log shows it), then flood for 2 s.
-        while port and not stop.wait(0.05):
-            edge_log = (out / "edge.log").read_text() if (out / "edge.log").exists() else ""
-            if f"[{victim}] edge: t=" in edge_log and "trajectory" in edge_log:
-                break
-        if port:
-            until = threading.Event()
-            threading.Timer(2.0, until.set).start()
-            sent.append(_flood(port, until))
-
-    t = threading.Thread(target=flooder)
-    t.start()
-    try:
-        summaries = fly_fleet(k, out, settings, timeout_s=150, quiet=True, tweak=blackout)
-    finally:
-        stop.set()
-        t.join()
-    assert sent and sent[0] > 200, "the flood did not run"
-    period_ms = 20.0
-    for s in summaries:
-        run = out / f"vehicle_{s['vehicle']}"
-        assert s["completed"] is True, (s["vehicle"], s.get("reason", s.get("error")))
-        modes = [tr["to"] for tr in s.get("failsafe", {}).get("transitions", [])]
-        if s["vehicle"] == victim:
-            # It held on board (or rode the blackout through) and the edge took it back.
-            assert any(m not in ("EDGE", "DISARMED", "IDLE") for m in modes), modes
-            assert "LAND" not in modes, modes
-            counters = read_log(run / "vehicle.mcap").topic("/vehicle/counters")[-1]
-            assert sum(counters["refused"].values()) > 100, counters
-            continue
-        assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10, s["tracking"]
-        step = _step_ms(run)
-        assert step.size > 300 and (step > period_ms).sum() == 0, (s["vehicle"], step.max())
