@@ -38,12 +38,8 @@ from mavlink_bridge.messages import (
     MSG_ID_ATTITUDE,
     MSG_ID_LOCAL_POSITION_NED,
     Attitude,
-    AutopilotVersion,
-    Heartbeat,
-    HomePosition,
     Inbound,
     LocalPositionNed,
-    MavResult,
     Message,
     StatusText,
 )
@@ -52,14 +48,12 @@ from vehicle_sim import (
     auto_mission,
     dynamics,
     geodetic,
-    health,
     mission_protocol,
     modes,
-    px4,
     streams,
     telemetry,
 )
-from vehicle_sim.commands import Outcome
+from vehicle_sim.core_face import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, VehicleFace
 from vehicle_sim.disturbances import SensorNoise, WindModel
 from vehicle_sim.inbound import InboundHandlers
 from vehicle_sim.modes import Cmd, OnboardModes
@@ -67,9 +61,6 @@ from vehicle_sim.px4 import Requested
 from vehicle_sim.settings import VehicleConfig
 
 log = logging.getLogger("edgempc.vehicle")
-
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
 
 
 class LogSink(Protocol):
@@ -102,7 +93,7 @@ class StepOutput:
     counters_due: bool = False  # the runner logs /vehicle/counters (it has the link's numbers)
 
 
-class VehicleCore(InboundHandlers):
+class VehicleCore(InboundHandlers, VehicleFace):
     """The vehicle's truth state, failsafe state and onboard modes, stepped by a runner."""
 
     def __init__(
@@ -389,52 +380,6 @@ class VehicleCore(InboundHandlers):
             publish_time_ns=int(self.t_sim_s * 1e9),
         )
 
-    # ---- what the vehicle says it is -------------------------------------------------------
-    def stream_rate_hz(self, msg_id: int) -> float:
-        return self.rates.table(self.cfg, self.stream_rate_override)[msg_id]
-
-    def stream_message(self, msg_id: int) -> Message | None:
-        """The current message of a stream (for its tick or for REQUEST_MESSAGE)."""
-        return telemetry.stream_message(self, msg_id)
-
-    def outside_geofence(self) -> bool:
-        return self._outside_geofence()
-
-    def start_mission(self) -> Outcome:
-        return auto_mission.start(self)
-
-    def inject_failure(self, unit: float, kind: float) -> Outcome:
-        out = health.inject_failure(self.failed_sensors, unit, kind)
-        if out.result is MavResult.ACCEPTED:
-            self.status(out.reason)
-            out.reason = ""
-        return out
-
-    def flight_mode(self) -> int:
-        """PX4 custom_mode of what is flown now."""
-        return px4.flight_mode(self.fs.mode, self.modes.requested)
-
-    def _heartbeat_key(self) -> tuple[int, int, int]:
-        return telemetry.heartbeat_key(self.fs.mode, self.modes.requested, self.armed)
-
-    def heartbeat(self) -> Heartbeat:
-        return telemetry.heartbeat(self._heartbeat_key())
-
-    def beat(self) -> Heartbeat:
-        """The HEARTBEAT to send now, remembered so that a change shows at once."""
-        self.hb_key = self._heartbeat_key()
-        return self.heartbeat()
-
-    def autopilot_version(self) -> AutopilotVersion:
-        return telemetry.autopilot_version(self.cfg.system_id)
-
-    def home_position(self) -> HomePosition:
-        return geodetic.home_position(self.home_ned, self.origin, int(round(self.t_sim_s * 1e6)))
-
-    def status(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
-        log.info("t=%.3f s %s", self.t_sim_s, text)
-        self._out.append(StatusText(severity, text[:50]))
-
     # ---- the failsafe ----------------------------------------------------------------------
     def _outside_geofence(self) -> bool:
         return self.fs_cfg.geofence.outside(self.state[dynamics.POS] - self.home_ned)
@@ -502,22 +447,3 @@ class VehicleCore(InboundHandlers):
         severity = MAV_SEVERITY_WARNING if warn else MAV_SEVERITY_INFO
         self._out.append(StatusText(severity, text[:50]))
         self._transitions.append(tr)
-
-    # ---- onboard modes and stream rates (vehicle_sim/commands.py's CommandTarget) ----------
-    def request(self, req: Requested, cause: str) -> Outcome:
-        return modes.request(self, req, cause)
-
-    def takeoff(self, height_m: float | None) -> Outcome:
-        return modes.takeoff(self, height_m)
-
-    def land(self) -> Outcome:
-        return modes.land(self)
-
-    def offboard(self) -> Outcome:
-        return modes.offboard(self)
-
-    def set_message_interval(self, msg_id: float, interval_us: float) -> Outcome:
-        self.rates.changed()
-        return streams.set_message_interval(
-            self.stream_rate_override, msg_id, interval_us, self.p.physics_rate_hz
-        )
