@@ -2,7 +2,8 @@
 handshake, clock sync, log), all stepped by one loop.
 
 The parts of a flight that wait on one vehicle (the handshake before take-off, the settle and
-disarm after landing) run on a thread per vehicle: they sleep in their own socket. The flight
+disarm after landing) run on a thread per vehicle: they sleep in their own socket. Each vehicle
+is stepped from the moment its own take-off is through (its mission has begun). The flight
 itself is one loop on this thread: it waits on all K sockets at once (one select), hands each
 vehicle's scheduler (edge_controller/schedulers.py, state_scheduler.py) the calls its own loop
 would make, serves the vehicles whose state came in the order their states arrived (so no
@@ -19,6 +20,7 @@ Clocks: `*_ns` are this process's CLOCK_MONOTONIC.
 
 from __future__ import annotations
 
+import queue
 import selectors
 import threading
 import time
@@ -48,27 +50,60 @@ class FleetEdge:
         try:
             for n in self.nodes:  # one after another: each takes the CPU for a while
                 n.guarded(n.warmup)
-            flying = _in_threads(self.nodes, lambda n: n.guarded(n.take_off))
-            self._fly([n for n, ok in zip(self.nodes, flying, strict=True) if ok])
+            self._fly(self._take_offs())
         finally:
             for n in self.nodes:
                 n.write_result()
         return [n.result for n in self.nodes]
 
-    def _fly(self, nodes: list[EdgeNode]) -> None:
-        for n in nodes:  # the loop writes the logs itself (`_LogTurns`): no idle signal
-            n.ep.on_wait = None
-        schedulers = {n: n.scheduler() for n in nodes}
-        for s in schedulers.values():
-            s.start()
+    def _take_offs(self) -> queue.Queue:
+        """Every vehicle's take-off on its own thread; each one that took off is put in the
+        queue as it does (None when all are done): its mission has begun, so it is stepped
+        from then on, not once the slowest handshake is through."""
+        ready: queue.Queue = queue.Queue()
+        left = [len(self.nodes)]
+        lock = threading.Lock()
+
+        def take_off(n: EdgeNode) -> None:
+            if n.guarded(n.take_off):
+                ready.put(n)
+            with lock:
+                left[0] -= 1
+                if left[0] == 0:
+                    ready.put(None)
+
+        for n in self.nodes:
+            threading.Thread(target=take_off, args=(n,), daemon=True).start()
+        return ready
+
+    def _fly(self, ready: queue.Queue) -> None:
+        nodes = list(self.nodes)
+        schedulers: dict[EdgeNode, object] = {}
         waiter = _Waiter(nodes)
         landings: list[threading.Thread] = []
         # The newest preparation of each vehicle, oldest first (a newer one replaces it).
         preparations: dict[EdgeNode, Callable[[], object]] = {}
-        active = list(nodes)
-        period_ns = {n: schedulers[n].period_ns for n in nodes}
+        active: list[EdgeNode] = []
+        period_ns: dict[EdgeNode, int] = {}
         logs = _LogTurns(nodes)
-        while active and not self._stop.is_set():
+        taking_off = True
+        while (active or taking_off) and not self._stop.is_set():
+            while taking_off:  # the vehicles that took off since: stepped from now on
+                try:
+                    n = ready.get(timeout=0.0 if active else 0.05)
+                except queue.Empty:
+                    break
+                if n is None:
+                    taking_off = False
+                    break
+                n.ep.on_wait = None  # the loop writes the logs itself (`_LogTurns`)
+                schedulers[n] = n.scheduler()
+                schedulers[n].start()
+                period_ns[n] = schedulers[n].period_ns
+                waiter.add(n)
+                active.append(n)
+            if not active:
+                continue
             now = self.clock()
             wake = min(schedulers[n].wake_ns for n in active)
             # Idle time writes the logs on this thread, a message at a time between looks at
@@ -133,10 +168,11 @@ class _Waiter:
     def __init__(self, nodes: Sequence[EdgeNode]) -> None:
         self._selector = selectors.DefaultSelector()
         for n in nodes:
-            sock = getattr(n.ep.link, "sock", None)
-            if sock is None:
+            if getattr(n.ep.link, "sock", None) is None:
                 raise ValueError("a fleet's edge needs UDP links to its vehicles")
-            self._selector.register(sock, selectors.EVENT_READ, n)
+
+    def add(self, node: EdgeNode) -> None:
+        self._selector.register(node.ep.link.sock, selectors.EVENT_READ, node)
 
     def drop(self, node: EdgeNode) -> None:
         self._selector.unregister(node.ep.link.sock)
@@ -156,18 +192,3 @@ class _Waiter:
 def _next_release_ns(node: EdgeNode) -> int | None:
     release = getattr(node.ep.link, "next_release_ns", None)
     return release() if release is not None else None
-
-
-def _in_threads(nodes: Sequence[EdgeNode], part: Callable[[EdgeNode], bool]) -> list[bool]:
-    """`part(node)` for every node at once, each on its own thread; their results."""
-    results = [False] * len(nodes)
-
-    def run(i: int) -> None:
-        results[i] = part(nodes[i])
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(nodes))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return results

@@ -95,6 +95,7 @@ def _step_ms(run) -> np.ndarray:
 
 
 @pytest.mark.realtime
+@pytest.mark.timing  # seven processes' worth of work on two cores: alone, not beside another
 def test_a_fleet_of_five_flies_from_one_edge_and_one_vehicle_process(tmp_path, short):
     out = tmp_path / "fleet"
     settings = resolve(mission=short, horizon=20, rate_hz=50.0)
