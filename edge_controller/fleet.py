@@ -47,7 +47,7 @@ class FleetEdge:
     def run(self) -> list[EdgeResult]:
         try:
             for n in self.nodes:  # one after another: each takes the CPU for a while
-                n.guarded(n.warm_up)
+                n.guarded(n.warmup)
             flying = _in_threads(self.nodes, lambda n: n.guarded(n.take_off))
             self._fly([n for n, ok in zip(self.nodes, flying, strict=True) if ok])
         finally:

@@ -34,6 +34,9 @@ from mavlink_bridge.messages import (
 SETTLE_S = 0.3
 
 
+# Dialling a listening vehicle: we speak first, this often, until it answers (s).
+ANNOUNCE_S = 0.05
+
 # Real time: a disarm refused as "in the air" is asked again this often, this many times.
 DISARM_RETRY_S = 1.0
 DISARM_TRIES = 4
@@ -64,13 +67,13 @@ class Handshake:
         self.period_ns = int(round(1e9 / cfg.rate_hz))
         self.armed_ns: int | None = None  # when our arm command was accepted
 
-    def connect(self) -> None:
-        """Heard, clock-synced and with a full state: ready to arm."""
+    def connect(self, heard: Callable[[], bool] | None = None, sync_rounds: int = 10) -> None:
+        """Heard (by default: a HEARTBEAT), clock-synced and with a full state: ready to arm.
+        A take-over, in a hurry, syncs on fewer rounds: more come in flight."""
         inbox = self.inbox
-        self.wait_for(
-            "HEARTBEAT", lambda: inbox.heartbeat is not None, self.cfg.heartbeat_timeout_s
-        )
-        self.sync_clock()
+        heard = heard or (lambda: inbox.heartbeat is not None)
+        self.wait_for("HEARTBEAT", self._announcing(heard), self.cfg.heartbeat_timeout_s)
+        self.sync_clock(sync_rounds)
         self.wait_for(
             "LOCAL_POSITION_NED and ATTITUDE",
             lambda: inbox.pos is not None and inbox.att is not None,
@@ -96,6 +99,26 @@ class Handshake:
         self.armed_ns = self.clock()
         self.request_offboard()
 
+    def _announcing(self, heard: Callable[[], bool]) -> Callable[[], bool]:
+        """`heard`, and meanwhile a TIMESYNC request every ANNOUNCE_S when we dial (udpout): a
+        listening vehicle (udpin) knows no one until someone speaks, and takes the first valid
+        (signed) sender as its peer. A listening edge has no one to say it to."""
+        link = self.ep.link
+        if self.lockstep or getattr(link, "peer_lock", None) is not None:
+            return heard
+        next_ns = [0]
+
+        def check() -> bool:
+            if heard():
+                return True
+            now = self.clock()
+            if now >= next_ns[0]:
+                next_ns[0] = now + int(ANNOUNCE_S * 1e9)
+                self.ep.send(self.sync.request(now))
+            return False
+
+        return check
+
     def wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         deadline = self.clock() + int(timeout_s * 1e9)
         while not ready():
@@ -109,8 +132,8 @@ class Handshake:
                 )
             self.inbox.pump(0.05)
 
-    def sync_clock(self) -> None:
-        for _ in range(10):
+    def sync_clock(self, rounds: int = 10) -> None:
+        for _ in range(rounds):
             self.ep.send(self.sync.request(self.clock()))
             self.inbox.pump_until(self.clock() + 20_000_000, self.stop.is_set)
         self.wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)

@@ -26,7 +26,7 @@ import numpy as np
 
 from configs.loader import from_dict
 from edge_controller.missions import Mission, MissionConfig
-from edgempc import latency, report_md
+from edgempc import latency, report_md, report_parts
 from edgempc.hover_report import hover_thrust_series, hover_thrust_summary
 from edgempc.json_out import dumps
 from failsafe.monitor import GEOFENCE_CAUSE
@@ -226,17 +226,17 @@ def refusals(vehicle: RunLog) -> dict[str, int]:
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The summary and the series for the figures. Without vehicle.mcap (the edge flew
     against another vehicle): all that the edge's log allows, and what needs the vehicle's."""
-    edge = read_log(run_dir / "edge.mcap")
+    edges = report_parts.edge_logs(run_dir)  # more than one: a standby took the flight over
+    edge = edges[0]
     if not (run_dir / "vehicle.mcap").exists():
         return summarise_edge_only(edge)
     vehicle = read_log(run_dir / "vehicle.mcap")
-    for log in (vehicle, edge):
+    for log in (vehicle, *edges):
         if log.truncated:  # the figures hold only what is there: say so, not only in the JSON
             _log.warning(log.truncation_warning("reporting on"))
     ctrl = _meta_json(edge, "controller_config")
-    results = edge.topic("/edge/result")
-    result = results[-1] if results else {}
-    commands = edge.topic("/edge/command")
+    result = report_parts.final_result(edges)
+    commands = report_parts.commands(edges)
     track, series = tracking(vehicle, edge)
     failsafe = failsafe_summary(vehicle)
     completed, reason = flight_verdict(result, failsafe)
@@ -248,11 +248,15 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
+    if len(edges) > 1:
+        summary["solve_ms"] |= _percentiles([c["solve_ms"] for c in commands])
+        summary["edges"] = report_parts.parts(vehicle, edges)
+        summary["senders"] = report_parts.applied_by_sender(vehicle)
     _waypoints_into(summary["tracking"], track)
     lat = None
     if commands:
         clock = latency.clock_info(vehicle, edge)
-        lat = latency.latency_series(vehicle, edge, clock)
+        lat = report_parts.latency_series(vehicle, edges)
         if summary["lockstep"]:
             # Sim time and wall time are unrelated here: d1 and d_down were simulated (the
             # link model), not measured; L_total and the interval are on the vehicle's clock.
@@ -267,7 +271,7 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             "rtt_ms_median": clock.rtt_ms_median,
             "source": clock.source,
             "timesync_offset_ms": ts,
-            "timesync_error_ms": None if ts is None else ts - clock.offset_ns / 1e6,
+            "timesync_error_ms": report_parts.timesync_error_ms(edge, clock),
         }
         ident = lat.identity_error
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan

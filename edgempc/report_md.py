@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from edgempc import latency
+from edgempc import latency, report_parts
 from edgempc.hover_report import hover_thrust_lines
 
 
@@ -47,6 +47,13 @@ def lines(
             f"{c['rtt_ms_median']:.3f} ms{within}):",
             "",
         ]
+        if c.get("timesync_offset_ms") is not None and c.get("timesync_error_ms") is not None:
+            lines += [
+                f"Clock offset (vehicle - edge): {c['offset_ms']:.3f} ms from {c['source']}; "
+                f"TIMESYNC's estimate {c['timesync_offset_ms']:.3f} ms "
+                f"(off by {c['timesync_error_ms']:+.3f} ms).",
+                "",
+            ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
         parts = summary.get("d1_parts_ms")
         if parts and parts["vehicle"]["n"]:
@@ -56,6 +63,7 @@ def lines(
                 f"{parts['transit']['median']:.3f}, max {parts['transit']['max']:.3f} ms).",
                 "",
             ]
+    lines += report_parts.markdown(summary)
     lines += hover_thrust_lines(summary.get("hover_thrust"))
     fs = summary.get("failsafe", {"transitions": []})
     if fs["transitions"]:
