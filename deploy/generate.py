@@ -5,13 +5,16 @@
 Generated (do not edit by hand; `tests/test_deploy.py` fails when they are out of date):
 
 - `configmap.yaml`: ConfigMap `edgempc-config`, the repo's configs/*.toml verbatim, plus one
-  `vehicle-<i>.toml` (system_id = i) and one `controller-vehicle-<i>.toml` (target_system = i) per
-  vehicle, the repo's files with that one key rewritten (comments kept), and `bus-cluster.toml`
-  (the bus as a client of the in-cluster zenoh router);
-- `edge-vehicle-<i>.yaml`: the edge Deployment and its UDP Service for vehicle i;
-- `vehicle-sim-<i>.yaml`: the simulated vehicle i (a Deployment), flying against that Service.
+  `vehicle-<i>.toml` (system_id = i, the fail-over peer silence) and one
+  `controller-vehicle-<i>.toml` (target_system = i) per vehicle, the repo's files with those keys
+  rewritten (comments kept), and `bus-cluster.toml` (the bus as a client of the zenoh router);
+- `zenoh-router.yaml`: `edgempc router` (Deployment) and its TCP Service `zenoh-router`;
+- `edge-vehicle-<i>.yaml`: vehicle i's edges, two Deployments: `edge-vehicle-<i>` (the primary)
+  and `edge-vehicle-<i>-standby` (`edge --standby`), both dialling the vehicle's Service;
+- `vehicle-sim-<i>.yaml`: the simulated vehicle i (a Deployment), listening on UDP, and its
+  Service `vehicle-sim-<i>` that both edges dial (the vehicle takes the one that speaks).
 
-Hand-written beside them: `00-namespace.yaml`, `zenoh-router.yaml`, `secret/` (an example only).
+Hand-written beside them: `00-namespace.yaml`, `secret/` (an example only).
 `--check` writes nothing and exits 1 when a committed file differs from what would be written.
 """
 
@@ -24,16 +27,25 @@ from pathlib import Path
 
 from configs.loader import CONFIG_DIR
 from configs.toml_writer import set_toml_keys
+from deploy.k8s_parts import (
+    CONFIGMAP,
+    CONTAINER_SECURITY,
+    MOUNTS,
+    NAMESPACE,
+    deployment_head,
+    service,
+    volumes,
+)
 from edgempc.child_argv import command_line
 
 K8S_DIR = Path(__file__).resolve().parent / "k8s"
-NAMESPACE = "edgempc"
-CONFIGMAP = "edgempc-config"
-SECRET = "edgempc-signing"
 MAVLINK_PORT = 14540
 ZENOH_SERVICE = "zenoh-router"
 ZENOH_PORT = 7447
-UID = 10001  # the images' non-root user (deploy/*.Dockerfile)
+# The vehicle takes a new sender once its peer was silent this long: a standby can take over
+# within the failsafe's link timeout (configs/vehicle.toml's 2.0 s suits one edge only).
+FAILOVER_PEER_SILENCE_S = 0.25
+STANDBY_ID = "standby"  # the standby's name on the bus; its log is edge-standby.mcap
 VERSION = "0.1.0"
 REPO_CONFIGS = ("controller.toml", "vehicle.toml", "failsafe.toml", "link.toml", "bus.toml")
 HEADER = (
@@ -50,8 +62,9 @@ def _block(items: list[str], indent: str) -> str:
 
 
 def vehicle_toml(system_id: int) -> str:
-    """configs/vehicle.toml with `system_id` set."""
-    return set_toml_keys((CONFIG_DIR / "vehicle.toml").read_text(), {"system_id": system_id})
+    """configs/vehicle.toml with `system_id` and the fail-over peer silence set."""
+    changes = {"system_id": system_id, "peer_silence_s": FAILOVER_PEER_SILENCE_S}
+    return set_toml_keys((CONFIG_DIR / "vehicle.toml").read_text(), changes)
 
 
 def controller_toml(target_system: int) -> str:
@@ -101,10 +114,18 @@ def render_configmap(vehicles: int) -> str:
     return "".join(out)
 
 
-def edge_args(i: int, mission: str = "circle") -> list[str]:
+def vehicle_host(i: int) -> str:
+    return f"vehicle-sim-{i}.{NAMESPACE}.svc"
+
+
+def edge_args(i: int, mission: str = "circle", standby: bool = False) -> list[str]:
+    """An edge of vehicle i dialling the vehicle's Service (both edges: the vehicle answers
+    whichever speaks after the other went quiet); the standby follows the primary's mission."""
     return command_line(
         "edge",
-        connect=f"udpin:0.0.0.0:{MAVLINK_PORT}",
+        connect=f"udpout:{vehicle_host(i)}:{MAVLINK_PORT}",
+        standby=standby,
+        edge_id=STANDBY_ID if standby else None,
         mission=mission,
         controller_config=f"/config/controller-vehicle-{i}.toml",
         link_config="/config/link.toml",
@@ -115,9 +136,11 @@ def edge_args(i: int, mission: str = "circle") -> list[str]:
 
 
 def vehicle_args(i: int) -> list[str]:
-    """After `edgempc vehicle --connect udpout:<edge Service IP>:14540` (the entrypoint's)."""
+    """After `edgempc vehicle` (the image's entrypoint, without EDGE_HOST): listening, so that
+    a standby edge can take the vehicle over by speaking to it."""
     return command_line(
         "vehicle",
+        connect=f"udpin:0.0.0.0:{MAVLINK_PORT}",
         vehicle_config=f"/config/vehicle-{i}.toml",
         failsafe_config="/config/failsafe.toml",
         signing_key="/secrets/key",
@@ -125,153 +148,81 @@ def vehicle_args(i: int) -> list[str]:
     )[1:]
 
 
-def _pod_security() -> str:
-    return (
-        "      securityContext:\n"
-        "        runAsNonRoot: true\n"
-        f"        runAsUser: {UID}\n"
-        f"        runAsGroup: {UID}\n"
-        f"        fsGroup: {UID}\n"
-        "        seccompProfile:\n"
-        "          type: RuntimeDefault\n"
-    )
-
-
-_CONTAINER_SECURITY = (
-    "          securityContext:\n"
-    "            allowPrivilegeEscalation: false\n"
-    "            readOnlyRootFilesystem: true\n"
-    "            capabilities:\n"
-    '              drop: ["ALL"]\n'
-)
-
-
-def _key_init(image: str) -> str:
-    # Secret files are root-owned and, with fsGroup, kubelet adds group read (0400 -> 0440):
-    # the process refuses a key that group/others can read, and a non-root user cannot read a
-    # root-owned 0400 file. So an init container (same non-root user, reading through fsGroup)
-    # copies the key into a memory-backed emptyDir as the process's own 0400 file.
-    return (
-        "      initContainers:\n"
-        "        - name: signing-key\n"
-        f"          image: {image}\n"
-        "          imagePullPolicy: IfNotPresent\n"
-        '          command: ["sh", "-c", "install -m 0400 /secret-src/key /secrets/key"]\n'
-        + _CONTAINER_SECURITY
-        + "          volumeMounts:\n"
-        "            - name: signing-secret\n"
-        "              mountPath: /secret-src\n"
-        "              readOnly: true\n"
-        "            - name: signing-key\n"
-        "              mountPath: /secrets\n"
-    )
-
-
-def _volumes() -> str:
-    return (
-        "      volumes:\n"
-        "        - name: config\n"
-        "          configMap:\n"
-        f"            name: {CONFIGMAP}\n"
-        "        - name: signing-secret\n"
-        "          secret:\n"
-        f"            secretName: {SECRET}\n"
-        "            defaultMode: 0400\n"
-        "            items:\n"
-        "              - key: key\n"
-        "                path: key\n"
-        "        - name: signing-key\n"
-        "          emptyDir:\n"
-        "            medium: Memory\n"
-        "            sizeLimit: 1Mi\n"
-        "        - name: data\n"
-        "          emptyDir:\n"
-        "            sizeLimit: 2Gi\n"
-        "        - name: tmp\n"
-        "          emptyDir:\n"
-        "            sizeLimit: 256Mi\n"
-    )
-
-
-_MOUNTS = (
-    "          volumeMounts:\n"
-    "            - name: config\n"
-    "              mountPath: /config\n"
-    "              readOnly: true\n"
-    "            - name: signing-key\n"
-    "              mountPath: /secrets\n"
-    "              readOnly: true\n"
-    "            - name: data\n"
-    "              mountPath: /data\n"
-    "            - name: tmp\n"
-    "              mountPath: /tmp\n"
-)
-
-
-def _meta(name: str, component: str, i: int) -> str:
-    return (
-        f"metadata:\n  name: {name}\n  namespace: {NAMESPACE}\n  labels:\n"
-        f"    app.kubernetes.io/name: {component}\n"
-        "    app.kubernetes.io/part-of: edgempc\n"
-        f'    edgempc/vehicle: "{i}"\n'
-    )
-
-
-def _selector(component: str, i: int, indent: str) -> str:
-    return f'{indent}app.kubernetes.io/name: {component}\n{indent}edgempc/vehicle: "{i}"\n'
-
-
-def _deployment_head(name: str, app: str, i: int, image: str) -> str:
-    """A one-replica Recreate Deployment of vehicle i's pod, up to its container list."""
-    return (
-        "apiVersion: apps/v1\nkind: Deployment\n"
-        + _meta(name, app, i)
-        + "spec:\n  replicas: 1\n  strategy:\n    type: Recreate\n"
-        "  selector:\n    matchLabels:\n"
-        + _selector(app, i, "      ")
-        + "  template:\n    metadata:\n      labels:\n"
-        + _selector(app, i, "        ")
-        + "        app.kubernetes.io/part-of: edgempc\n"
-        "    spec:\n"
-        "      automountServiceAccountToken: false\n"
-        + _pod_security()
-        + _key_init(image)
-        + "      containers:\n"
-    )
-
-
 def render_edge(i: int, registry: str = "") -> str:
     image = f"{registry}edgempc-edge:{VERSION}"
-    name = f"edge-vehicle-{i}"
     return (
         HEADER
-        + f"# The edge controller of vehicle {i} (MAVLink sysid {i}) and the UDP Service its\n"
-        "# vehicle sends to. One replica, Recreate: never two edges flying one vehicle. No CPU\n"
-        "# limit: CFS throttling would show up as solve deadline misses; the request reserves\n"
-        "# what bench/fleet.py measured one edge needs.\n"
-        + _deployment_head(name, "edgempc-edge", i, image)
-        + "        - name: edge\n"
+        + f"# The edges of vehicle {i} (MAVLink sysid {i}): the primary flies it, the standby\n"
+        "# follows it through the zenoh router and takes the flight over when it dies (a primary\n"
+        "# that comes back finds the standby flying and stands by). Both dial the vehicle's\n"
+        "# Service and sign with the shared key, each with its own link id (0, 1). One replica\n"
+        "# each, Recreate. No CPU limit: CFS throttling would show up as solve deadline misses;\n"
+        "# the request reserves what bench/fleet.py measured one edge needs.\n"
+        + _edge_deployment(i, image, standby=False)
+        + "---\n"
+        + _edge_deployment(i, image, standby=True)
+    )
+
+
+def _edge_deployment(i: int, image: str, standby: bool) -> str:
+    role = "standby" if standby else "primary"
+    name = f"edge-vehicle-{i}" + ("-standby" if standby else "")
+    return (
+        deployment_head(name, "edgempc-edge", i, image, role) + "        - name: edge\n"
         f"          image: {image}\n"
         "          imagePullPolicy: IfNotPresent\n"
-        "          args:\n" + _block(edge_args(i), "            ") + "          ports:\n"
-        "            - name: mavlink\n"
-        f"              containerPort: {MAVLINK_PORT}\n"
-        "              protocol: UDP\n"
-        "          resources:\n"
+        "          args:\n"
+        + _block(edge_args(i, standby=standby), "            ")
+        + "          resources:\n"
         "            requests:\n"
         '              cpu: "500m"\n'
         '              memory: "256Mi"\n'
         "            limits:\n"
-        '              memory: "1Gi"\n' + _CONTAINER_SECURITY + _MOUNTS + _volumes() + "---\n"
-        "apiVersion: v1\nkind: Service\n"
-        + _meta(name, "edgempc-edge", i)
-        + "spec:\n  type: ClusterIP\n  selector:\n"
-        + _selector("edgempc-edge", i, "    ")
-        + "  ports:\n"
-        "    - name: mavlink\n"
-        "      protocol: UDP\n"
-        f"      port: {MAVLINK_PORT}\n"
-        "      targetPort: mavlink\n"
+        '              memory: "1Gi"\n' + CONTAINER_SECURITY + MOUNTS + volumes()
+    )
+
+
+def router_args() -> list[str]:
+    return command_line("router", listen=f"tcp/0.0.0.0:{ZENOH_PORT}")
+
+
+def render_router(registry: str = "") -> str:
+    image = f"{registry}edgempc-edge:{VERSION}"
+    return (
+        HEADER
+        + "# The zenoh router (`edgempc router`: eclipse-zenoh in router mode, scouting off)\n"
+        "# that every edge's bus joins as a client (bus-cluster.toml), through which a standby\n"
+        "# follows its primary, and that `edgempc watch` / `record` / `mission` reach from\n"
+        "# elsewhere (kubectl port-forward svc/zenoh-router 7447).\n"
+        + deployment_head("zenoh-router", "zenoh-router", None, image, key=False)
+        + "        - name: router\n"
+        f"          image: {image}\n"
+        "          imagePullPolicy: IfNotPresent\n"
+        "          args:\n" + _block(router_args(), "            ") + "          ports:\n"
+        "            - name: zenoh\n"
+        f"              containerPort: {ZENOH_PORT}\n"
+        "              protocol: TCP\n"
+        "          readinessProbe:\n"
+        "            tcpSocket:\n"
+        "              port: zenoh\n"
+        "            periodSeconds: 5\n"
+        "          livenessProbe:\n"
+        "            tcpSocket:\n"
+        "              port: zenoh\n"
+        "            periodSeconds: 20\n"
+        "          resources:\n"
+        "            requests:\n"
+        '              cpu: "100m"\n'
+        '              memory: "128Mi"\n'
+        "            limits:\n"
+        '              memory: "512Mi"\n' + CONTAINER_SECURITY + "          volumeMounts:\n"
+        "            - name: tmp\n"
+        "              mountPath: /tmp\n"
+        "      volumes:\n"
+        "        - name: tmp\n"
+        "          emptyDir:\n"
+        "            sizeLimit: 64Mi\n"
+        "---\n" + service(ZENOH_SERVICE, "zenoh-router", None, "zenoh", "TCP", ZENOH_PORT)
     )
 
 
@@ -279,29 +230,38 @@ def render_vehicle_sim(i: int, registry: str = "") -> str:
     image = f"{registry}edgempc-vehicle:{VERSION}"
     return (
         HEADER
-        + f"# Simulated vehicle {i} (MAVLink sysid {i}), flown by edge-vehicle-{i}. The image's\n"
-        "# entrypoint resolves EDGE_HOST once (the link would resolve a name on every datagram)\n"
-        "# and runs `edgempc vehicle --connect udpout:<that IP>:EDGE_PORT` plus these args.\n"
-        + _deployment_head(f"vehicle-sim-{i}", "edgempc-vehicle-sim", i, image)
+        + f"# Simulated vehicle {i} (MAVLink sysid {i}), listening on UDP behind its Service:\n"
+        f"# its edges (edge-vehicle-{i}, edge-vehicle-{i}-standby) dial it; it answers one\n"
+        "# sender, and another only after that one was silent for peer_silence_s\n"
+        f"# (vehicle-{i}.toml). Without EDGE_HOST the image's entrypoint runs `edgempc vehicle`\n"
+        "# with these args unchanged.\n"
+        + deployment_head(f"vehicle-sim-{i}", "edgempc-vehicle-sim", i, image)
         + "        - name: vehicle\n"
         f"          image: {image}\n"
         "          imagePullPolicy: IfNotPresent\n"
-        "          env:\n"
-        "            - name: EDGE_HOST\n"
-        f"              value: edge-vehicle-{i}.{NAMESPACE}.svc\n"
-        "            - name: EDGE_PORT\n"
-        f'              value: "{MAVLINK_PORT}"\n'
-        "          args:\n" + _block(vehicle_args(i), "            ") + "          resources:\n"
+        "          args:\n" + _block(vehicle_args(i), "            ") + "          ports:\n"
+        "            - name: mavlink\n"
+        f"              containerPort: {MAVLINK_PORT}\n"
+        "              protocol: UDP\n"
+        "          resources:\n"
         "            requests:\n"
         '              cpu: "250m"\n'
         '              memory: "192Mi"\n'
         "            limits:\n"
-        '              memory: "512Mi"\n' + _CONTAINER_SECURITY + _MOUNTS + _volumes()
+        '              memory: "512Mi"\n'
+        + CONTAINER_SECURITY
+        + MOUNTS
+        + volumes()
+        + "---\n"
+        + service(f"vehicle-sim-{i}", "edgempc-vehicle-sim", i, "mavlink", "UDP", MAVLINK_PORT)
     )
 
 
 def generated_files(vehicles: int = 2, registry: str = "") -> dict[Path, str]:
-    files = {K8S_DIR / "configmap.yaml": render_configmap(vehicles)}
+    files = {
+        K8S_DIR / "configmap.yaml": render_configmap(vehicles),
+        K8S_DIR / "zenoh-router.yaml": render_router(registry),
+    }
     for i in range(1, vehicles + 1):
         files[K8S_DIR / f"edge-vehicle-{i}.yaml"] = render_edge(i, registry)
         files[K8S_DIR / f"vehicle-sim-{i}.yaml"] = render_vehicle_sim(i, registry)

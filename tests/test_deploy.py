@@ -9,7 +9,6 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -45,6 +44,7 @@ def test_there_is_something_to_validate():
     assert {"Namespace", "ConfigMap", "Secret", "Deployment", "Service"} <= kinds
     names = {d["metadata"]["name"] for d in _by_kind("Deployment")}
     assert {"zenoh-router", "edge-vehicle-1", "edge-vehicle-2", "vehicle-sim-1"} <= names
+    assert {"edge-vehicle-1-standby", "edge-vehicle-2-standby", "vehicle-sim-2"} <= names
     assert len(DOCKERFILES) == 2
 
 
@@ -105,25 +105,82 @@ def _pod(doc: dict) -> dict:
     return doc["spec"]["template"]["spec"]
 
 
+def _command_line(dep: dict) -> list[str]:
+    """What the container runs after `edgempc`: the vehicle image's entrypoint adds `vehicle`."""
+    (container,) = _pod(dep)["containers"]
+    sim = dep["metadata"]["labels"]["app.kubernetes.io/name"] == "edgempc-vehicle-sim"
+    return ["vehicle", *container["args"]] if sim else container["args"]
+
+
 def test_every_container_command_line_is_one_the_cli_takes():
+    kinds = set()
     for dep in _by_kind("Deployment"):
         name = dep["metadata"]["name"]
         (container,) = _pod(dep)["containers"]
-        if name.startswith("edge-vehicle-"):
-            i = int(name.rsplit("-", 1)[1])
-            args = _edge_subparser_args(container["args"])
-            assert args.cmd == "edge" and args.connect == "udpin:0.0.0.0:14540"
+        args = _edge_subparser_args(_command_line(dep))
+        if name == "zenoh-router":
+            assert args.cmd == "router" and args.listen == ["tcp/0.0.0.0:7447"]
+            kinds.add("router")
+        elif name.startswith("edge-vehicle-"):
+            i = int(name.removesuffix("-standby").rsplit("-", 1)[1])
+            # Both edges dial the vehicle's Service; only the standby's name and role differ.
+            assert args.cmd == "edge"
+            assert args.connect == f"udpout:vehicle-sim-{i}.edgempc.svc:14540"
             assert args.signing_key == "/secrets/key"
             assert args.controller_config == f"/config/controller-vehicle-{i}.toml"
+            assert args.bus_config == "/config/bus-cluster.toml"
+            standby = name.endswith("-standby")
+            assert args.standby is standby and args.link_id is None  # signs as link 1 / 0
+            assert args.edge_id == ("standby" if standby else None)
+            kinds.add("standby" if standby else "edge")
         elif name.startswith("vehicle-sim-"):
             i = int(name.rsplit("-", 1)[1])
-            # What the image's entrypoint runs: vehicle --connect udpout:<resolved>:PORT ARGS.
-            env = {e["name"]: e["value"] for e in container["env"]}
-            assert env["EDGE_HOST"] == f"edge-vehicle-{i}.edgempc.svc"
-            connect = f"udpout:10.0.0.1:{env['EDGE_PORT']}"
-            args = _edge_subparser_args(["vehicle", "--connect", connect, *container["args"]])
+            # The image's entrypoint without EDGE_HOST: `edgempc vehicle ARGS`, listening.
+            assert "env" not in container
+            assert args.connect == "udpin:0.0.0.0:14540"
             assert args.vehicle_config == f"/config/vehicle-{i}.toml"
             assert args.signing_key == "/secrets/key"
+            kinds.add("vehicle")
+        else:
+            raise AssertionError(f"a Deployment this test does not know: {name}")
+    assert kinds == {"router", "edge", "standby", "vehicle"}
+
+
+def test_each_vehicle_has_one_primary_and_one_standby_on_separate_nodes_if_possible():
+    edges: dict[str, list[dict]] = {}
+    for dep in _by_kind("Deployment"):
+        labels = dep["spec"]["template"]["metadata"]["labels"]
+        if labels["app.kubernetes.io/name"] == "edgempc-edge":
+            edges.setdefault(labels["edgempc/vehicle"], []).append(dep)
+    assert set(edges) == {"1", "2"}
+    for i, deps in edges.items():
+        roles = sorted(d["spec"]["template"]["metadata"]["labels"]["edgempc/role"] for d in deps)
+        assert roles == ["primary", "standby"], i
+        for d in deps:
+            assert d["spec"]["replicas"] == 1 and d["spec"]["strategy"]["type"] == "Recreate"
+            term = _pod(d)["affinity"]["podAntiAffinity"][
+                "preferredDuringSchedulingIgnoredDuringExecution"
+            ][0]["podAffinityTerm"]
+            assert term["labelSelector"]["matchLabels"] == {
+                "app.kubernetes.io/name": "edgempc-edge",
+                "edgempc/vehicle": i,
+            }  # the pair's pods, either role: the standby avoids its primary's node
+        # Their selectors do not overlap (one Deployment never adopts the other's pod).
+        a, b = (d["spec"]["selector"]["matchLabels"] for d in deps)
+        assert a["edgempc/role"] != b["edgempc/role"]
+
+
+def test_the_fail_over_vehicle_config_lets_a_standby_in_within_the_link_timeout(tmp_path):
+    from edgempc.settings_io import failsafe_config, vehicle_config
+
+    (cm,) = _by_kind("ConfigMap")
+    (tmp_path / "failsafe.toml").write_text(cm["data"]["failsafe.toml"])
+    timeout_s = failsafe_config(tmp_path / "failsafe.toml").link_timeout_s
+    for i in (1, 2):
+        (tmp_path / "v.toml").write_text(cm["data"][f"vehicle-{i}.toml"])
+        # A new sender is taken after this silence: at most the failsafe's link timeout, so
+        # the standby's commands are taken while the vehicle holds, long before it lands.
+        assert vehicle_config(tmp_path / "v.toml").peer_silence_s <= timeout_s
 
 
 def test_config_files_the_pods_name_are_in_the_configmap():
@@ -135,18 +192,39 @@ def test_config_files_the_pods_name_are_in_the_configmap():
                     assert arg.removeprefix("/config/") in cm["data"], arg
 
 
-def test_services_select_their_edge_and_expose_udp_mavlink():
+def test_services_select_their_deployment_and_the_dialled_endpoints_exist():
     deployments = {d["metadata"]["name"]: d for d in _by_kind("Deployment")}
+    endpoints = set()  # (host, protocol, port) that a Service offers
     for svc in _by_kind("Service"):
-        dep = deployments[svc["metadata"]["name"]]
+        name = svc["metadata"]["name"]
+        dep = deployments[name]  # a Service is named after the Deployment it fronts
         labels = dep["spec"]["template"]["metadata"]["labels"]
         assert svc["spec"]["selector"].items() <= labels.items()
         assert dep["spec"]["selector"]["matchLabels"].items() <= labels.items()
+        # It selects that Deployment's pods only (not, say, both edges of a vehicle).
+        for other, d in deployments.items():
+            if other != name:
+                theirs = d["spec"]["template"]["metadata"]["labels"]
+                assert not svc["spec"]["selector"].items() <= theirs.items(), (name, other)
         ports = {p["name"]: p for c in _pod(dep)["containers"] for p in c.get("ports", [])}
         for port in svc["spec"]["ports"]:
-            assert port["targetPort"] in ports
-            if svc["metadata"]["name"].startswith("edge-vehicle-"):
-                assert port["protocol"] == "UDP" and port["port"] == 14540
+            target = ports[port["targetPort"]]  # a named port of the container
+            assert port["name"] == port["targetPort"]
+            assert (target["protocol"], target["containerPort"]) == (port["protocol"], port["port"])
+            endpoints.add((f"{name}.edgempc.svc", port["protocol"], port["port"]))
+    assert {s["metadata"]["name"] for s in _by_kind("Service")} == {
+        "zenoh-router", "vehicle-sim-1", "vehicle-sim-2",
+    }  # fmt: skip
+    # What the pods dial is what a Service offers: the edges' MAVLink, the buses' router.
+    for dep in _by_kind("Deployment"):
+        args = _edge_subparser_args(_command_line(dep))
+        if args.cmd == "edge":
+            host, port = args.connect.removeprefix("udpout:").rsplit(":", 1)
+            assert (host, "UDP", int(port)) in endpoints, args.connect
+    (cm,) = _by_kind("ConfigMap")
+    (router,) = tomllib.loads(cm["data"]["bus-cluster.toml"])["connect"]
+    host, port = router.removeprefix("tcp/").rsplit(":", 1)
+    assert (host, "TCP", int(port)) in endpoints
 
 
 def test_signing_key_is_mounted_owner_only_and_pods_run_as_non_root():
@@ -288,8 +366,9 @@ def test_readme_says_what_was_run_here():
 @pytest.mark.realtime
 def test_the_pods_command_lines_fly_here(tmp_path):
     """edge-vehicle-1 and vehicle-sim-1 without containers: the ConfigMap's files, the init
-    container's key copy, the containers' args (paths and port remapped, a short mission), the
-    vehicle image's entrypoint resolving EDGE_HOST. Signed MAVLink over UDP on loopback."""
+    container's key copy, the containers' args (paths, the Service's host and the port
+    remapped, a short mission), the vehicle through the image's entrypoint, listening; the
+    edge dialling it. Signed MAVLink over UDP on loopback."""
     from edgempc.fleet import free_udp_ports
     from edgempc.report import write_report
     from mavlink_bridge.signing import write_key
@@ -309,6 +388,7 @@ def test_the_pods_command_lines_fly_here(tmp_path):
         out = []
         for a in args:
             a = a.replace("/config/", f"{cfg}/").replace("/secrets/", f"{sec}/")
+            a = a.replace("vehicle-sim-1.edgempc.svc", "127.0.0.1")
             out.append(a.replace("/data/", f"{data}/").replace(":14540", f":{port}"))
         return out
 
@@ -322,27 +402,23 @@ def test_the_pods_command_lines_fly_here(tmp_path):
     # No zenoh router here: the pod's bus is switched off for this local flight.
     edge_args += ["--mission", str(mission), "--horizon", "20", "--bus", "off"]
     veh = _pod(deps["vehicle-sim-1"])["containers"][0]
-    env = dict(
-        os.environ,
-        PATH=f"{Path(sys.executable).parent}:/usr/bin:/bin",
-        EDGE_HOST="localhost",
-        EDGE_PORT=str(port),
+    env = {k: v for k, v in os.environ.items() if k != "EDGE_HOST"}  # the pod sets none
+    env["PATH"] = f"{Path(sys.executable).parent}:/usr/bin:/bin"
+    # The vehicle listens; the edge dials it and speaks until heard (either may start first).
+    vehicle = subprocess.Popen(
+        ["sh", str(DEPLOY / "vehicle-entrypoint.sh"), *remap(veh["args"])], env=env, cwd=ROOT
     )
-    edge = subprocess.Popen([sys.executable, "-m", "edgempc.cli", *edge_args], cwd=ROOT)
     try:
-        time.sleep(0.5)
-        vehicle = subprocess.Popen(
-            ["sh", str(DEPLOY / "vehicle-entrypoint.sh"), *remap(veh["args"])], env=env, cwd=ROOT
-        )
+        edge = subprocess.Popen([sys.executable, "-m", "edgempc.cli", *edge_args], cwd=ROOT)
         try:
             assert edge.wait(timeout=90) == 0
         finally:
-            vehicle.send_signal(2)
-            vehicle.wait(10)
+            if edge.poll() is None:
+                edge.kill()
+                edge.wait()
     finally:
-        if edge.poll() is None:
-            edge.kill()
-            edge.wait()
+        vehicle.send_signal(2)
+        vehicle.wait(10)
     s = write_report(data / "run")
     assert s["completed"] is True and s["tracking"]["max_m"] < 0.25
     assert s["refused"] == {}  # every command was signed with the Secret's key and accepted

@@ -188,7 +188,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
-    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    peer_silence_s = 0.25  # udpin: a new sender only after the peer was silent this long
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
     setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
@@ -283,7 +283,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
-    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    peer_silence_s = 0.25  # udpin: a new sender only after the peer was silent this long
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
     setpoints = "listed"          # the listed ground stations and the edge may arm and switch modes);
