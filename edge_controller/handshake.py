@@ -136,7 +136,9 @@ class Handshake:
         for _ in range(rounds):
             self.ep.send(self.sync.request(self.clock()))
             self.inbox.pump_until(self.clock() + 20_000_000, self.stop.is_set)
-        self.wait_for("TIMESYNC reply", lambda: self.sync.synced, 2.0)
+        # Disciplined: SYSTEM_TIME comes with each HEARTBEAT (1 Hz), within the same wait.
+        what = "TIMESYNC reply" + (" and SYSTEM_TIME" if self.sync.source == "disciplined" else "")
+        self.wait_for(what, lambda: self.sync.synced, 2.0)
 
     def command(
         self,

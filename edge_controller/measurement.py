@@ -25,8 +25,13 @@ from mavlink_bridge.messages import (
     Inbound,
     LocalPositionNed,
     StatusText,
+    SystemTime,
     Timesync,
 )
+
+
+def _wall_minus_mono_ns() -> int:
+    return time.clock_gettime_ns(time.CLOCK_REALTIME) - time.monotonic_ns()
 
 
 @dataclass(frozen=True)
@@ -69,10 +74,13 @@ class VehicleInbox:
         on_measurement: Callable[[Measurement], None],
         progress: Callable[[str], None],
         clock: Callable[[], int] = time.monotonic_ns,
+        wall_minus_mono_ns: Callable[[], int] | None = None,
     ) -> None:
         self.ep, self.target_system, self.sync = ep, target_system, sync
         self.telemetry, self.on_measurement, self.progress = telemetry, on_measurement, progress
         self.clock = clock
+        # Our CLOCK_REALTIME - CLOCK_MONOTONIC (SYSTEM_TIME's wall time onto our clock).
+        self.wall_minus_mono_ns = wall_minus_mono_ns or _wall_minus_mono_ns
         self.pos: Inbound | None = None  # the latest LOCAL_POSITION_NED
         self.att: Inbound | None = None  # the latest ATTITUDE
         self.measurement: Measurement | None = None  # the latest matched pair
@@ -116,6 +124,14 @@ class VehicleInbox:
             case Heartbeat():
                 self.heartbeat = msg
                 self.heartbeat_rx_ns = inbound.t_rx_ns
+            case SystemTime():
+                offset_ns = self.sync.on_system_time(msg, self.wall_minus_mono_ns())
+                if offset_ns is not None:
+                    self.telemetry.log(
+                        "/edge/system_time",
+                        {"time_boot_ms": msg.time_boot_ms, "offset_ms": offset_ns / 1e6},
+                        inbound.t_rx_ns,
+                    )
             case Timesync():
                 sample = self.sync.on_reply(msg, inbound.t_rx_ns)
                 if sample is not None:

@@ -106,7 +106,9 @@ class EdgeNode:
             mpc_settings = dataclasses.replace(mpc_settings, deadline_s=1.0 / cfg.rate_hz)
         self.control = build_control(cfg, mpc_settings)
         self.mpc, self.estimator = self.control.mpc, self.control.estimator
-        self.sync = ClockSync()
+        # Lockstep's clocks are simulated (no wall clock, no SYSTEM_TIME): TIMESYNC there.
+        lockstep = lockstep_delays_s is not None
+        self.sync = ClockSync(source="timesync" if lockstep else cfg.clock_source)
         self.telemetry = Telemetry(self.log, bus, bus_metadata)
         self.inbox = VehicleInbox(
             endpoint, cfg.target_system, self.sync, self.telemetry, self.control.observe,

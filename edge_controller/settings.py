@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from configs.loader import check_range
+from edge_controller.clock_sync import CLOCK_SOURCES
 from edge_controller.disturbance import DisturbanceConfig
 from edge_controller.estimator import EstimatorConfig
 from edge_controller.model import ModelParams
@@ -28,6 +29,10 @@ class ControllerConfig:
     heartbeat_timeout_s: float = 20.0  # give up if the vehicle is not heard within this
     state_timeout_s: float = 0.3  # a state older than this is not flown on (the vehicle holds)
     timesync_rate_hz: float = 2.0  # TIMESYNC requests during flight
+    # The vehicle clock's offset from TIMESYNC (two-way: half a link's asymmetry is its error),
+    # or "disciplined": from the vehicle's SYSTEM_TIME through the wall clock both hosts keep
+    # disciplined (PTP/NTP), with no assumption on the link (edge_controller/clock_sync.py).
+    clock_source: str = "timesync"
     # No state for this long, once flying: the edge gives the flight up. Long: a link blackout
     # looks the same as a dead vehicle from here, and the vehicle's failsafe hands back after
     # one (or lands, and the edge sees it disarmed when the link returns). `edgempc fly` does
@@ -71,6 +76,10 @@ class ControllerConfig:
         check_range("offboard_prestream_s", self.offboard_prestream_s, 0.0, 10.0, "s")
         check_range("offboard_wait_s", self.offboard_wait_s, 0.5, 3600.0, "s")
         check_range("landed_height_m", self.landed_height_m, 0.01, 0.5, "m")
+        if self.clock_source not in CLOCK_SOURCES:
+            raise ValueError(
+                f"clock_source must be one of {list(CLOCK_SOURCES)}, got {self.clock_source!r}"
+            )
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {list(SCHEDULES)}, got {self.schedule!r}")
         check_range("fallback_margin_s", self.fallback_margin_s, 0.0005, 1.0, "s")

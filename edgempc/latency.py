@@ -16,7 +16,9 @@ first flies it (the vehicle's clock; under one physics step).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -70,12 +72,14 @@ def paper_rows(values: np.ndarray | list[float]) -> dict[str, float]:
 @dataclass
 class ClockInfo:
     offset_ns: int  # vehicle clock - edge clock
-    source: str  # "shared_monotonic" | "timesync"
+    source: str  # "shared_monotonic" | "timesync" | "disciplined"
     rtt_ms_median: float
     timesync_offset_ms: float | None  # TIMESYNC's estimate, beside the exact one
     # (vehicle time from which it holds, offset): the vehicle lets its clock slip when the host
     # stalls it, so on a shared clock the offset is piecewise constant.
     steps: tuple[tuple[float, int], ...] = ()
+    # The one-way estimate from the vehicle's SYSTEM_TIME (wall clocks), None without samples.
+    disciplined_offset_ms: float | None = None
 
     def offset_at(self, t_vehicle_s: float) -> int:
         off = self.offset_ns
@@ -121,16 +125,59 @@ def timesync_error_ms(edge: RunLog, clock: ClockInfo) -> float | None:
     its clock slip when its host stalls it, and the samples follow. None without a shared
     clock (then the estimate is all there is) or without samples."""
     samples = edge.topic("/edge/timesync")
-    if clock.source != "shared_monotonic" or not samples:
+    if not samples:
         return None
     rtt = np.array([s["rtt_ms"] for s in samples])
     keep = rtt <= rtt.min() + max(1.0, 0.1 * rtt.min())
+    return _error_ms([s for s, kept in zip(samples, keep, strict=True) if kept], clock)
+
+
+def disciplined_error_ms(edge: RunLog, clock: ClockInfo) -> float | None:
+    """The same for the one-way estimate from SYSTEM_TIME (every sample)."""
+    return _error_ms(edge.topic("/edge/system_time"), clock)
+
+
+def _error_ms(samples: list[dict], clock: ClockInfo) -> float | None:
+    if clock.source != "shared_monotonic" or not samples:
+        return None
     errors = []
-    for s, kept in zip(samples, keep, strict=True):
-        if kept:
-            t_vehicle_s = (s["_publish_ns"] + clock.offset_ns) / 1e9  # near enough for a step
-            errors.append(s["offset_ms"] - clock.offset_at(t_vehicle_s) / 1e6)
+    for s in samples:
+        t_vehicle_s = (s["_publish_ns"] + clock.offset_ns) / 1e9  # near enough for a step
+        errors.append(s["offset_ms"] - clock.offset_at(t_vehicle_s) / 1e6)
     return float(np.median(errors))
+
+
+def estimate_source(edge: RunLog) -> str:
+    """The clock source the edge flew with (controller setting; older logs: TIMESYNC)."""
+    entry = edge.metadata.get("controller_config", {})
+    return (
+        json.loads(entry["json"]).get("clock_source", "timesync") if "json" in entry else "timesync"
+    )
+
+
+def edge_estimate_ns(edge: RunLog) -> tuple[int | None, str]:
+    """The offset the edge's log alone gives, and its source: the one-way estimate where the
+    edge flew with it, else TIMESYNC's."""
+    one_way = [s["offset_ms"] for s in edge.topic("/edge/system_time")]
+    if one_way and estimate_source(edge) == "disciplined":
+        return int(float(np.median(one_way)) * 1e6), "disciplined"
+    return timesync_offset_ns(edge)[0], "timesync"
+
+
+def clock_summary(edge: RunLog, clock: ClockInfo) -> dict[str, Any]:
+    """summary.json's `clock`: the offset the report used and where from (`source`), the
+    estimate the edge flew with (`estimate_source`), and each estimate beside the exact
+    offset where the clock is shared (errors None otherwise: nothing to hold them to)."""
+    return {
+        "offset_ms": clock.offset_ns / 1e6,
+        "rtt_ms_median": clock.rtt_ms_median,
+        "source": clock.source,
+        "estimate_source": estimate_source(edge),
+        "timesync_offset_ms": clock.timesync_offset_ms,
+        "timesync_error_ms": timesync_error_ms(edge, clock),
+        "disciplined_offset_ms": clock.disciplined_offset_ms,
+        "disciplined_error_ms": disciplined_error_ms(edge, clock),
+    }
 
 
 def one_clock(vehicle: RunLog, edge: RunLog) -> bool:
@@ -144,16 +191,20 @@ def one_clock(vehicle: RunLog, edge: RunLog) -> bool:
 
 def clock_info(vehicle: RunLog, edge: RunLog) -> ClockInfo:
     ts_offset, rtt_med = timesync_offset_ns(edge)
+    ts_ms = None if ts_offset is None else ts_offset / 1e6
+    one_way = [s["offset_ms"] for s in edge.topic("/edge/system_time")]
+    disc_ms = float(np.median(one_way)) if one_way else None
     clocks = vehicle.topic("/vehicle/clock")
     if one_clock(vehicle, edge) and clocks:
         steps = tuple(sorted((c["t_vehicle_s"], -int(c["boot_mono_ns"])) for c in clocks))
-        ts_ms = None if ts_offset is None else ts_offset / 1e6
-        return ClockInfo(steps[0][1], "shared_monotonic", rtt_med, ts_ms, steps)
+        return ClockInfo(steps[0][1], "shared_monotonic", rtt_med, ts_ms, steps, disc_ms)
+    if disc_ms is not None and estimate_source(edge) == "disciplined":
+        return ClockInfo(int(disc_ms * 1e6), "disciplined", rtt_med, ts_ms, (), disc_ms)
     if ts_offset is None:
         raise ValueError(
             "no TIMESYNC samples in the edge log and no shared clock: cannot map clocks"
         )
-    return ClockInfo(ts_offset, "timesync", rtt_med, ts_offset / 1e6)
+    return ClockInfo(ts_offset, "timesync", rtt_med, ts_ms, (), disc_ms)
 
 
 def latency_series(vehicle: RunLog, edge: RunLog, clock: ClockInfo) -> LatencySeries:

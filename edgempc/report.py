@@ -265,14 +265,7 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             clock = dataclasses.replace(clock, source="lockstep: delays simulated, not measured")
         summary["latency_ms"] = latency.latency_table(lat)
         summary["d1_parts_ms"] = latency.d1_parts(lat)
-        ts = clock.timesync_offset_ms
-        summary["clock"] = {
-            "offset_ms": clock.offset_ns / 1e6,
-            "rtt_ms_median": clock.rtt_ms_median,
-            "source": clock.source,
-            "timesync_offset_ms": ts,
-            "timesync_error_ms": report_parts.timesync_error_ms(edge, clock),
-        }
+        summary["clock"] = latency.clock_summary(edge, clock)
         ident = lat.identity_error
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)

@@ -37,13 +37,13 @@ def edge_latency(edge: RunLog, lockstep: bool) -> latency.LatencySeries:
     """The latency series the edge's log holds; what needs the vehicle's is empty. In lockstep
     sim time and wall time are unrelated: d1 was simulated and the send interval is the
     machine's speed, so both are left empty (as the two-log report leaves d1)."""
-    ts_offset, _rtt = latency.timesync_offset_ns(edge)
+    off_ns, _source = latency.edge_estimate_ns(edge)
     states = edge.topic("/edge/state")
-    if ts_offset is None or not states or lockstep:
+    if off_ns is None or not states or lockstep:
         d1 = np.array([])
     else:
         d1 = np.array(
-            [(s["t_rx_ns"] - (s["time_boot_ms"] * 1_000_000 - ts_offset)) / 1e6 for s in states]
+            [(s["t_rx_ns"] - (s["time_boot_ms"] * 1_000_000 - off_ns)) / 1e6 for s in states]
         )
     commands = edge.topic("/edge/command")
     sends = np.sort(np.array([c["t_send_ns"] for c in commands if c.get("t_send_ns")], float))
@@ -64,10 +64,15 @@ def edge_latency(edge: RunLog, lockstep: bool) -> latency.LatencySeries:
 def clock_summary(edge: RunLog) -> dict:
     ts_offset, rtt = latency.timesync_offset_ns(edge)
     ts = None if ts_offset is None else ts_offset / 1e6
+    off_ns, source = latency.edge_estimate_ns(edge)
+    one_way = [s["offset_ms"] for s in edge.topic("/edge/system_time")]
     return {
-        "offset_ms": math.nan if ts is None else ts,
+        "offset_ms": math.nan if off_ns is None else off_ns / 1e6,
         "rtt_ms_median": rtt,
-        "source": "timesync (edge log only)",
+        "source": f"{source} (edge log only)",
+        "estimate_source": latency.estimate_source(edge),
         "timesync_offset_ms": ts,
         "timesync_error_ms": None,
+        "disciplined_offset_ms": float(np.median(one_way)) if one_way else None,
+        "disciplined_error_ms": None,
     }

@@ -54,6 +54,15 @@ def lines(
                 f"(off by {c['timesync_error_ms']:+.3f} ms).",
                 "",
             ]
+        if c.get("disciplined_offset_ms") is not None:
+            err = c.get("disciplined_error_ms")
+            lines += [
+                f"One-way estimate (SYSTEM_TIME through the wall clocks): "
+                f"{c['disciplined_offset_ms']:.3f} ms"
+                + ("" if err is None else f" (off by {err:+.3f} ms)")
+                + f"; the edge flew with {c.get('estimate_source', 'timesync')}.",
+                "",
+            ]
         lines += latency.markdown_table(summary["latency_ms"]) + [""]
         parts = summary.get("d1_parts_ms")
         if parts and parts["vehicle"]["n"]:

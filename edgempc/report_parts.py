@@ -76,18 +76,11 @@ def parts(vehicle: RunLog, edges: list[RunLog]) -> list[dict[str, Any]]:
                 "offset_ms": clock.offset_ns / 1e6,
                 "source": clock.source,
                 "timesync_offset_ms": ts,
-                "timesync_error_ms": timesync_error_ms(e, clock),
+                "timesync_error_ms": latency.timesync_error_ms(e, clock),
+                "disciplined_error_ms": latency.disciplined_error_ms(e, clock),
             }
         out.append(part)
     return out
-
-
-def timesync_error_ms(edge: RunLog, clock: latency.ClockInfo) -> float | None:
-    """TIMESYNC's error against the exact offset where the clock is shared, else against
-    nothing (None): the estimate is the offset then."""
-    if clock.source == "shared_monotonic":
-        return latency.timesync_error_ms(edge, clock)
-    return None
 
 
 def applied_by_sender(vehicle: RunLog) -> list[dict[str, Any]]:

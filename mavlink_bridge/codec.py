@@ -45,6 +45,7 @@ from mavlink_bridge.messages import (
     SetAttitudeTarget,
     StatusText,
     SysStatus,
+    SystemTime,
     Timesync,
     Unhandled,
 )
@@ -144,6 +145,8 @@ class MavCodec:
                 )  # fmt: skip
             case Timesync():
                 return m.timesync_encode(int(msg.tc1_ns), int(msg.ts1_ns))
+            case SystemTime():
+                return m.system_time_encode(int(msg.time_unix_usec), _clamp_u32(msg.time_boot_ms))
             case CommandLong():
                 return m.command_long_encode(
                     msg.target_system,
@@ -396,6 +399,8 @@ def _from_mavlink(m: mavlink2.MAVLink_message) -> Message:
             )  # fmt: skip
         case "TIMESYNC":
             return Timesync(m.tc1, m.ts1)
+        case "SYSTEM_TIME":
+            return SystemTime(m.time_unix_usec, m.time_boot_ms)
         case "COMMAND_LONG":
             return CommandLong(
                 command=m.command,

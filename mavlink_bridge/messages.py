@@ -225,6 +225,15 @@ class SysStatus:
 
 
 @dataclass(frozen=True)
+class SystemTime:
+    """The sender's wall clock (CLOCK_REALTIME, us since the Unix epoch; 0: unknown) at the
+    exact moment its own clock read time_boot_ms."""
+
+    time_unix_usec: int
+    time_boot_ms: int
+
+
+@dataclass(frozen=True)
 class Timesync:
     """tc1 == 0: a request stamped ts1 by the sender; tc1 != 0: the answer (tc1 = responder's
     clock, ts1 = the request's ts1 echoed). Both in nanoseconds, each on its own clock."""

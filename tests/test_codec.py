@@ -112,9 +112,17 @@ def test_unknown_message_type_is_unhandled_not_an_error():
     from pymavlink.dialects.v20 import common
 
     mav = common.MAVLink(None, 7, 1)
-    frame = mav.system_time_encode(1, 2).pack(mav)
+    frame = mav.scaled_pressure_encode(1, 1013.0, 0.1, 2000).pack(mav)
     out = MavCodec(1, 1).decode_datagram(bytes(frame), 0)
-    assert out[0].msg == Unhandled("SYSTEM_TIME")
+    assert out[0].msg == Unhandled("SCALED_PRESSURE")
+
+
+def test_system_time_round_trips_with_its_microsecond_wall_clock():
+    from mavlink_bridge.messages import SystemTime
+
+    msg = SystemTime(time_unix_usec=1_797_000_000_123_456, time_boot_ms=4_000_000_123)
+    out = MavCodec(1, 1).decode_datagram(MavCodec(2, 1).encode(msg), 0)
+    assert out[0].msg == msg
 
 
 @settings(max_examples=300)

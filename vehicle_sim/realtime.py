@@ -28,6 +28,7 @@ from typing import Any
 
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
+from mavlink_bridge.messages import SystemTime
 from runlog.writer import McapLog, NullLog
 from vehicle_sim import dynamics
 from vehicle_sim.batch_step import BatchStep
@@ -114,11 +115,22 @@ class VehicleServer(Runner):
         lags and sim time slips. Never a burst: a missed beat is skipped. Returns now (ns)."""
         now = time.monotonic_ns()
         if now >= self._next_hb_ns:
+            wall = time.clock_gettime_ns(time.CLOCK_REALTIME)
+            self.ep.send(system_time(self.boot_ns, time.monotonic_ns(), wall))
             self.ep.send(self.core.beat())
             self._next_hb_ns += self._hb_period_ns
             if self._next_hb_ns <= now:
                 self._next_hb_ns = now + self._hb_period_ns
         return now
+
+
+def system_time(boot_mono_ns: int, mono_ns: int, wall_ns: int) -> SystemTime:
+    """SYSTEM_TIME for the whole vehicle millisecond before `mono_ns`: the wall clock
+    (`wall_ns`, read next to `mono_ns`) carried back to that exact moment, so an edge whose
+    wall clock is disciplined to ours can map our time onto its own from this one message."""
+    t_ms = (mono_ns - boot_mono_ns) // 1_000_000
+    at_ns = wall_ns - (mono_ns - (boot_mono_ns + t_ms * 1_000_000))
+    return SystemTime(time_unix_usec=at_ns // 1_000, time_boot_ms=t_ms)
 
 
 class VehicleFleet:

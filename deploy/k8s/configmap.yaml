@@ -12,6 +12,7 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
 
     [model]                      # the paper's 8-state prediction model (z up)
     drag_x = 0.10
@@ -227,6 +228,7 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
     target_system = 1
 
     [model]                      # the paper's 8-state prediction model (z up)
@@ -322,6 +324,7 @@ data:
     rate_hz = 50.0               # control rate, 20..100 Hz
     hover_thrust = 0.5           # the edge's belief of the vehicle's hover thrust
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
     target_system = 2
 
     [model]                      # the paper's 8-state prediction model (z up)
