@@ -5,6 +5,7 @@ clock offset, and shows each edge's part: who commanded when, and how each one e
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +42,10 @@ def latency_series(vehicle: RunLog, edges: list[RunLog]) -> latency.LatencySerie
     if len(parts) == 1:
         return parts[0]
     joined = {
-        name: np.concatenate([getattr(p, name) for p in parts])
-        for name in ("d1", "d2", "solve", "d_down", "L_total", "identity_error",
-                     "t_command_vehicle_s", "d1_vehicle", "d1_transit")
-    }  # fmt: skip
+        f.name: np.concatenate([getattr(p, f.name) for p in parts])
+        for f in dataclasses.fields(latency.LatencySeries)
+        if f.name != "inter_command"
+    }
     return latency.LatencySeries(inter_command=parts[0].inter_command, **joined)
 
 
