@@ -231,12 +231,11 @@ def refusals(vehicle: RunLog) -> dict[str, int]:
 def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The summary and the series for the figures. Without vehicle.mcap (the edge flew
     against another vehicle): all that the edge's log allows, and what needs the vehicle's."""
-    edge = read_log(run_dir / "edge.mcap")
+    edges = report_parts.edge_logs(run_dir)  # more than one: a standby took the flight over
+    edge = edges[0]
     if not (run_dir / "vehicle.mcap").exists():
         return summarise_edge_only(edge)
     vehicle = read_log(run_dir / "vehicle.mcap")
-    edges = report_parts.edge_logs(run_dir)  # more than one: a standby took the flight over
-    edge = edges[0]
     for log in (vehicle, *edges):
         if log.truncated:  # the figures hold only what is there: say so, not only in the JSON
             _log.warning(log.truncation_warning("reporting on"))
@@ -254,10 +253,11 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "refused": refusals(vehicle),
         "logs_truncated": {"vehicle": vehicle.truncated, "edge": edge.truncated},
     }
-    _waypoints_into(summary["tracking"], track)
     if len(edges) > 1:
+        summary["solve_ms"] |= _percentiles([c["solve_ms"] for c in commands])
         summary["edges"] = report_parts.parts(vehicle, edges)
         summary["senders"] = report_parts.applied_by_sender(vehicle)
+    _waypoints_into(summary["tracking"], track)
     lat = None
     if commands:
         clock = latency.clock_info(vehicle, edge)
@@ -270,14 +270,7 @@ def summarise(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             clock = dataclasses.replace(clock, source="lockstep: delays simulated, not measured")
         summary["latency_ms"] = latency.latency_table(lat)
         summary["d1_parts_ms"] = latency.d1_parts(lat)
-        ts = clock.timesync_offset_ms
-        summary["clock"] = {
-            "offset_ms": clock.offset_ns / 1e6,
-            "rtt_ms_median": clock.rtt_ms_median,
-            "source": clock.source,
-            "timesync_offset_ms": ts,
-            "timesync_error_ms": report_parts.timesync_error_ms(edge, clock),
-        }
+        summary["clock"] = latency.clock_summary(edge, clock)
         ident = lat.identity_error
         summary["latency_identity_max_error_ms"] = float(ident.max()) if ident.size else math.nan
         summary["commands_lost"] = len(commands) - int(lat.L_total.size)

@@ -5,6 +5,7 @@ clock offset, and shows each edge's part: who commanded when, and how each one e
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +42,10 @@ def latency_series(vehicle: RunLog, edges: list[RunLog]) -> latency.LatencySerie
     if len(parts) == 1:
         return parts[0]
     joined = {
-        name: np.concatenate([getattr(p, name) for p in parts])
-        for name in ("d1", "d2", "solve", "d_down", "L_total", "identity_error",
-                     "t_command_vehicle_s", "d1_vehicle", "d1_transit")
-    }  # fmt: skip
+        f.name: np.concatenate([getattr(p, f.name) for p in parts])
+        for f in dataclasses.fields(latency.LatencySeries)
+        if f.name != "inter_command"
+    }
     return latency.LatencySeries(inter_command=parts[0].inter_command, **joined)
 
 
@@ -76,18 +77,11 @@ def parts(vehicle: RunLog, edges: list[RunLog]) -> list[dict[str, Any]]:
                 "offset_ms": clock.offset_ns / 1e6,
                 "source": clock.source,
                 "timesync_offset_ms": ts,
-                "timesync_error_ms": timesync_error_ms(e, clock),
+                "timesync_error_ms": latency.timesync_error_ms(e, clock),
+                "disciplined_error_ms": latency.disciplined_error_ms(e, clock),
             }
         out.append(part)
     return out
-
-
-def timesync_error_ms(edge: RunLog, clock: latency.ClockInfo) -> float | None:
-    """TIMESYNC's error against the exact offset where the clock is shared, else against
-    nothing (None): the estimate is the offset then."""
-    if clock.source == "shared_monotonic":
-        return latency.timesync_error_ms(edge, clock)
-    return None
 
 
 def applied_by_sender(vehicle: RunLog) -> list[dict[str, Any]]:

@@ -14,6 +14,7 @@ data:
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
 
     [model]                      # the paper's 8-state prediction model (z up)
     drag_x = 0.10
@@ -201,7 +202,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
-    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    peer_silence_s = 0.25  # udpin: a new sender only after the peer was silent this long
     onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
@@ -247,6 +248,7 @@ data:
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
     target_system = 1
 
     [model]                      # the paper's 8-state prediction model (z up)
@@ -303,7 +305,7 @@ data:
     vehicle_clock_senders = [[255, 191]]
     takeoff_alt_m = 2.5          # onboard NAV_TAKEOFF height when the command gives none
     takeoff_speed_mps = 1.0      # onboard take-off climb rate
-    peer_silence_s = 2.0         # udpin: a new sender only after the peer was silent this long
+    peer_silence_s = 0.25  # udpin: a new sender only after the peer was silent this long
     onboard_controller = "cascaded"  # flies RIDE_THROUGH and HOLD: "cascaded" or "light_mpc"
 
     [command_access]              # who may send each group: listed | edge | any | none (PX4's default:
@@ -349,6 +351,7 @@ data:
     schedule = "state"           # step on each arriving state, or "tick": on our clock (the paper's)
     plan_rate_hz = 10.0          # the MPC's plan sent beside the commands (0 = none), for RIDE_THROUGH
     plan_length_s = 2.0          # its span, five points; must equal the failsafe's plan_length_s
+    clock_source = "timesync"    # the vehicle clock's offset: TIMESYNC, or "disciplined" (SYSTEM_TIME via PTP/NTP wall clocks)
     target_system = 2
 
     [model]                      # the paper's 8-state prediction model (z up)
