@@ -2,7 +2,8 @@
 (udpin) in one host, the primary edge and a hot standby dial it from two others, both on the
 bus through a Zenoh router in a fourth; MAVLink signed with one key, each edge its own link id.
 The primary is SIGKILLed mid-circle: the standby takes the flight over from the vehicle's HOLD
-and lands it; the primary, started again, stands by instead of fighting it."""
+(or its ride-through on the dead edge's plan) and lands it; the primary, started again, stands
+by instead of fighting it."""
 
 from __future__ import annotations
 
@@ -73,9 +74,14 @@ def test_standby_takes_over_from_a_killed_primary(netns_hosts, tmp_path):  # noq
     assert s["completed"], s["reason"]
     modes = [(t["from"], t["to"]) for t in s["failsafe"]["transitions"]]
     flown = modes[modes.index(("IDLE", "EDGE")) + 1 :]
-    assert flown[:2] == [("EDGE", "HOLD"), ("HOLD", "EDGE")], modes
+    # The vehicle flies on board while no edge commands it: on the dead edge's plan
+    # (RIDE_THROUGH) or holding, and is handed back to the standby.
+    onboard = flown[0][1]
+    assert onboard in ("RIDE_THROUGH", "HOLD"), modes
+    assert flown[:2] == [("EDGE", onboard), (onboard, "EDGE")], modes
     assert all(to != "LAND" for _, to in modes), modes
-    assert s["failsafe"]["hold_s"] <= 1.5, s["failsafe"]
+    fs = s["failsafe"]
+    assert fs["hold_s"] + fs.get("ride_through_s", 0.0) <= 1.5, fs
     assert s["tracking"]["max_m"] <= 0.4, s["tracking"]
     parts = {p["log"]: p for p in s["edges"]}
     assert parts["edge.mcap"]["commands"] > 0 and not parts["edge.mcap"]["completed"]
@@ -97,6 +103,6 @@ def test_standby_takes_over_from_a_killed_primary(netns_hosts, tmp_path):  # noq
     truth = read_log(run / "vehicle.mcap").topic("/vehicle/truth")
     t = np.array([m["t_vehicle_s"] for m in truth])
     thrust = np.array([m["thrust_cmd_norm"] for m in truth])
-    back_at = next(tr["t_s"] for tr in s["failsafe"]["transitions"] if tr["from"] == "HOLD")
+    back_at = next(tr["t_s"] for tr in fs["transitions"] if tr["from"] == onboard)
     near = (t >= back_at - 0.05) & (t <= back_at + 0.5)
     assert np.abs(np.diff(thrust[near])).max() <= 0.03, np.abs(np.diff(thrust[near])).max()
