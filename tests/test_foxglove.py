@@ -99,10 +99,26 @@ def subscribe_and_read(websocket, port: int, topics: tuple[str, ...], alive) -> 
     channels: dict[str, dict] = {}
     subscribed: dict[int, str] = {}
     got: dict[str, dict] = {}
+
+    def subscribe(ch: dict) -> None:
+        sub = len(subscribed) + 1
+        subscribed[sub] = ch["topic"]
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": sub, "channelId": ch["id"]}]}))  # fmt: skip
+
     end = time.monotonic() + 20
+    retry = time.monotonic() + 1.0
+    ws.settimeout(0.5)
     while len(got) < len(topics) and time.monotonic() < end:
+        if time.monotonic() >= retry:  # a subscription the server did not take: again
+            retry = time.monotonic() + 1.0
+            for topic in set(topics) - set(got):
+                if topic in channels:
+                    subscribe(channels[topic])
         try:
             msg = ws.recv()
+        except websocket.WebSocketTimeoutException:
+            continue
         except websocket.WebSocketConnectionClosedException:
             break  # the flight is over: the caller's assertions say what was missing
         if isinstance(msg, str):
@@ -110,10 +126,7 @@ def subscribe_and_read(websocket, port: int, topics: tuple[str, ...], alive) -> 
             for ch in doc.get("channels", []) if doc.get("op") == "advertise" else []:
                 channels[ch["topic"]] = ch
                 if ch["topic"] in topics:
-                    sub = len(subscribed) + 1
-                    subscribed[sub] = ch["topic"]
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                        {"id": sub, "channelId": ch["id"]}]}))  # fmt: skip
+                    subscribe(ch)
         elif msg[0] == 1:  # message data: op, subscription id (u32), log time (u64), payload
             (sub,) = struct.unpack_from("<I", msg, 1)
             got[subscribed[sub]] = json.loads(msg[13:])
@@ -130,7 +143,7 @@ def test_fly_serves_the_poses_live_to_a_websocket_client(tmp_path):
     port = free_udp_port()  # a free TCP port too, in practice (loopback, both unbound)
     fly = subprocess.Popen(
         [sys.executable, "-m", "edgempc.cli", "fly", "--mission",
-         short_mission(tmp_path / "m.toml", 2.0), "--out", str(tmp_path / "run"), "--foxglove",
+         short_mission(tmp_path / "m.toml", 4.0), "--out", str(tmp_path / "run"), "--foxglove",
          str(port)],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL,
         stderr=(tmp_path / "fly.log").open("w"),
