@@ -183,16 +183,24 @@ def hold_command(
     params: HoldParams,
 ) -> tuple[np.ndarray, float]:
     """Position hold at ``hold_pos_ned`` keeping heading ``yaw`` (rad): (q_cmd, thrust_norm)."""
+    v_sp = _position_correction(state_p_ned, hold_pos_ned, params)
+    return _velocity_to_command(v_sp, state_v_ned, yaw, params)
+
+
+def _position_correction(
+    state_p_ned: Sequence[float], target_p_ned: Sequence[float], params: HoldParams
+) -> tuple[float, float, float]:
+    """The position loop: a velocity towards the target, within the speed limits."""
     px, py, pz = (float(v) for v in state_p_ned)
-    hx, hy, hz = (float(v) for v in hold_pos_ned)
-    vx_sp, vy_sp = _clip_norm(
-        params.kp_pos_xy_per_s * (hx - px),
-        params.kp_pos_xy_per_s * (hy - py),
+    tx, ty, tz = (float(v) for v in target_p_ned)
+    cx, cy = _clip_norm(
+        params.kp_pos_xy_per_s * (tx - px),
+        params.kp_pos_xy_per_s * (ty - py),
         params.max_speed_xy_mps,
     )
     lim_z = params.max_speed_z_mps
-    vz_sp = min(lim_z, max(-lim_z, params.kp_pos_z_per_s * (hz - pz)))
-    return _velocity_to_command((vx_sp, vy_sp, vz_sp), state_v_ned, yaw, params)
+    cz = min(lim_z, max(-lim_z, params.kp_pos_z_per_s * (tz - pz)))
+    return cx, cy, cz
 
 
 def track_command(
@@ -207,15 +215,7 @@ def track_command(
     """Fly along a moving reference (the edge's plan): its acceleration fed forward, the same
     position and velocity loops correcting towards its position and velocity. The correction
     (not the reference's own speed) is what the speed limits clip."""
-    px, py, pz = (float(v) for v in state_p_ned)
-    rx, ry, rz = (float(v) for v in ref_p_ned)
-    cx, cy = _clip_norm(
-        params.kp_pos_xy_per_s * (rx - px),
-        params.kp_pos_xy_per_s * (ry - py),
-        params.max_speed_xy_mps,
-    )
-    lim_z = params.max_speed_z_mps
-    cz = min(lim_z, max(-lim_z, params.kp_pos_z_per_s * (rz - pz)))
+    cx, cy, cz = _position_correction(state_p_ned, ref_p_ned, params)
     rvx, rvy, rvz = (float(v) for v in ref_v_ned)
     vx, vy, vz = (float(v) for v in state_v_ned)
     fx, fy, fz = (float(v) for v in ff_accel_ned)
