@@ -16,6 +16,10 @@
   mpc qp      the RTI's QP at N = 20 with its bounds and step (what `Mpc.step` solves once
               prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
               with numpy bounds (numpy -> DM -> dict -> numpy on every call)
+  mpc feedback the RTI's feedback phase at N = 40, prepared, no input bound active: the Riccati
+              law (edge_controller/riccati.py) evaluated at x0 vs HPIPM solving the QP
+  mpc prepare what each way costs before the state comes: linearisation + law vs the
+              linearisation alone (the ratio below 1: the law moves work off the path)
 
   fleet step  one physics tick of 25 vehicles (vehicle_sim.batch_step, what a process flying
               a fleet does): the compiled step mapped over the 25 vs 25 dynamics.step calls
@@ -169,6 +173,43 @@ def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     return _paired_times_us(buffered, plain, n // 2)
 
 
+def feedback_rows(n: int, horizon: int = 40) -> list[tuple]:
+    """The RTI's feedback phase at N = 40 on a circle point 5 cm off (no bound active), once
+    prepared: the Riccati law evaluated at x0 vs HPIPM solving the QP; and what each costs
+    to prepare (linearisation + law vs linearisation alone)."""
+    n_h = horizon
+    circle = Mission(load_mission("circle"), np.zeros(3))
+    x_ref = circle.state_reference(20.0 + 0.05 * np.arange(1, n_h + 1))
+    u_prev = ModelParams().hover_input()
+    x0 = x_ref[0] + np.r_[0.05, -0.03, 0.02, 0, 0, 0, 0, 0]
+    law, qp = (RtiHpipm(ModelParams(), MpcSettings(horizon=n_h)) for _ in range(2))
+    qp.riccati = False
+    guess = law.solve(x0, x_ref, u_prev, np.tile(x0, (n_h + 1, 1)), np.tile(u_prev, (n_h, 1)))
+    xg, ug = guess.x_plan, guess.u_plan
+
+    def feedback(rti: RtiHpipm) -> Callable[[], float]:
+        def run() -> float:
+            rti.prepare(u_prev, x_ref, xg, ug)
+            t = time.perf_counter()
+            rti.solve(x0, x_ref, u_prev, xg, ug)
+            return time.perf_counter() - t
+
+        return run
+
+    fa, fb = feedback(law), feedback(qp)
+    a, b = np.empty(n), np.empty(n)
+    for i in range(n):  # in turn: a change in the machine's speed falls on both
+        a[i], b[i] = fa(), fb()
+    assert law.riccati_used >= n and qp.riccati_used == 0
+    prep_law, prep_qp = _paired_times_us(
+        lambda: law.prepare(u_prev, x_ref, xg, ug), lambda: qp.prepare(u_prev, x_ref, xg, ug), n
+    )
+    return [
+        ("mpc feedback", "law", a[n // 10 :] * 1e6, "hpipm", b[n // 10 :] * 1e6),
+        ("mpc prepare", "lin+law", prep_law, "lin", prep_qp),
+    ]
+
+
 def fleet_rows(n: int, k: int = 25) -> list[tuple]:
     """A fleet's physics tick and its edge's linearisations, batched against one by one."""
     params = VehicleParams()
@@ -308,16 +349,17 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
+    rows.extend(feedback_rows(n // 4))
     rows.extend(fleet_rows(n // 4))
     drop, decode = stranger_rows(n)
     rows.append(("stranger", "dropped", drop, "decoded", decode))
 
-    print(f"{'what':<10} {'chosen':>8} {'p50 us':>9} {'p99 us':>9}   {'other':>8} {'p50 us':>9} "
+    print(f"{'what':<12} {'chosen':>8} {'p50 us':>9} {'p99 us':>9}   {'other':>8} {'p50 us':>9} "
           f"{'p99 us':>9} {'ratio':>7}")  # fmt: skip
     for what, a_name, a, b_name, b in rows:
         ratio = np.median(b) / np.median(a)
         print(
-            f"{what:<10} {a_name:>8} {np.median(a):>9.1f} {np.percentile(a, 99):>9.1f}   "
+            f"{what:<12} {a_name:>8} {np.median(a):>9.1f} {np.percentile(a, 99):>9.1f}   "
             f"{b_name:>8} {np.median(b):>9.1f} {np.percentile(b, 99):>9.1f} {ratio:>6.1f}x"
         )
     return 0

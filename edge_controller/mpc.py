@@ -105,6 +105,11 @@ class Mpc:
         return getattr(self._solver, "prepared_used", 0)
 
     @property
+    def riccati_used(self) -> int:
+        """QPs the RTI's feedback law answered (no input bound active), not HPIPM."""
+        return getattr(self._solver, "riccati_used", 0)
+
+    @property
     def horizon(self) -> int:
         return self.settings.horizon
 

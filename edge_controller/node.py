@@ -186,7 +186,10 @@ class EdgeNode:
             "/edge/result",
             dataclasses.asdict(self.result)
             | {"mpc_misses": self.mpc.misses, "mpc_failures": self.mpc.failures}
-            | {"mpc_prepared_used": self.mpc.prepared_used}
+            | {
+                "mpc_prepared_used": self.mpc.prepared_used,
+                "mpc_riccati_used": self.mpc.riccati_used,
+            }
             # CPU this process used so far, all its threads (a fleet's: all its vehicles').
             | {"process_cpu_s": time.process_time()}
             | self._link_counters(),

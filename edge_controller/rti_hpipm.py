@@ -1,4 +1,5 @@
-"""The default MPC solver: Gauss-Newton real-time iteration, the QP solved by HPIPM.
+"""The default MPC solver: Gauss-Newton real-time iteration; the QP solved ahead by a Riccati
+feedback law where no input bound is active, by HPIPM where one is.
 
 The input-rate term couples neighbouring stages, so the previous input is carried as three extra
 states (8 -> 11) and the problem keeps the banded OCP structure HPIPM needs. One CasADi Function
@@ -6,8 +7,12 @@ builds the QP (in the step dw around the warm start) from (w, x0, u_prev, x_ref)
 through ``casadi.conic``. The cost is exactly quadratic in w, so its Hessian is the constant GN
 Hessian; only the dynamics are linearised each step, around the shifted plan (its first state too:
 the measured x0 enters through the initial-value bounds only, as in Diehl's RTI). So the
-linearisation can be built before x0 arrives (`prepare`: the preparation phase); the step then
-only solves the QP (the feedback phase), and gives the same result either way.
+linearisation can be built before x0 arrives (`prepare`: the preparation phase), and with it
+the QP's solution without the input boxes as an affine law in x0 (edge_controller/riccati.py).
+On arrival (the feedback phase) that law is evaluated at x0; if its inputs keep inside the boxes
+it is the QP's exact solution (the QP is convex), else HPIPM solves the boxed QP. The step gives
+the same result prepared or not. `python -m bench.micro` (rows mpc feedback, mpc prepare) times
+both ways.
 
 With ``disturbance`` (edge_controller/disturbance.py) the Function takes a third argument,
 p = [d (3), u_s (3)]: the disturbance estimate the prediction uses and the steady-state input
@@ -21,6 +26,7 @@ import numpy as np
 
 from edge_controller.model import ND, NU, NX, ModelParams, euler_step_casadi
 from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
+from edge_controller.riccati import AffineStep, StageLayout, riccati_function
 
 _NZ = NX + NU  # augmented state of the RTI: [x, u_{k-1}]
 _HPIPM_INF = 1e4  # HPIPM boxes for "unbounded": 1e8 made HPIPM hit its iteration limit every QP
@@ -117,6 +123,17 @@ class RtiHpipm:
             },
         )
         self._bind_buffers()
+        # The Hessian is constant (the cost is quadratic in w): its blocks are read once.
+        fun = self.qp_data
+        h_values = fun(*[casadi.DM.zeros(fun.sparsity_in(i)) for i in range(fun.n_in())])[0]
+        self.layout = StageLayout.from_qp(
+            n, _NZ, NU, hess.sparsity(), casadi.DM(h_values).nonzeros(), jac.sparsity()
+        )
+        # The feedback law first (exact while no input bound is active), HPIPM otherwise;
+        # False: HPIPM for every QP.
+        self.riccati = True
+        self.riccati_used = 0  # QPs the feedback law answered
+        self._bind_riccati(riccati_function(self.layout, jac.sparsity(), NX))
 
     def _bind_buffers(self) -> None:
         """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
@@ -149,6 +166,18 @@ class RtiHpipm:
         self._qp_buf, self._qp_eval = qp.buffer()
         for i, arr in enumerate(self._qp_args):
             self._qp_buf.set_arg(i, memoryview(arr))
+
+    def _bind_riccati(self, fun: casadi.Function) -> None:
+        """The recursion reads the QP data where the linearisation wrote them; its answer, the
+        (nw, 1 + 8) matrix [dw0 S] column by column, lands in a (9, nw) array: row 0 dw0, the
+        rest S transposed."""
+        self._tail = np.zeros(_NZ - NX)
+        self._ric_out = np.zeros((1 + NX, self.nw))
+        self._ric_buf, self._ric_eval = fun.buffer()
+        for i, arr in enumerate((self._data["a"], self._data["g"], self._data["lba"], self._tail)):
+            self._ric_buf.set_arg(i, memoryview(arr))
+        self._ric_buf.set_res(0, memoryview(self._ric_out.reshape(-1)))
+        self._riccati_fn = fun
 
     def _run_qp(self) -> dict:
         """Solve the QP held in the bound arrays; its stats. The HPIPM plugin keeps its own
@@ -201,20 +230,41 @@ class RtiHpipm:
     def prepare(self, u_prev, x_ref, x_guess, u_guess, p=None) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
         self._linearise(w, x_ref, p)
-        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), _copy(p))
+        affine = self._affine(w, u_prev) if self.riccati else None
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), _copy(p), affine)
 
-    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None) -> bool:
-        """True if the bound arrays hold the QP prepared for exactly these arguments (the
-        guess: the same arrays)."""
+    def _affine(self, w: np.ndarray, u_prev: np.ndarray) -> AffineStep:
+        """The QP held in the bound arrays (built at w) without its input boxes, for any x0."""
+        np.subtract(u_prev, w[NX:_NZ], out=self._tail)
+        self._ric_eval()
+        if self._ric_buf.ret() != 0:
+            raise RuntimeError(f"rti_riccati failed (return code {self._ric_buf.ret()})")
+        out = self._ric_out  # copied: the prepared and the fresh step must be the same arrays
+        return AffineStep(out[0].copy(), out[1:].copy(), w[:NX].copy())
+
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None):
+        """The preparation if the bound arrays hold the QP prepared for exactly these
+        arguments (the guess: the same arrays), else None."""
         prep, self._prepared = self._prepared, None
         if prep is None:
-            return False
-        px, pu, pp, pr, pd = prep
-        same = px is x_guess and pu is u_guess
-        same = same and np.array_equal(pp, u_prev) and np.array_equal(pr, x_ref)
-        same = same and (pd is None if p is None else np.array_equal(pd, p))
+            return None
+        px, pu, pp, pr, pd, affine = prep
+        same = px is x_guess and pu is u_guess and _same(pp, u_prev) and _same(pr, x_ref)
+        same = same and (pd is None if p is None else _same(pd, p))
         self.prepared_used += same
-        return same
+        return (affine,) if same else None
+
+    def _within_boxes(self, dw: np.ndarray) -> bool:
+        """dw's inputs inside the QP's boxes (the only bounded entries but z_0's)."""
+        n, ns = self.n, _NZ + NU
+
+        def inputs(v: np.ndarray) -> np.ndarray:  # a view: stage by stage, the u columns
+            return v[: n * ns].reshape(n, ns)[:, _NZ:]
+
+        u = inputs(dw)
+        return bool(
+            (u >= inputs(self._data["lbx"])).all() and (u <= inputs(self._data["ubx"])).all()
+        )
 
     def solve(self, x0, x_ref, u_prev, x_guess, u_guess, p=None) -> SolveOut:
         prepared = self._take_prepared(x_guess, u_guess, u_prev, x_ref, p)
@@ -223,17 +273,31 @@ class RtiHpipm:
         status, success = "", True
         bound_out = (self._data["lbx"], self._data["ubx"])
         for _ in range(self.iterations):
-            if not prepared:
+            if prepared:
+                affine = prepared[0]
+            else:
                 self._linearise(w, x_ref, p)
-            prepared = False
+                affine = self._affine(w, u_prev) if self.riccati else None
+            prepared = None
             self.bounds(w, x0, u_prev, out=bound_out)
-            stats = self._run_qp()
-            iters += int(stats.get("iter_count", 0))
-            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
-            success = success and bool(stats.get("success", False))
-            w = w + self._dw
+            dw = affine.at(x0) if affine is not None else None
+            if dw is not None and self._within_boxes(dw):
+                self.riccati_used += 1
+                status = "riccati"  # no input bound active: the QP's exact solution
+            else:
+                stats = self._run_qp()
+                iters += int(stats.get("iter_count", 0))
+                status = str(stats.get("return_status", stats.get("unified_return_status", "")))
+                success = success and bool(stats.get("success", False))
+                dw = self._dw
+            w = w + dw
         x_plan, u_plan = self.unpack(w)
         return SolveOut(x_plan, u_plan, status, success, iters)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit for bit the same numbers (what a preparation must match to be used)."""
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
 def _copy(p):

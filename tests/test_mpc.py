@@ -118,9 +118,11 @@ def test_buffered_qp_matches_plain_call_over_a_sequence() -> None:
     """`solve` runs the QP through FunctionBuffers bound to numpy arrays, its outputs re-bound
     before each evaluation (the HPIPM plugin overwrites the buffer's output pointers: not
     re-bound, every answer after the first is the first one again). Over QPs that change, it
-    must give what the plain call gives, to the last bit."""
+    must give what the plain call gives, to the last bit. (HPIPM for every QP here: the
+    feedback law that answers unbounded ones first is tests/test_riccati.py's.)"""
     settings = MpcSettings(horizon=20)
     rti = RtiHpipm(MODEL, settings)
+    rti.riccati = False
     n = settings.horizon
     rng = np.random.default_rng(5)
     answers = []
