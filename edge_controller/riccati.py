@@ -3,9 +3,9 @@
 The QP of `edge_controller.rti_hpipm` has stage blocks: stage k holds (z_k, u_k), its cost a
 14x14 block of the (constant) Gauss-Newton Hessian, and the dynamics couple stage k to k+1 only
 (dz_{k+1} = A_k dz_k + B_k du_k + c_k). x0 enters through dz_0 alone. So everything but x0 can
-be solved before the state arrives: the backward recursion gives each stage's feedback, and a
-forward pass gives the whole step dw as dw0 + S (x0 - w_x0). On arrival the step is one
-matrix-vector product (`AffineStep.at`).
+be solved before the state arrives: the backward recursion gives each stage's feedback
+(`backward_function`). On arrival only the forward pass from x0 runs (`forward_function`), a few
+thousand multiply-adds.
 
 That is the QP's solution whenever it keeps inside the input boxes: the QP is convex, so the
 minimiser without the boxes, if it satisfies them, is the minimiser with them. When it does not,
@@ -61,67 +61,69 @@ def _stage(index: np.ndarray, ns: int, n: int) -> np.ndarray:
     return np.minimum(index // ns, n)
 
 
-@dataclass
-class AffineStep:
-    """The QP's step without the input boxes, as a function of x0: dw = dw0 + S (x0 - w_x0)."""
-
-    dw0: np.ndarray  # (nw,)
-    sens_t: np.ndarray  # (nx, nw): S transposed
-    w_x0: np.ndarray  # (nx,) the x part of z_0 in the point the QP was built at
-
-    def at(self, x0: np.ndarray) -> np.ndarray:
-        return self.dw0 + (x0 - self.w_x0) @ self.sens_t
-
-
-def riccati_function(layout: StageLayout, a_sparsity, nx: int) -> casadi.Function:
-    """The recursion as one CasADi Function, unrolled over the stages: (a, g, b, tail) -> the
-    (nw, 1 + nx) matrix [dw0 S]. Backward, V_{k+1}(dz) = 0.5 dz' P dz + p' dz gives each
-    stage's du_k = K_k dz_k + kff_k; forward, dz_0 = [x0 - w_x0, tail] carried as an affine
-    function of x0. The constant Hessian's blocks and the dynamics' pattern are built in, so
-    only structural nonzeros are computed (numpy, stage by stage, spends tens of microseconds
-    a stage on call overhead alone).
-
-    a, b: the Jacobian's nonzeros and the right-hand side (jac dw = b); g: the gradient;
-    tail: dz_0's fixed entries after the x part (nz - nx of them)."""
-    n, nz, nu = layout.n, layout.nz, layout.nu
-    ns = nz + nu
-    nw = n * ns + nz
-    a = casadi.SX.sym("a", a_sparsity.nnz())
-    g = casadi.SX.sym("g", nw)
-    b = casadi.SX.sym("b", n * nz)
-    tail = casadi.SX.sym("tail", nz - nx)
+def _stage_dynamics(layout: StageLayout, a_sparsity, a: casadi.SX) -> list[casadi.SX]:
+    """[A_k B_k] of each stage, (nz, nz+nu) with the Jacobian's nonzeros `a` in place."""
+    nz, ns = layout.nz, layout.nz + layout.nu
     rows, cols = (np.asarray(v) for v in a_sparsity.get_triplet())
     ms = []
-    for k in range(n):
-        sel = np.flatnonzero((rows // nz == k) & (cols >= k * ns) & (cols < (k + 1) * ns))
+    for k in range(layout.n):
         m = casadi.SX(nz, ns)
+        sel = np.flatnonzero((rows // nz == k) & (cols >= k * ns) & (cols < (k + 1) * ns))
         for i in sel:
             m[int(rows[i]) % nz, int(cols[i]) - k * ns] = a[int(i)]
         ms.append(m)
-    c = [-b[k * nz : (k + 1) * nz] for k in range(n)]
+    return ms
+
+
+def backward_function(layout: StageLayout, a_sparsity) -> casadi.Function:
+    """The backward recursion as one CasADi Function, unrolled over the stages:
+    (a, g, b) -> each stage's [K_k | kff_k] (3 x 12, column by column, stage after stage), so
+    that du_k = K_k dz_k + kff_k. V_{k+1}(dz) = 0.5 dz' P dz + p' dz is carried back from the
+    z_N block. a, b: the Jacobian's nonzeros and the right-hand side (jac dw = b); g: the
+    gradient. The constant Hessian's blocks and the dynamics' pattern are built in, so only
+    structural nonzeros are computed (numpy, stage by stage, spends tens of microseconds a
+    stage on call overhead alone)."""
+    n, nz, nu = layout.n, layout.nz, layout.nu
+    ns = nz + nu
+    a = casadi.SX.sym("a", a_sparsity.nnz())
+    g = casadi.SX.sym("g", n * ns + nz)
+    b = casadi.SX.sym("b", n * nz)
+    ms = _stage_dynamics(layout, a_sparsity, a)
     p_mat = casadi.SX(casadi.DM(layout.hess_last))
     p_vec = g[n * ns :]
     gains = [None] * n
     for k in range(n - 1, -1, -1):
-        m = ms[k]
+        m, c = ms[k], -b[k * nz : (k + 1) * nz]  # dz_{k+1} = A dz_k + B du_k + c_k
         big = casadi.SX(casadi.DM(layout.hess[k])) + casadi.mtimes([m.T, p_mat, m])
-        vec = g[k * ns : (k + 1) * ns] + casadi.mtimes(m.T, casadi.mtimes(p_mat, c[k]) + p_vec)
-        s_ur = big[nz:, :nz]
+        vec = g[k * ns : (k + 1) * ns] + casadi.mtimes(m.T, casadi.mtimes(p_mat, c) + p_vec)
+        s_ur = big[nz:, :nz]  # [[Q, S'], [S, R]]
         gain = -casadi.solve(big[nz:, nz:], casadi.horzcat(s_ur, vec[nz:]))
-        gains[k] = gain
+        gains[k] = casadi.vec(gain)
         p_mat = big[:nz, :nz] + casadi.mtimes(s_ur.T, gain[:, :nz])
         p_mat = 0.5 * (p_mat + p_mat.T)
         p_vec = vec[:nz] + casadi.mtimes(s_ur.T, gain[:, nz])
-    z = casadi.vertcat(
-        casadi.horzcat(casadi.SX(nx, 1), casadi.SX.eye(nx)),
-        casadi.horzcat(tail, casadi.SX(nz - nx, nx)),
-    )
-    blocks = []
+    out = casadi.densify(casadi.vertcat(*gains))
+    return casadi.Function("rti_riccati_back", [a, g, b], [out], ["a", "g", "b"], ["gains"])
+
+
+def forward_function(layout: StageLayout, a_sparsity) -> casadi.Function:
+    """The forward pass: (gains, a, b, dz0) -> the QP's step dw without the input boxes, from
+    dz_0 (x0 and u_prev against the point the QP was built at)."""
+    n, nz, nu = layout.n, layout.nz, layout.nu
+    gains = casadi.SX.sym("gains", nu * (nz + 1) * n)
+    a = casadi.SX.sym("a", a_sparsity.nnz())
+    b = casadi.SX.sym("b", n * nz)
+    dz0 = casadi.SX.sym("dz0", nz)
+    ms = _stage_dynamics(layout, a_sparsity, a)
+    size = nu * (nz + 1)
+    z, blocks = dz0, []
     for k in range(n):
-        gain = gains[k]
-        du = casadi.mtimes(gain[:, :nz], z) + casadi.horzcat(gain[:, nz], casadi.SX(nu, nx))
+        gain = casadi.reshape(gains[k * size : (k + 1) * size], nu, nz + 1)
+        du = casadi.mtimes(gain[:, :nz], z) + gain[:, nz]
         blocks += [z, du]
-        z = casadi.mtimes(ms[k], casadi.vertcat(z, du)) + casadi.horzcat(c[k], casadi.SX(nz, nx))
+        z = casadi.mtimes(ms[k], casadi.vertcat(z, du)) - b[k * nz : (k + 1) * nz]
     blocks.append(z)
-    out = casadi.densify(casadi.vertcat(*blocks))
-    return casadi.Function("rti_riccati", [a, g, b, tail], [out], ["a", "g", "b", "tail"], ["dw"])
+    dw = casadi.densify(casadi.vertcat(*blocks))
+    return casadi.Function(
+        "rti_riccati_fwd", [gains, a, b, dz0], [dw], ["gains", "a", "b", "dz0"], ["dw"]
+    )

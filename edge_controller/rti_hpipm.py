@@ -24,12 +24,10 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
-from edge_controller.model import ND, NU, NX, ModelParams, euler_step_casadi
-from edge_controller.mpc_problem import MpcSettings, SolveOut, weight_matrices
-from edge_controller.riccati import AffineStep, StageLayout, riccati_function
-
-_NZ = NX + NU  # augmented state of the RTI: [x, u_{k-1}]
-_HPIPM_INF = 1e4  # HPIPM boxes for "unbounded": 1e8 made HPIPM hit its iteration limit every QP
+from edge_controller.model import ND, NU, NX, ModelParams
+from edge_controller.mpc_problem import MpcSettings, SolveOut
+from edge_controller.rti_functions import NZ as _NZ
+from edge_controller.rti_functions import rti_functions
 
 
 class RtiHpipm:
@@ -50,90 +48,15 @@ class RtiHpipm:
         self.iterations = settings.sqp_iterations
         self.prepared_used = 0  # steps that solved a QP prepared before their state came
         self._prepared: tuple | None = None
-        qx, qu, qdu, qf = weight_matrices(settings)
-        f_step = euler_step_casadi(model, settings.dt_pred_s, disturbance)
-        z = casadi.SX.sym("z", _NZ)
-        u = casadi.SX.sym("u", NU)
-        par = casadi.SX.sym("p", ND + NU)  # [d, u_s], only with the disturbance model
-        if disturbance:
-            x_next = f_step(z[:NX], u, par[:ND])
-            f_aug = casadi.Function("F_aug", [z, u, par], [casadi.vertcat(x_next, u)])
-        else:
-            f_aug = casadi.Function("F_aug", [z, u], [casadi.vertcat(f_step(z[:NX], u), u)])
-
-        w = casadi.SX.sym("w", self.nw)
-        x_ref = casadi.SX.sym("x_ref", NX, n)  # column j-1 is the reference for x_j
-        stage = casadi.reshape(casadi.vertcat(w, casadi.SX.zeros(NU)), _NZ + NU, n + 1)
-        zs = stage[:_NZ, :]  # (11, N+1)
-        us = stage[_NZ:, :n]  # (3, N)
-        if disturbance:
-            pars = casadi.repmat(par, 1, n)
-            gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us, pars) - zs[:, 1:])
-            u_d = par[ND:]
-        else:
-            gaps = casadi.vec(f_aug.map(n)(zs[:, :n], us) - zs[:, 1:])
-            u_d = casadi.DM(model.hover_input())
-        cost = 0
-        for j in range(1, n + 1):
-            ex = x_ref[:, j - 1] - zs[:NX, j]
-            eu = u_d - us[:, j - 1]
-            edu = us[:, j - 1] - zs[NX:, j - 1]
-            cost += casadi.bilin(qx, ex, ex) + casadi.bilin(qu, eu, eu)
-            cost += casadi.bilin(qdu, edu, edu)
-        if qf is not None:
-            ex = x_ref[:, n - 1] - zs[:NX, n]
-            cost += casadi.bilin(casadi.DM(qf), ex, ex)
-        hess, grad = casadi.hessian(cost, w)
-        jac = casadi.jacobian(gaps, w)
-
-        lbw = np.full((n + 1, _NZ + NU), -np.inf)
-        ubw = np.full((n + 1, _NZ + NU), np.inf)
-        lbw[:, _NZ:] = [settings.thrust_min_mps2, -settings.max_tilt_rad, -settings.max_tilt_rad]
-        ubw[:, _NZ:] = [settings.thrust_max_mps2, settings.max_tilt_rad, settings.max_tilt_rad]
-        self._lbw, self._ubw = lbw.ravel()[: self.nw], ubw.ravel()[: self.nw]
-        # The QP in the step dw: 0.5 dw' H dw + grad' dw, jac dw = -gaps, and the boxes of
-        # `bounds` (numpy: x0 and u_prev only fix the first stage). Dense g and b: the QP's
-        # inputs are, and the buffers below hold every number.
-        ins, names = (
-            ([w, x_ref, par], ["w", "x_ref", "p"]) if disturbance else ([w, x_ref], ["w", "x_ref"])
-        )
-        self.qp_data = casadi.Function(
-            "rti_qp_data",
-            ins,
-            [hess, casadi.densify(grad), jac, casadi.densify(-gaps)],
-            names,
-            ["h", "g", "a", "b"],
-        )
-        self.qp = casadi.conic(
-            "rti_qp",
-            "hpipm",
-            {"h": hess.sparsity(), "a": jac.sparsity()},
-            {
-                "N": n,
-                "nx": [_NZ] * (n + 1),
-                "nu": [NU] * n + [0],
-                "ng": [0] * (n + 1),
-                "inf": _HPIPM_INF,
-                # speed_abs: the same iterations and plans as "speed", in less time per QP.
-                # mu0 = 1: the QP is in the step dw from a shifted plan, so its start is close
-                # and HPIPM needs fewer interior-point iterations for the same dw (tests/test_mpc.py
-                # checks dw against a dense solver). `python -m bench.mpc` times the QPs.
-                "hpipm": {"mode": "speed_abs", "iter_max": settings.qp_max_iter, "mu0": 1.0},
-                "error_on_fail": False,
-            },
-        )
+        fns = rti_functions(model, settings, disturbance)
+        self.qp_data, self.qp, self.layout = fns.qp_data, fns.qp, fns.layout
+        self._lbw, self._ubw = fns.lbw, fns.ubw
         self._bind_buffers()
-        # The Hessian is constant (the cost is quadratic in w): its blocks are read once.
-        fun = self.qp_data
-        h_values = fun(*[casadi.DM.zeros(fun.sparsity_in(i)) for i in range(fun.n_in())])[0]
-        self.layout = StageLayout.from_qp(
-            n, _NZ, NU, hess.sparsity(), casadi.DM(h_values).nonzeros(), jac.sparsity()
-        )
         # The feedback law first (exact while no input bound is active), HPIPM otherwise;
         # False: HPIPM for every QP.
         self.riccati = True
         self.riccati_used = 0  # QPs the feedback law answered
-        self._bind_riccati(riccati_function(self.layout, jac.sparsity(), NX))
+        self._bind_riccati(fns.backward, fns.forward)
 
     def _bind_buffers(self) -> None:
         """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
@@ -167,17 +90,21 @@ class RtiHpipm:
         for i, arr in enumerate(self._qp_args):
             self._qp_buf.set_arg(i, memoryview(arr))
 
-    def _bind_riccati(self, fun: casadi.Function) -> None:
-        """The recursion reads the QP data where the linearisation wrote them; its answer, the
-        (nw, 1 + 8) matrix [dw0 S] column by column, lands in a (9, nw) array: row 0 dw0, the
-        rest S transposed."""
-        self._tail = np.zeros(_NZ - NX)
-        self._ric_out = np.zeros((1 + NX, self.nw))
-        self._ric_buf, self._ric_eval = fun.buffer()
-        for i, arr in enumerate((self._data["a"], self._data["g"], self._data["lba"], self._tail)):
-            self._ric_buf.set_arg(i, memoryview(arr))
-        self._ric_buf.set_res(0, memoryview(self._ric_out.reshape(-1)))
-        self._riccati_fn = fun
+    def _bind_riccati(self, backward: casadi.Function, forward: casadi.Function) -> None:
+        """The law reads the QP data where the linearisation wrote them: the backward pass
+        writes its gains where the forward pass reads them, and the step lands in `_law_dw`."""
+        d = self._data
+        self._gains = np.zeros(backward.nnz_out(0))
+        self._dz0 = np.zeros(_NZ)
+        self._law_dw = np.zeros(self.nw)
+        self._back_buf, self._back_eval = backward.buffer()
+        for i, arr in enumerate((d["a"], d["g"], d["lba"])):
+            self._back_buf.set_arg(i, memoryview(arr))
+        self._back_buf.set_res(0, memoryview(self._gains))
+        self._fwd_buf, self._fwd_eval = forward.buffer()
+        for i, arr in enumerate((self._gains, d["a"], d["lba"], self._dz0)):
+            self._fwd_buf.set_arg(i, memoryview(arr))
+        self._fwd_buf.set_res(0, memoryview(self._law_dw))
 
     def _run_qp(self) -> dict:
         """Solve the QP held in the bound arrays; its stats. The HPIPM plugin keeps its own
@@ -230,29 +157,36 @@ class RtiHpipm:
     def prepare(self, u_prev, x_ref, x_guess, u_guess, p=None) -> None:
         w = self.pack(x_guess, u_guess, u_prev)
         self._linearise(w, x_ref, p)
-        affine = self._affine(w, u_prev) if self.riccati else None
-        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), _copy(p), affine)
+        if self.riccati:
+            self._backward()
+        self._prepared = (x_guess, u_guess, u_prev.copy(), x_ref.copy(), _copy(p))
 
-    def _affine(self, w: np.ndarray, u_prev: np.ndarray) -> AffineStep:
-        """The QP held in the bound arrays (built at w) without its input boxes, for any x0."""
-        np.subtract(u_prev, w[NX:_NZ], out=self._tail)
-        self._ric_eval()
-        if self._ric_buf.ret() != 0:
-            raise RuntimeError(f"rti_riccati failed (return code {self._ric_buf.ret()})")
-        out = self._ric_out  # copied: the prepared and the fresh step must be the same arrays
-        return AffineStep(out[0].copy(), out[1:].copy(), w[:NX].copy())
+    def _backward(self) -> None:
+        """The law's gains for the QP held in the bound arrays."""
+        self._back_eval()
+        if self._back_buf.ret() != 0:
+            raise RuntimeError(f"rti_riccati_back failed (return code {self._back_buf.ret()})")
 
-    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None):
-        """The preparation if the bound arrays hold the QP prepared for exactly these
-        arguments (the guess: the same arrays), else None."""
+    def _law_step(self, w: np.ndarray, x0: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """The step from x0 by the gains held (the QP built at w), its boxes unchecked."""
+        np.subtract(x0, w[:NX], out=self._dz0[:NX])
+        np.subtract(u_prev, w[NX:_NZ], out=self._dz0[NX:])
+        self._fwd_eval()
+        if self._fwd_buf.ret() != 0:
+            raise RuntimeError(f"rti_riccati_fwd failed (return code {self._fwd_buf.ret()})")
+        return self._law_dw
+
+    def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None) -> bool:
+        """True if the bound arrays hold the QP (and the law) prepared for exactly these
+        arguments (the guess: the same arrays)."""
         prep, self._prepared = self._prepared, None
         if prep is None:
-            return None
-        px, pu, pp, pr, pd, affine = prep
+            return False
+        px, pu, pp, pr, pd = prep
         same = px is x_guess and pu is u_guess and _same(pp, u_prev) and _same(pr, x_ref)
         same = same and (pd is None if p is None else _same(pd, p))
         self.prepared_used += same
-        return (affine,) if same else None
+        return same
 
     def _within_boxes(self, dw: np.ndarray) -> bool:
         """dw's inputs inside the QP's boxes (the only bounded entries but z_0's)."""
@@ -273,14 +207,13 @@ class RtiHpipm:
         status, success = "", True
         bound_out = (self._data["lbx"], self._data["ubx"])
         for _ in range(self.iterations):
-            if prepared:
-                affine = prepared[0]
-            else:
+            if not prepared:
                 self._linearise(w, x_ref, p)
-                affine = self._affine(w, u_prev) if self.riccati else None
-            prepared = None
+                if self.riccati:
+                    self._backward()
+            prepared = False
             self.bounds(w, x0, u_prev, out=bound_out)
-            dw = affine.at(x0) if affine is not None else None
+            dw = self._law_step(w, x0, u_prev) if self.riccati else None
             if dw is not None and self._within_boxes(dw):
                 self.riccati_used += 1
                 status = "riccati"  # no input bound active: the QP's exact solution
