@@ -20,6 +20,7 @@ Clocks: `*_ns` are this process's CLOCK_MONOTONIC.
 
 from __future__ import annotations
 
+import gc
 import queue
 import selectors
 import threading
@@ -50,6 +51,10 @@ class FleetEdge:
         try:
             for n in self.nodes:  # one after another: each takes the CPU for a while
                 n.guarded(n.warmup)
+            # What K warm-ups allocated out of the collector's sight too (as the start-up heap
+            # before them): a full collection walks every tracked object, in the loop's time.
+            gc.collect()
+            gc.freeze()
             self._fly(self._take_offs())
         finally:
             for n in self.nodes:

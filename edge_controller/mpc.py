@@ -14,6 +14,7 @@ vehicle against it (`edge_controller.disturbance.targets`).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -58,13 +59,21 @@ def shift_plan(
         return x, u
 
     def _interp(a: np.ndarray, last: int) -> np.ndarray:
-        t = np.minimum(np.arange(a.shape[0]) + stages, last)
-        i0 = np.floor(t).astype(int)
-        i1 = np.minimum(i0 + 1, last)
-        frac = (t - i0)[:, None]
+        i0, i1, frac = _shift_weights(a.shape[0], stages, last)
         return (1.0 - frac) * a[i0] + frac * a[i1]
 
     return _interp(x_plan, n), _interp(u_plan, n - 1)
+
+
+@functools.lru_cache(maxsize=64)
+def _shift_weights(
+    rows: int, stages: float, last: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows and weights of a fractional shift (the same few each flight: computed once)."""
+    t = np.minimum(np.arange(rows) + stages, last)
+    i0 = np.floor(t).astype(int)
+    i1 = np.minimum(i0 + 1, last)
+    return i0, i1, (t - i0)[:, None]
 
 
 def _make_solver(model: ModelParams, settings: MpcSettings, disturbance: bool):

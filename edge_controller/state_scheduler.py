@@ -20,12 +20,10 @@ Clocks: `*_ns` are CLOCK_MONOTONIC ns (`clock()`); `t_*_vehicle_s` and `*_stamp_
 
 from __future__ import annotations
 
-import collections
 from dataclasses import dataclass
 
-import numpy as np
-
 from edge_controller.measurement import Measurement
+from edge_controller.recent import Recent
 from edge_controller.schedulers import RealtimeScheduler
 
 # How many recent states the expected d1 is the median of.
@@ -73,7 +71,7 @@ class StateScheduler(RealtimeScheduler):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.recent_d1_s: collections.deque[float] = collections.deque(maxlen=D1_WINDOW)
+        self.recent_d1_s = Recent(D1_WINDOW)
         self.plan: Plan | None = None
         self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
         self.expected_rx_ns: int | None = None  # when the next state should arrive (ours)
@@ -81,7 +79,7 @@ class StateScheduler(RealtimeScheduler):
 
     def expected_d1_s(self, m: Measurement) -> float:
         """d1 expected of the next state: the median of the recent ones (this one's before)."""
-        return float(np.median(self.recent_d1_s)) if self.recent_d1_s else self._d1_s(m)
+        return self.recent_d1_s.median() if len(self.recent_d1_s) else self._d1_s(m)
 
     def _d1_s(self, m: Measurement) -> float:
         return self.sync.to_vehicle_s(m.t_rx_ns) - m.t_vehicle_s
@@ -190,7 +188,7 @@ class StateScheduler(RealtimeScheduler):
         lateness varies with its host's load: not each late state is a lost one). ns."""
         due_ns = self.sync.to_edge_ns(stamp_ms / 1000.0)
         self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
-        high_d1_s = float(np.percentile(self.recent_d1_s, 90)) if self.recent_d1_s else 0.0
+        high_d1_s = self.recent_d1_s.quantile(0.9) if len(self.recent_d1_s) else 0.0
         return max(self.expected_rx_ns, due_ns + int(high_d1_s * 1e9)) + self.margin_ns
 
     def _wait_state(self, last_stamp: int, wake_ns: int) -> Measurement | None:

@@ -12,7 +12,6 @@ CLOCK_MONOTONIC; mission time is vehicle time minus the mission's `t0_vehicle_s`
 
 from __future__ import annotations
 
-import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +22,7 @@ from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.measurement import Measurement
 from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
+from edge_controller.recent import Recent
 from edge_controller.settings import ControllerConfig
 from geometry import rotation
 from mavlink_bridge import frames
@@ -144,7 +144,7 @@ class ControlStep:
         # committed, so the step and its preparation use the same one.
         self.d: np.ndarray | None = estimator.disturbance() if mpc.disturbance else None
         self.phase: str | None = None
-        self.recent_solve_s: collections.deque[float] = collections.deque(maxlen=25)
+        self.recent_solve_s = Recent(25)
         self._offsets_s = mpc.settings.reference_offsets_s()
         self._ref_memo: tuple | None = None
         self._n_flown = 0
@@ -179,7 +179,7 @@ class ControlStep:
     def expected_d2_s(self) -> float:
         """How long a step takes from state to send, by the recent solve times (before the first
         solve is timed: PRIOR_D2_S)."""
-        return float(np.median(self.recent_solve_s)) if self.recent_solve_s else PRIOR_D2_S
+        return self.recent_solve_s.median() if len(self.recent_solve_s) else PRIOR_D2_S
 
     def step(
         self, m: Measurement, t_x0_vehicle_s: float, mission: Mission, t0_vehicle_s: float

@@ -143,3 +143,19 @@ def test_the_schedule_setting_and_its_errors():
     with pytest.raises(ConfigError, match="--lockstep steps on each state"):
         check_flyable(resolve(schedule="tick", lockstep=True))
     check_flyable(resolve(lockstep=True))  # the state schedule is what lockstep does
+
+
+def test_recent_quantiles_are_numpys() -> None:
+    """The window's median and 90th percentile, as the schedulers read them, equal numpy's
+    (linear interpolation) while it fills and after it wraps."""
+    from edge_controller.recent import Recent
+
+    rng = np.random.default_rng(8)
+    recent = Recent(25)
+    assert np.isnan(recent.median())
+    held: list[float] = []
+    for v in rng.exponential(size=60):
+        recent.append(v)
+        held = (held + [float(v)])[-25:]
+        assert recent.median() == pytest.approx(np.median(held), abs=1e-15)
+        assert recent.quantile(0.9) == pytest.approx(np.percentile(held, 90), abs=1e-15)
