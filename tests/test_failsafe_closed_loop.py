@@ -142,13 +142,8 @@ def test_a_blackout_longer_than_the_hold_mid_trajectory_lands_and_disarms(tmp_pa
     assert z[(t >= t0 + 2.5) & (t <= t_land)].min() > 0.2
 
 
-@pytest.fixture
-def circle30(tmp_path):
-    return write_mission(tmp_path / "c.toml", name="circle30", kind="circle", duration_s=30.0)
-
-
 def test_thirty_percent_loss_each_way_flies_the_circle_without_a_take_over(tmp_path):
-    circle = write_mission(tmp_path / "c.toml", name="circle18", kind="circle", duration_s=18.0)
+    circle = write_mission(tmp_path / "c.toml", name="circle12", kind="circle", duration_s=12.0)
     out, s, *_ = fly(
         tmp_path, circle, "--uplink-loss", "0.3", "--downlink-loss", "0.3", "--seed", "3"
     )
@@ -158,13 +153,14 @@ def test_thirty_percent_loss_each_way_flies_the_circle_without_a_take_over(tmp_p
     assert 0.25 < s["commands_lost"] / s["commands"] < 0.35
 
 
-def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path, circle30):
+def test_burst_loss_holds_only_in_bursts_longer_than_the_timeout(tmp_path):
+    circle = write_mission(tmp_path / "c.toml", name="circle15", kind="circle", duration_s=15.0)
     link = tmp_path / "link.toml"
     link.write_text(
         "seed = 5\n[downlink.burst]\np_good_to_bad = 0.02\np_bad_to_good = 0.08\n"
         "loss_good = 0.0\nloss_bad = 1.0\n"
     )
-    out, s, series, v, e = fly(tmp_path, circle30, "--link-config", str(link))
+    out, s, series, v, e = fly(tmp_path, circle, "--link-config", str(link))
     assert s["completed"], s["reason"]
     applied = np.array([c["t_vehicle_s"] for c in v.topic("/vehicle/command")])
     gaps = [

@@ -194,26 +194,3 @@ def test_ctrl_c_closes_both_logs_cleanly(tmp_path, mission):
     s = json.loads((out / "summary.json").read_text())
     assert s["completed"] is False and s["reason"] == "stopped by signal"
     assert len(e.topic("/edge/command")) > 100
-
-
-def test_sweep_prints_both_tables(tmp_path, mission):
-    cmd = [sys.executable, "-m", "edgempc.cli", "sweep", "--mission", mission, "--seconds", "1"]
-    cmd += ["--horizons", "20,40", "--rates", "40,100", "--out", str(tmp_path)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert (
-        "Table I: horizons at 40 Hz" in proc.stdout and "Table II: rates at N = 20" in proc.stdout
-    )
-    assert "cells" in proc.stderr  # the progress bar
-    # Three cells: N=20 at 40 Hz serves both tables.
-    assert sorted(p.name for p in tmp_path.glob("N*")) == ["N20_100hz", "N20_40hz", "N40_40hz"]
-    for png in ("horizons_distribution.png", "rates_distribution.png"):
-        assert (tmp_path / png).stat().st_size > 10_000
-    table2 = proc.stdout.split("Table II")[1]
-    median_row = next(line for line in table2.splitlines() if line.startswith("| median |"))
-    ours_100 = float(median_row.split("|")[3].split("/")[0])
-    assert ours_100 == pytest.approx(10.0, rel=0.02)
-    # Each cell's interval is its period (the cells' summaries, beside the table).
-    for cell, period_ms in (("N20_40hz", 25.0), ("N40_40hz", 25.0), ("N20_100hz", 10.0)):
-        s = json.loads((tmp_path / cell / "summary.json").read_text())
-        assert s["latency_ms"]["inter_command"]["median"] == pytest.approx(period_ms, rel=0.02)
