@@ -97,10 +97,11 @@ class VehicleInbox:
             return None
         return m
 
-    def pump(self, timeout_s: float, spin_s: float = 0.0) -> None:
+    def pump(self, timeout_s: float, spin_s: float = 0.0, idle: bool = True) -> None:
+        """Take in what arrives within `timeout_s` (MavEndpoint.poll has `spin_s`, `idle`)."""
         # States of the previous poll are logged first: off the control path, before we wait.
         self.telemetry.flush_states()
-        for inbound in self.ep.poll(max(0.0, timeout_s), spin_s):
+        for inbound in self.ep.poll(max(0.0, timeout_s), spin_s, idle):
             if inbound.sysid == self.target_system:
                 self.accept(inbound)
 

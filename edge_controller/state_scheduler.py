@@ -32,12 +32,28 @@ from edge_controller.schedulers import RealtimeScheduler
 D1_WINDOW = 25
 # Around a state's expected arrival the wait polls the socket instead of sleeping in it: a
 # process woken from a blocking wait takes a good part of a millisecond to run again (`python -m
-# bench.micro`, row hand-over), as much as the step. From this long before it (ns)...
-SPIN_BEFORE_NS = 250_000
-# ...to this long after (then a late or lost state is waited for asleep; ns). Only while the
-# states come inside that window: on a loaded host they do not, and a spin would only take a
-# core from the vehicle.
-SPIN_AFTER_NS = 350_000
+# bench.micro`, row hand-over), as much as the step. The window spans the recent arrivals' spread
+# about the expected time (SPIN_SPREAD_PCT of them) and these margins; ns. Before: the sleep
+# before the window ends this much late itself.
+SPIN_LEAD_NS = 300_000
+# After: a state later than the window is waited for asleep (a late or lost one).
+SPIN_TAIL_NS = 200_000
+SPIN_SPREAD_PCT = (5.0, 90.0)
+# At most this wide: states spread more (a loaded host) come outside it, and a spin would only
+# take a core from the vehicle. Spinning only while the states come inside their window.
+SPIN_MAX_NS = 1_500_000
+# The last stretch of sleep before the window keeps the log writer off the interpreter: woken
+# while it writes, the wait ends a switch interval or more late (`idle` in MavEndpoint.poll).
+SPIN_GUARD_NS = 1_000_000
+
+
+def spin_window(expected_ns: int, offsets_ns) -> tuple[int, int]:
+    """When to poll for a state expected at `expected_ns`, from the recent states' arrival
+    minus their expected time (`offsets_ns`): (start, end), CLOCK_MONOTONIC ns."""
+    lo, hi = np.percentile(offsets_ns, SPIN_SPREAD_PCT) if len(offsets_ns) else (0.0, 0.0)
+    start = expected_ns + min(0, int(lo)) - SPIN_LEAD_NS
+    end = expected_ns + max(0, int(hi)) + SPIN_TAIL_NS
+    return start, min(end, start + SPIN_MAX_NS)
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,10 @@ class StateScheduler(RealtimeScheduler):
         self.plan: Plan | None = None
         self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
         self.expected_rx_ns: int | None = None  # when the next state should arrive (ours)
+        # The recent states' arrival minus their expected time (ns), and the next one's window.
+        self.arrival_offsets_ns: collections.deque[int] = collections.deque(maxlen=D1_WINDOW)
+        self.window_ns: tuple[int, int] | None = None
+        self._expected_by_fallback = False  # expected_rx_ns is a fallback's guess, not a d1's
         self.spin = False  # the last state came inside its spin window: poll for the next
 
     def expected_d1_s(self, m: Measurement) -> float:
@@ -138,10 +158,10 @@ class StateScheduler(RealtimeScheduler):
         if m is not None:
             self.last_stamp = m.time_boot_ms
             self.recent_d1_s.append(self._d1_s(m))
-            expected = self.expected_rx_ns
-            self.spin = expected is not None and (
-                -SPIN_BEFORE_NS <= m.t_rx_ns - expected <= SPIN_AFTER_NS
-            )
+            expected, window = self.expected_rx_ns, self.window_ns
+            self.spin = window is not None and window[0] <= m.t_rx_ns <= window[1]
+            if expected is not None and not self._expected_by_fallback:
+                self.arrival_offsets_ns.append(m.t_rx_ns - expected)
             plan = self.plan
             if plan is None or plan.stamp_ms != self.last_stamp:  # not the state planned for
                 plan = self.plan_for(self.last_stamp, m)
@@ -157,6 +177,8 @@ class StateScheduler(RealtimeScheduler):
             # No state in time: step on the latest one, its command's state predicted.
             self.fallback_ns = max(self.fallback_ns + period_ns, now + period_ns // 2)
             self.expected_rx_ns = self.fallback_ns - self.margin_ns
+            self._expected_by_fallback = True
+            self.window_ns = spin_window(self.expected_rx_ns, self.arrival_offsets_ns)
             if gate is not None:
                 return None
             if self.expected_ms is not None:
@@ -190,6 +212,8 @@ class StateScheduler(RealtimeScheduler):
         lateness varies with its host's load: not each late state is a lost one). ns."""
         due_ns = self.sync.to_edge_ns(stamp_ms / 1000.0)
         self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
+        self._expected_by_fallback = False
+        self.window_ns = spin_window(self.expected_rx_ns, self.arrival_offsets_ns)
         high_d1_s = float(np.percentile(self.recent_d1_s, 90)) if self.recent_d1_s else 0.0
         return max(self.expected_rx_ns, due_ns + int(high_d1_s * 1e9)) + self.margin_ns
 
@@ -208,11 +232,13 @@ class StateScheduler(RealtimeScheduler):
                 inbox.pump(0.0)
                 m = inbox.current()
                 return m if m is not None and m.time_boot_ms > last_stamp else None
-            expected = self.expected_rx_ns
-            if not self.spin or now >= expected + SPIN_AFTER_NS:
+            start, end = self.window_ns if self.spin else (wake_ns, wake_ns)
+            if now >= end:
                 inbox.pump((wake_ns - now) / 1e9)
-            elif now < expected - SPIN_BEFORE_NS:
-                inbox.pump((min(wake_ns, expected - SPIN_BEFORE_NS) - now) / 1e9)
+            elif now < start - SPIN_GUARD_NS:
+                inbox.pump((min(wake_ns, start - SPIN_GUARD_NS) - now) / 1e9)
+            elif now < start:  # the log writer kept off: this wake-up must be on time
+                inbox.pump((min(wake_ns, start) - now) / 1e9, idle=False)
             else:
                 inbox.pump(0.0)  # no log work in between: nothing stands between us and it
         return None

@@ -90,8 +90,12 @@ class MavEndpoint:
         call here and one wake-up and read at the receiver instead of one per message."""
         return self.link.send(b"".join([self.codec.encode(m) for m in msgs]))
 
-    def poll(self, timeout_s: float, spin_s: float = 0.0) -> list[Inbound]:
+    def poll(self, timeout_s: float, spin_s: float = 0.0, idle: bool = True) -> list[Inbound]:
         """Everything that arrived, waiting up to `timeout_s` for the first datagram.
+
+        With `idle` False the owner is not told it waits (`on_wait`): a wait whose end must be
+        punctual, as a log writer given the interpreter meanwhile would hold it up by a switch
+        interval or more once the wait is over.
 
         With `spin_s`, first try without blocking for up to that long, doing `on_spin` work in
         between, then block for the rest. For lockstep, where each process waits for the other
@@ -114,7 +118,7 @@ class MavEndpoint:
                 if now >= end:
                     break
             timeout_s = max(0.0, timeout_s - spin_s)
-        on_wait = self.on_wait if timeout_s > 0 else None
+        on_wait = self.on_wait if timeout_s > 0 and idle else None
         if on_wait is not None:
             on_wait(True)
         try:

@@ -223,11 +223,16 @@ class VehicleCore(InboundHandlers, VehicleFace):
     ) -> StepOutput:
         """The second half of `step`: the physics step (see `integrate` for `flown`), the
         tick, and what is due on it."""
-        self.integrate(wind, flown)
-        self.end_step()
+        self.finish_physics(wind, flown)
         out = self.emit(self.step_index)
         out.applied = applied
         return out
+
+    def finish_physics(self, wind: np.ndarray, flown: np.ndarray | None = None) -> None:
+        """The physics step and the tick, without what is due on it (`emit`, or in real time
+        `state_messages` then `emit_after_state`)."""
+        self.integrate(wind, flown)
+        self.end_step()
 
     def take_output(self) -> StepOutput:
         out = StepOutput(self._out, self._transitions)
@@ -320,42 +325,62 @@ class VehicleCore(InboundHandlers, VehicleFace):
 
     def emit(self, k: int) -> StepOutput:
         """What falls due on tick k (the state is the one after step k): telemetry, truth."""
+        state = self.state_messages(k)
+        self._out.extend(state)
+        out = self.emit_after_state(k)
+        out.state_stamp_ms = state[0].time_boot_ms if state else None
+        return out
+
+    def state_due(self, k: int) -> bool:
+        """Whether tick k sends the state (LOCAL_POSITION_NED): a runner wakes on time for it."""
+        due = self.emission.streams and self.rate_due(
+            k + self.stream_phase, self.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)
+        )
+        return bool(due)
+
+    def state_messages(self, k: int) -> list[Message]:
+        """The state of tick k if it is due: LOCAL_POSITION_NED, and ATTITUDE when due with it
+        (one noise draw). What the edge flies on: a real-time runner sends it first, before
+        the tick's other work (`emit_after_state`)."""
+        if not self.state_due(k):
+            return []
+        s = self.state
+        p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
+        self.last_estimate = (p, v, q)
+        stamp = int(round(self.t_sim_s * 1000))
+        out: list[Message] = [LocalPositionNed(stamp, tuple(p), tuple(v))]
+        if self.rate_due(k + self.stream_phase, self.stream_rate_hz(MSG_ID_ATTITUDE)):
+            roll, pitch, yaw = rotation.quat_to_euler(q)
+            out.append(Attitude(stamp, roll, pitch, yaw, tuple(s[dynamics.OMEGA])))
+        self.counters.telemetry_sent += 1
+        return out
+
+    def emit_after_state(self, k: int) -> StepOutput:
+        """What else falls due on tick k (after `state_messages(k)`): the other streams, the
+        truth record, HEARTBEAT (lockstep), with what the step's decisions had to say."""
         due = self.rate_due
-        stamp = None
         if self.emission.streams:
-            stamp = self._streams_due(k)
+            self._other_streams_due(k)
         if due(k, self.cfg.truth_log_rate_hz):
             self.log_truth(self.truth_snapshot())
         if self.emission.heartbeat and due(k, self.cfg.heartbeat_rate_hz):
             self._out.append(self.beat())
         out = self.take_output()
-        out.state_stamp_ms, out.counters_due = stamp, due(k, 1.0)
+        out.counters_due = due(k, 1.0)
         return out
 
     def rate_due(self, k: int, rate_hz: float) -> bool:
         return telemetry.rate_due(k, rate_hz, self.p.physics_rate_hz)
 
-    def _streams_due(self, k: int) -> int | None:
-        k += self.stream_phase
-        due, rate = self.rate_due, self.stream_rate_hz
-        stamp = None
-        if due(k, rate(MSG_ID_LOCAL_POSITION_NED)):
-            # Position and attitude of one tick share one noise draw when both are due.
-            s = self.state
-            p, v, q = self.noise.apply(s[dynamics.POS], s[dynamics.VEL], s[dynamics.QUAT])
-            self.last_estimate = (p, v, q)
-            stamp = int(round(self.t_sim_s * 1000))
-            self._out.append(LocalPositionNed(stamp, tuple(p), tuple(v)))
-            if due(k, rate(MSG_ID_ATTITUDE)):
-                roll, pitch, yaw = rotation.quat_to_euler(q)
-                self._out.append(Attitude(stamp, roll, pitch, yaw, tuple(s[dynamics.OMEGA])))
-            self.counters.telemetry_sent += 1
-        elif due(k, rate(MSG_ID_ATTITUDE)):
+    def _other_streams_due(self, k: int) -> None:
+        """The streams of tick k besides the state (`state_messages`)."""
+        # ATTITUDE due with the position went with it (one noise draw); alone, it draws its own.
+        attitude_due = self.rate_due(k + self.stream_phase, self.stream_rate_hz(MSG_ID_ATTITUDE))
+        if attitude_due and not self.state_due(k):
             self._out.append(self.stream_message(MSG_ID_ATTITUDE))
-        for msg_id in self.rates.due(k, self.cfg, self.stream_rate_override):
+        for msg_id in self.rates.due(k + self.stream_phase, self.cfg, self.stream_rate_override):
             if (msg := self.stream_message(msg_id)) is not None:
                 self._out.append(msg)
-        return stamp
 
     # ---- records ---------------------------------------------------------------------------
     def truth_snapshot(self) -> telemetry.TruthSnapshot:

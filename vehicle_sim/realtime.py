@@ -28,7 +28,7 @@ from typing import Any
 
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
-from mavlink_bridge.messages import SystemTime
+from mavlink_bridge.messages import Message, SystemTime
 from runlog.writer import McapLog, NullLog
 from vehicle_sim import dynamics
 from vehicle_sim.batch_step import BatchStep
@@ -51,6 +51,14 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
         "peer_switches": ep.peer_switches,
         "signed_unverified": stats.signed_unverified,
     }
+
+
+# A blocking wait ends a good part of a millisecond late, more while a log writer holds the
+# interpreter (`python -m bench.micro`, row hand-over): before a tick that sends a state, the
+# wait polls for its last STATE_SPIN_NS and keeps the writer off for STATE_GUARD_NS before
+# that (CLOCK_MONOTONIC ns). Spinning costs STATE_SPIN_NS of a core per state.
+STATE_SPIN_NS = 300_000
+STATE_GUARD_NS = 1_000_000
 
 
 class VehicleServer(Runner):
@@ -89,15 +97,22 @@ class VehicleServer(Runner):
         run_paced([self], max_sim_s)
 
     def _send(self, out: StepOutput) -> None:
-        t_send_ns = time.monotonic_ns()
-        if out.state_stamp_ms is not None:
-            # A tick's telemetry in one datagram, as PX4 fills one per cycle: the edge wakes
-            # once for the state's position and attitude, not once for each.
-            self.ep.send_many(out.messages)
-            self._log_state_sent(out.state_stamp_ms, t_send_ns)
-            return
         for msg in out.messages:
             self.ep.send(msg)
+
+    def _send_state(self, msgs: list[Message]) -> None:
+        """A tick's state (position and attitude) in one datagram, as PX4 fills one per cycle:
+        the edge wakes once for both. Sent before anything else of the tick is done."""
+        if not msgs:
+            return
+        t_send_ns = time.monotonic_ns()
+        self.ep.send_many(msgs)
+        self._log_state_sent(msgs[0].time_boot_ms, t_send_ns)
+
+    def _send_tick(self, out: StepOutput) -> None:
+        """The rest of a tick (other streams, what its decisions said) in one datagram."""
+        if out.messages:
+            self.ep.send_many(out.messages)
 
     def _log_state_sent(self, stamp_ms: int, t_send_ns: int) -> None:
         """How late a state left against its own stamp (this vehicle's clock): the part of d1
@@ -194,10 +209,15 @@ class _Waiter:
         if self._selector is not None:
             self._selector.unregister(server.ep.link.sock)
 
-    def poll(self, timeout_s: float) -> list[tuple[VehicleServer, Any]]:
+    def poll(self, timeout_s: float, idle: bool = True) -> list[tuple[VehicleServer, Any]]:
+        """What arrived within `timeout_s`; with `idle` False the log is not written meanwhile
+        (a wait that must end on time: MavEndpoint.poll)."""
         if self._selector is None:
             s = self.servers[0]
-            return [(s, inbound) for inbound in s.ep.poll(timeout_s)]
+            return [(s, inbound) for inbound in s.ep.poll(timeout_s, idle=idle)]
+        if not idle:
+            ready = self._selector.select(timeout_s)
+            return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
         # Time to spare writes the logs on this thread, a message at a time between looks at
         # the sockets (a writer thread holding the interpreter when a tick is due would keep
         # it for up to a switch interval, several ticks).
@@ -221,6 +241,23 @@ class _Waiter:
         return False
 
 
+def wait_for_tick(now_ns: int, wake_ns: int, state_tick_ns: int | None) -> tuple[float, bool]:
+    """How long to wait for input before `wake_ns` (s), and whether the log may be written
+    meanwhile. Before a tick that sends a state (`state_tick_ns`), the last STATE_GUARD_NS
+    are waited without the writer and the last STATE_SPIN_NS by polling: the state goes out
+    on time, not a wake-up late."""
+    wait_ns, idle = wake_ns - now_ns, True
+    if state_tick_ns is not None:
+        spin_from = state_tick_ns - STATE_SPIN_NS
+        if now_ns >= spin_from:
+            wait_ns, idle = 0, False
+        elif now_ns >= spin_from - STATE_GUARD_NS:
+            wait_ns, idle = min(wake_ns, spin_from) - now_ns, False
+        else:
+            wait_ns = min(wake_ns, spin_from - STATE_GUARD_NS) - now_ns
+    return max(0, wait_ns) / 1e9, idle
+
+
 def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) -> None:
     """Fly `servers` on the wall clock until each is done (or `max_sim_s` of sim time)."""
     active = list(servers)
@@ -239,10 +276,12 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
         s._next_hb_ns = boot_ns + s._hb_period_ns
         s._log_clock("boot")
         s.ep.send(s.core.beat())
+    state_next = any(s.core.state_due(s.core.step_index + 1) for s in active)
     while active:
         now = min(s._heartbeat_if_due() for s in active)
-        wait_s = (min(next_tick_ns, *(s._next_hb_ns for s in active)) - now) / 1e9
-        for s, inbound in waiter.poll(max(0.0, wait_s)):
+        wake_ns = min(next_tick_ns, *(s._next_hb_ns for s in active))
+        wait_s, idle = wait_for_tick(now, wake_ns, next_tick_ns if state_next else None)
+        for s, inbound in waiter.poll(wait_s, idle):
             s._send(s.core.handle(s.to_vehicle_s(inbound.t_rx_ns), inbound))
             s._heartbeat_if_due()  # a flood of requests must not delay it
         now = time.monotonic_ns()
@@ -258,6 +297,7 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
                 s._log_clock("slip")
         busy_start = time.monotonic_ns()
         _step_all(active, batch)
+        state_next = any(s.core.state_due(s.core.step_index + 1) for s in active)
         busy_ns = (time.monotonic_ns() - busy_start) // len(active)
         next_tick_ns += period_ns
         ended = max_sim_s is not None and first.t_sim_s >= max_sim_s
@@ -278,7 +318,7 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
 
 def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
     """One physics tick of every vehicle: decide each, integrate the K in one compiled call,
-    then each one's tick (vehicle_sim/core.py `begin_step` / `finish_step`)."""
+    then each one's tick (vehicle_sim/core.py `begin_step`, then `finish_step` in parts)."""
     begun = []
     unpacked = batch.unpacked
     for i, s in enumerate(servers):
@@ -292,10 +332,13 @@ def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
             unpacked[i] = applied
         batch.winds[i] = wind
     flown = batch.run()
-    for i, s in enumerate(servers):
-        applied, wind = begun[i]
-        out = s.core.finish_step(applied, wind, flown[i])
-        s._send(out)
+    for i, s in enumerate(servers):  # every state out first: what the edges wait for
+        core = s.core
+        core.finish_physics(begun[i][1], flown[i])
+        s._send_state(core.state_messages(core.step_index))
+    for s in servers:
+        out = s.core.emit_after_state(s.core.step_index)
+        s._send_tick(out)
         if out.counters_due:
             s.core.log_counters(link_counts(s.ep))
 
