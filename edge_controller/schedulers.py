@@ -85,6 +85,9 @@ class StepRunner:
         self.flight: Flight | None = None  # set at take-off
         self.idle_tasks: list[Callable[[], object]] = []  # done by the endpoint while it spins
         self._last_step_ns = 0  # how long the previous control step took, all of it
+        # The plan in its command's datagram (lockstep: the vehicle takes it with its answer),
+        # else in its own right after it, made once the command is out.
+        self.plan_with_command = False
         # The progress line while the trajectory is flown (on a terminal only).
         self.live = live if live is not None else LiveLine()
 
@@ -99,20 +102,36 @@ class StepRunner:
         maps our send time onto the vehicle clock. True when landed, False to give up."""
         t_step_ns = self.clock()
         self.idle_tasks.clear()  # preparation for this step that did not get done: not needed
-        self._bus_tick(m)
-        flight, cfg = self.flight, self.cfg
+        self._bus_mission(m)  # a mission from the bus is flown from this step on
+        flight, control = self.flight, self.control
         now = self.clock()
-        out = self.control.step(m, t_x0_vehicle_s, flight.mission, flight.t0_vehicle_s)
+        out = control.command(m, t_x0_vehicle_s, flight.mission, flight.t0_vehicle_s)
+        seq = t_send = None
+        if out.decision == "fly":
+            t_send, seq = self._send_command(out)
+        # The rest of the step after the command: nothing here is what it waits for.
         if out.phase_event is not None:
             ev = out.phase_event
             self.progress(f"edge: t={ev['t_mission_s']:6.1f} s  {ev['phase']}")
             self.telemetry.log("/edge/mission", ev, now)
         if out.command is not None and out.command["phase"] == "trajectory":
             self._live_update(now, out, flight)
+        self._bus_status()
         if out.decision == "landed":
             return True
         if out.decision == "give_up":
             return False
+        self.telemetry.flush_states()
+        t_apply = send_time_vehicle(t_send) + d_down_s
+        control.committed(out, t_send, t_apply, seq, self._last_step_ns / 1e6)
+        self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
+        self._last_step_ns = self.clock() - t_step_ns
+        return None
+
+    def _send_command(self, out) -> tuple[int, int]:
+        """Send the command of `out`, completed (`ControlStep.details`) after it unless its plan
+        must share its datagram (`plan_with_command`); (its send stamp, its sequence number)."""
+        cfg, control = self.cfg, self.control
         msg = SetAttitudeTarget(
             time_boot_ms=out.time_boot_ms,
             q_ned=tuple(out.q_ned),
@@ -120,22 +139,26 @@ class StepRunner:
             target_system=cfg.target_system,
             target_component=cfg.target_component,
         )
-        # Stamped before the send call: once the datagram is out this thread may wait for
-        # the GIL, and the vehicle's kernel stamp would then precede ours.
-        t_send = self.clock()
-        if out.plan is None:
+        if not self.plan_with_command:
+            # Stamped before the send call: once the datagram is out this thread may wait for
+            # the GIL, and the vehicle's kernel stamp would then precede ours.
+            t_send = self.clock()
             self.ep.send(msg)
             seq = self.ep.codec.last_seq
-        else:  # one datagram: the plan is lost or arrives with its command
-            self.ep.send_many((msg, plan_message(out.plan, cfg.yaw_ned_rad)))
-            seq = (self.ep.codec.last_seq - 1) % 256  # the command's: it went first
+            control.details(out)
+            if out.plan is not None:  # its own datagram, right after the command's
+                self.ep.send(plan_message(out.plan, cfg.yaw_ned_rad))
+        else:
+            control.details(out)
+            t_send = self.clock()
+            if out.plan is None:
+                self.ep.send(msg)
+                seq = self.ep.codec.last_seq
+            else:  # one datagram: the plan is lost or arrives with its command
+                self.ep.send_many((msg, plan_message(out.plan, cfg.yaw_ned_rad)))
+                seq = (self.ep.codec.last_seq - 1) % 256  # the command's: it went first
         self.result.commands_sent += 1
-        self.telemetry.flush_states()
-        t_apply = send_time_vehicle(t_send) + d_down_s
-        self.control.committed(out, t_send, t_apply, seq, self._last_step_ns / 1e6)
-        self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
-        self._last_step_ns = self.clock() - t_step_ns
-        return None
+        return t_send, seq
 
     def _live_update(self, now_ns: int, out, flight: Flight) -> None:
         c, hb = out.command, self.inbox.heartbeat
@@ -144,13 +167,19 @@ class StepRunner:
         total = flight.mission.t_traj_end_s
         self.live.update(now_ns, c["t_mission_s"], total, c["phase"], err, c["solve_ms"], mode)
 
-    def _bus_tick(self, m: Measurement) -> None:
+    def _bus_mission(self, m: Measurement) -> None:
+        """A mission sent over the bus, if any, switched to from state `m`."""
+        if self.telemetry.bus is None:
+            return
+        new = self.telemetry.poll_mission()
+        if new is not None:
+            self._switch_mission(new, m)
+
+    def _bus_status(self) -> None:
+        """Our status and the vehicle's mode onto the bus, when due (after the command)."""
         telemetry = self.telemetry
         if telemetry.bus is None:
             return
-        new = telemetry.poll_mission()
-        if new is not None:
-            self._switch_mission(new, m)
         hb = self.inbox.heartbeat
 
         def status() -> dict:  # built only when it is due (every 200 ms), not every step
@@ -304,6 +333,9 @@ class LockstepScheduler:
         self, runner: StepRunner, delays_s: tuple[float, float, float], stop: threading.Event
     ) -> None:
         self.runner, self.delays_s, self.stop = runner, delays_s, stop
+        # The vehicle takes a plan with the answer it waits for, only in the same datagram
+        # (vehicle_sim/lockstep.py): another datagram may not have arrived yet.
+        runner.plan_with_command = True
 
     def run(self) -> bool:
         runner, inbox, cfg = self.runner, self.runner.inbox, self.runner.cfg

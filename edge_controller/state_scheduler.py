@@ -32,28 +32,35 @@ from edge_controller.schedulers import RealtimeScheduler
 D1_WINDOW = 25
 # Around a state's expected arrival the wait polls the socket instead of sleeping in it: a
 # process woken from a blocking wait takes a good part of a millisecond to run again (`python -m
-# bench.micro`, row hand-over), as much as the step. The window spans the recent arrivals' spread
-# about the expected time (SPIN_SPREAD_PCT of them) and these margins; ns. Before: the sleep
-# before the window ends this much late itself.
-SPIN_LEAD_NS = 300_000
-# After: a state later than the window is waited for asleep (a late or lost one).
-SPIN_TAIL_NS = 200_000
+# bench.micro`, row hand-over), as much as the step. The window spans the recent arrivals'
+# spread about their expected time (SPIN_SPREAD_PCT of them), from a lead before it: the sleep
+# before the window ends late by as much as the recent such sleeps did (SPIN_LATE_PCT of them;
+# before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns.
 SPIN_SPREAD_PCT = (5.0, 90.0)
-# At most this wide: states spread more (a loaded host) come outside it, and a spin would only
-# take a core from the vehicle. Spinning only while the states come inside their window.
-SPIN_MAX_NS = 1_500_000
+SPIN_LATE_PCT = 90.0
+SPIN_LATE_PRIOR_NS = 200_000
+SPIN_LEAD_NS = 100_000
+SPIN_LEAD_MAX_NS = 1_000_000
+# After the spread: a state later still is waited for asleep (a late or lost one).
+SPIN_TAIL_NS = 200_000
+# The spread counted at most this wide: states spread more (a loaded host) come outside the
+# window, and a spin would only take a core from the vehicle: it spins only while the states
+# come inside their window.
+SPIN_SPREAD_MAX_NS = 1_500_000
 # The last stretch of sleep before the window keeps the log writer off the interpreter: woken
 # while it writes, the wait ends a switch interval or more late (`idle` in MavEndpoint.poll).
 SPIN_GUARD_NS = 1_000_000
 
 
-def spin_window(expected_ns: int, offsets_ns) -> tuple[int, int]:
-    """When to poll for a state expected at `expected_ns`, from the recent states' arrival
-    minus their expected time (`offsets_ns`): (start, end), CLOCK_MONOTONIC ns."""
+def spin_window(expected_ns: int, offsets_ns, late_ns) -> tuple[int, int]:
+    """When to poll for a state expected at `expected_ns`: (start, end), CLOCK_MONOTONIC ns.
+    `offsets_ns`: the recent states' arrival minus their expected time; `late_ns`: how late
+    the recent sleeps before a window ended."""
     lo, hi = np.percentile(offsets_ns, SPIN_SPREAD_PCT) if len(offsets_ns) else (0.0, 0.0)
-    start = expected_ns + min(0, int(lo)) - SPIN_LEAD_NS
-    end = expected_ns + max(0, int(hi)) + SPIN_TAIL_NS
-    return start, min(end, start + SPIN_MAX_NS)
+    late = np.percentile(late_ns, SPIN_LATE_PCT) if len(late_ns) else SPIN_LATE_PRIOR_NS
+    first = expected_ns + min(0, int(lo))  # the earliest arrival expected
+    end = min(expected_ns + max(0, int(hi)), first + SPIN_SPREAD_MAX_NS) + SPIN_TAIL_NS
+    return first - min(int(late) + SPIN_LEAD_NS, SPIN_LEAD_MAX_NS), end
 
 
 @dataclass(frozen=True)
@@ -93,9 +100,11 @@ class StateScheduler(RealtimeScheduler):
         self.plan: Plan | None = None
         self.margin_ns = int(self.cfg.fallback_margin_s * 1e9)
         self.expected_rx_ns: int | None = None  # when the next state should arrive (ours)
-        # The recent states' arrival minus their expected time (ns), and the next one's window.
+        # The recent states' arrival minus their expected time, the next one's spin window, and
+        # how late the recent sleeps before a window ended (ns).
         self.arrival_offsets_ns: collections.deque[int] = collections.deque(maxlen=D1_WINDOW)
         self.window_ns: tuple[int, int] | None = None
+        self.wake_late_ns: collections.deque[int] = collections.deque(maxlen=D1_WINDOW)
         self._expected_by_fallback = False  # expected_rx_ns is a fallback's guess, not a d1's
         self.spin = False  # the last state came inside its spin window: poll for the next
 
@@ -178,7 +187,9 @@ class StateScheduler(RealtimeScheduler):
             self.fallback_ns = max(self.fallback_ns + period_ns, now + period_ns // 2)
             self.expected_rx_ns = self.fallback_ns - self.margin_ns
             self._expected_by_fallback = True
-            self.window_ns = spin_window(self.expected_rx_ns, self.arrival_offsets_ns)
+            self.window_ns = spin_window(
+                self.expected_rx_ns, self.arrival_offsets_ns, self.wake_late_ns
+            )
             if gate is not None:
                 return None
             if self.expected_ms is not None:
@@ -213,7 +224,9 @@ class StateScheduler(RealtimeScheduler):
         due_ns = self.sync.to_edge_ns(stamp_ms / 1000.0)
         self.expected_rx_ns = due_ns + int(self.expected_d1_s(m) * 1e9)
         self._expected_by_fallback = False
-        self.window_ns = spin_window(self.expected_rx_ns, self.arrival_offsets_ns)
+        self.window_ns = spin_window(
+            self.expected_rx_ns, self.arrival_offsets_ns, self.wake_late_ns
+        )
         high_d1_s = float(np.percentile(self.recent_d1_s, 90)) if self.recent_d1_s else 0.0
         return max(self.expected_rx_ns, due_ns + int(high_d1_s * 1e9)) + self.margin_ns
 
@@ -233,12 +246,16 @@ class StateScheduler(RealtimeScheduler):
                 m = inbox.current()
                 return m if m is not None and m.time_boot_ms > last_stamp else None
             start, end = self.window_ns if self.spin else (wake_ns, wake_ns)
-            if now >= end:
+            if not self.spin or now >= end:
                 inbox.pump((wake_ns - now) / 1e9)
             elif now < start - SPIN_GUARD_NS:
                 inbox.pump((min(wake_ns, start - SPIN_GUARD_NS) - now) / 1e9)
             elif now < start:  # the log writer kept off: this wake-up must be on time
-                inbox.pump((min(wake_ns, start) - now) / 1e9, idle=False)
+                until = min(wake_ns, start)
+                inbox.pump((until - now) / 1e9, idle=False)
+                late_ns = clock() - until
+                if late_ns >= 0:  # woken by the timeout (not by a datagram): this late
+                    self.wake_late_ns.append(late_ns)
             else:
                 inbox.pump(0.0)  # no log work in between: nothing stands between us and it
         return None

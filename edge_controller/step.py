@@ -22,7 +22,7 @@ from edge_controller.disturbance import hover_thrust_estimate
 from edge_controller.estimator import DelayedStateEstimator
 from edge_controller.measurement import Measurement
 from edge_controller.missions import Mission, MissionConfig
-from edge_controller.mpc import Mpc
+from edge_controller.mpc import Mpc, MpcResult
 from edge_controller.settings import ControllerConfig
 from geometry import rotation
 from mavlink_bridge import frames
@@ -108,6 +108,23 @@ class StepOutcome:
     # The plan to send beside the command (every plan_every steps): the vehicle-clock time of
     # its first point, then NED positions, velocities and input accelerations, (n, 3) each.
     plan: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+    work: _StepWork | None = None  # what `details` makes the records and the plan of
+
+
+@dataclass(frozen=True)
+class _StepWork:
+    """A flown step's inputs and answer, as `ControlStep.command` had them."""
+
+    m: Measurement
+    t_mission_s: float  # the state's mission time
+    x0: np.ndarray  # the state the MPC started from, standing for vehicle time t_x0
+    t_x0: float
+    t_ref: float  # mission time of the reference rows' origin
+    x_ref: np.ndarray
+    u_prev: np.ndarray
+    d: np.ndarray | None  # the disturbance estimate the MPC took
+    res: MpcResult  # the MPC's answer
+    n_flown: int  # steps flown before this one
 
 
 def plan_points(
@@ -184,8 +201,16 @@ class ControlStep:
     def step(
         self, m: Measurement, t_x0_vehicle_s: float, mission: Mission, t0_vehicle_s: float
     ) -> StepOutcome:
-        """The command for measurement `m`, to act at vehicle time `t_x0_vehicle_s`."""
-        cfg = self.cfg
+        """The command for measurement `m`, to act at vehicle time `t_x0_vehicle_s`, with its
+        records and plan (`command`, then `details`)."""
+        out = self.command(m, t_x0_vehicle_s, mission, t0_vehicle_s)
+        self.details(out)
+        return out
+
+    def command(
+        self, m: Measurement, t_x0_vehicle_s: float, mission: Mission, t0_vehicle_s: float
+    ) -> StepOutcome:
+        """`step` up to its command: what the send waits for. `details(out)` completes it."""
         t_state_s = m.t_vehicle_s
         t_m = t_state_s - t0_vehicle_s
         out = StepOutcome("fly", m.time_boot_ms)
@@ -222,18 +247,30 @@ class ControlStep:
         out.u_sent = np.array(
             [frames.thrust_norm_to_accel(thrust, self.cfg.hover_thrust), res.u[1], res.u[2]]
         )
+        out.work = _StepWork(m, t_m, x0, t_x0, t_ref, x_ref, u_prev, self.d, res, self._n_flown)
+        self._n_flown += 1
+        return out
+
+    def details(self, out: StepOutcome) -> None:
+        """The records of `out`'s step (`command`, `pose`, now and then `prediction`) and now
+        and then its plan: nothing its command waits for (a real-time edge makes them once
+        the command is out). Before `committed`."""
+        w = out.work
+        if w is None:  # landed or given up: no command
+            return
+        cfg, res, x0, m = self.cfg, w.res, w.x0, w.m
         out.command = {
             "time_boot_ms": m.time_boot_ms,
-            "t_mission_s": t_m,
+            "t_mission_s": w.t_mission_s,
             "phase": self.phase,
             "u": res.u,
-            "thrust_norm": thrust,
-            "q_ned": q,
+            "thrust_norm": out.thrust_norm,
+            "q_ned": out.q_ned,
             "x0": x0,
-            "t_x0_vehicle_s": t_x0,  # the vehicle time x0 stands for
-            "t_ref_s": t_ref,  # mission time of the reference rows' origin
-            "u_prev": u_prev,
-            "x_ref0": x_ref[0],
+            "t_x0_vehicle_s": w.t_x0,  # the vehicle time x0 stands for
+            "t_ref_s": w.t_ref,  # mission time of the reference rows' origin
+            "u_prev": w.u_prev,
+            "x_ref0": w.x_ref[0],
             "source": res.source,
             "status": res.status,
             "success": res.success,
@@ -246,28 +283,26 @@ class ControlStep:
             "seq": None,
             "prev_step_ms": None,
         }
-        if self.d is not None:  # what replay needs to solve the same problem, and the estimate
-            out.command["d"] = self.d
-            out.command["hover_thrust_est"] = self.hover_thrust_est()
+        if w.d is not None:  # what replay needs to solve the same problem, and the estimate
+            out.command["d"] = w.d
+            out.command["hover_thrust_est"] = hover_thrust_estimate(cfg.hover_thrust, w.d)
         out.pose = pose_in_frame(
-            t_state_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)
+            m.t_vehicle_s, "model", x0[:3], rotation.euler_to_quat(x0[6], x0[7], 0.0)
         )
-        if self.plan_every and self._n_flown % self.plan_every == 0 and res.source == "solve":
+        if self.plan_every and w.n_flown % self.plan_every == 0 and res.source == "solve":
             x_pts, u_pts = plan_points(
                 res.x_plan, res.u_plan, self.mpc.settings.dt_pred_s,
                 cfg.plan_length_s / (TRAJECTORY_MAX_POINTS - 1), TRAJECTORY_MAX_POINTS,
             )  # fmt: skip
-            out.plan = (t_x0, *frames.model_plan_to_ned(x_pts, u_pts, cfg.yaw_ned_rad))
-        self._n_flown += 1
-        if self._n_flown % self.prediction_log_every == 0:
+            out.plan = (w.t_x0, *frames.model_plan_to_ned(x_pts, u_pts, cfg.yaw_ned_rad))
+        if (w.n_flown + 1) % self.prediction_log_every == 0:
             out.prediction = {
                 "time_boot_ms": m.time_boot_ms,
                 "dt_pred_s": self.mpc.settings.dt_pred_s,
                 "x_plan": res.x_plan,
                 "u_plan": res.u_plan,
-                "x_ref": x_ref,
+                "x_ref": w.x_ref,
             }
-        return out
 
     def committed(
         self,

@@ -1,6 +1,7 @@
 """The state-triggered schedule's pure parts: the step it plans for the next state and what it
 prepares for it (results bit-identical to an unprepared step, the preparation really used), the
-stamps it expects, the vehicle's wait for its physics step, and the settings around it."""
+stamps it expects, when it polls for a state, the vehicle's wait for its physics step, and the
+settings around it."""
 
 from __future__ import annotations
 
@@ -18,7 +19,17 @@ from edge_controller.missions import Mission, MissionConfig
 from edge_controller.mpc import Mpc
 from edge_controller.schedulers import Flight, StepRunner
 from edge_controller.settings import ControllerConfig
-from edge_controller.state_scheduler import StateScheduler, next_stamp_ms, plan_for
+from edge_controller.state_scheduler import (
+    SPIN_LATE_PRIOR_NS,
+    SPIN_LEAD_MAX_NS,
+    SPIN_LEAD_NS,
+    SPIN_SPREAD_MAX_NS,
+    SPIN_TAIL_NS,
+    StateScheduler,
+    next_stamp_ms,
+    plan_for,
+    spin_window,
+)
 from edge_controller.step import ControlStep
 from edgempc.run_settings import check_flyable, resolve
 from geometry.rotation import quat_to_euler
@@ -26,6 +37,7 @@ from mavlink_bridge.messages import Attitude, Inbound, LocalPositionNed
 from vehicle_sim import dynamics
 from vehicle_sim.inbound import apply_wait_ms
 from vehicle_sim.params import VehicleParams
+from vehicle_sim.realtime import STATE_GUARD_NS, STATE_SPIN_NS, wait_for_tick
 
 PERIOD_MS = 20
 D1_S, D_DOWN_S = 0.004, 0.003  # the delays the flown loop has (sim time)
@@ -143,3 +155,46 @@ def test_the_schedule_setting_and_its_errors():
     with pytest.raises(ConfigError, match="--lockstep steps on each state"):
         check_flyable(resolve(schedule="tick", lockstep=True))
     check_flyable(resolve(lockstep=True))  # the state schedule is what lockstep does
+
+
+def test_the_spin_window_spans_the_recent_arrivals_and_the_wake_up_before_them():
+    """Tight arrivals (a quiet host) and sleeps that end 0.1 ms late: the window starts a
+    wake-up's lateness and a margin before the earliest arrival expected, every recent arrival
+    is inside it, and it ends soon after the late ones (a lost state is waited for asleep)."""
+    rng = np.random.default_rng(3)
+    offsets = rng.normal(0.0, 40_000.0, 25).astype(int)
+    late = [100_000] * 25
+    start, end = spin_window(10_000_000, offsets, late)
+    assert all(start <= 10_000_000 + o <= end for o in offsets)
+    assert start == 10_000_000 + int(np.percentile(offsets, 5)) - 100_000 - SPIN_LEAD_NS
+    assert end - start < 700_000  # a spin of a fraction of a millisecond per state
+    # Sleeps that end later (a busier host) start the spin earlier, up to a bound.
+    start_busy, _ = spin_window(10_000_000, offsets, [600_000] * 25)
+    assert start_busy == start - 500_000
+    start_max, _ = spin_window(10_000_000, offsets, [5_000_000] * 25)
+    assert start_max == 10_000_000 + int(np.percentile(offsets, 5)) - SPIN_LEAD_MAX_NS
+
+
+def test_on_a_loaded_host_late_states_fall_outside_the_spin_window():
+    """States spread over milliseconds (a loaded host): the window does not grow with them, so
+    the late ones come outside it, and the scheduler stops spinning (it spins only while the
+    states come inside their window)."""
+    offsets = np.linspace(-500_000, 6_000_000, 25).astype(int)
+    start, end = spin_window(0, offsets, [200_000] * 25)
+    assert end - min(0, int(np.percentile(offsets, 5))) <= SPIN_SPREAD_MAX_NS + SPIN_TAIL_NS
+    assert sum(not start <= o <= end for o in offsets) >= 15
+    # Before any arrival is known: around the expected arrival alone.
+    assert spin_window(0, [], []) == (-SPIN_LATE_PRIOR_NS - SPIN_LEAD_NS, SPIN_TAIL_NS)
+
+
+def test_the_vehicle_polls_for_the_tick_that_sends_a_state_and_sleeps_otherwise():
+    """Before a tick that sends a state the vehicle sleeps with its log writer at work, then
+    without it, then polls, so the state leaves on its tick; other ticks are slept for."""
+    tick = 10_000_000
+    spin_from = tick - STATE_SPIN_NS
+    assert wait_for_tick(0, tick, None) == (tick / 1e9, True)  # no state due: asleep
+    assert wait_for_tick(0, tick, tick) == ((spin_from - STATE_GUARD_NS) / 1e9, True)
+    assert wait_for_tick(spin_from - 10_000, tick, tick) == (10_000 / 1e9, False)
+    assert wait_for_tick(spin_from, tick, tick) == (0.0, False)  # polls until the tick
+    # A heartbeat due first ends the wait first.
+    assert wait_for_tick(spin_from - 10_000, spin_from - 5_000, tick) == (5_000 / 1e9, False)

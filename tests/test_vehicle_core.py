@@ -221,3 +221,25 @@ def test_the_state_stream_at_the_control_rate_on_request():
     assert [p.time_boot_ms for p in pos] == [a.time_boot_ms for a in att]
     assert [p.time_boot_ms for p in pos] == [10 * (i + 1) for i in range(100)]
     assert len(of(sent, AttitudeTarget)) == core.cfg.telemetry_rate_hz  # the others unchanged
+
+
+def test_the_state_first_then_the_rest_of_the_tick_is_what_the_tick_emits():
+    """Real time sends a tick's state before the rest of it (state_messages, then
+    emit_after_state): the same messages, draws and records as `emit`, the state first."""
+    (a, log_a), (b, log_b) = make(), make()
+    for core in (a, b):
+        core.step([(0.0, inbound(ARM))])
+    for _ in range(3 * 24):
+        a_out = a.step()
+        _, wind = b.begin_step()
+        b.finish_physics(wind)
+        state = b.state_messages(b.step_index)
+        rest = b.emit_after_state(b.step_index)
+        kinds = (LocalPositionNed, Attitude)
+        first = of(a_out.messages, kinds)
+        expected = first + [m for m in a_out.messages if not isinstance(m, kinds)]
+        assert repr(state + rest.messages) == repr(expected)
+        assert repr(state) == repr(first) and bool(state) == (a_out.state_stamp_ms is not None)
+        assert [type(m) for m in state] in ([], [LocalPositionNed, Attitude])
+    assert log_a.topics.keys() == log_b.topics.keys()
+    assert repr(log_a.topics["/vehicle/truth"]) == repr(log_b.topics["/vehicle/truth"])
