@@ -1,7 +1,8 @@
 """When the edge steps: thin loops around `ControlStep` on an injected clock.
 
-`StepRunner.run_step` is one step's whole round (bus, step, send, commit, records), the same
-for every scheduler; a scheduler only decides when to call it and with which times:
+`StepRunner.run_step` is one step's whole round (the bus's mission, the command and its send,
+then what the command does not wait for: its records, its plan, the bus status, the commit), the
+same for every scheduler; a scheduler only decides when to call it and with which times:
 - `RealtimeScheduler`: one step per control period on our clock, on the latest measurement;
 - `LockstepScheduler`: one step per state the vehicle sends, the vehicle waiting for our answer,
   and the next step's work that needs no state prepared while the vehicle computes;

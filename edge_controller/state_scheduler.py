@@ -37,7 +37,7 @@ D1_WINDOW = 25
 # before the window ends late by as much as the recent such sleeps did (SPIN_LATE_PCT of them;
 # before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns.
 SPIN_SPREAD_PCT = (5.0, 90.0)
-SPIN_LATE_PCT = 90.0
+SPIN_LATE_PCT = 50.0
 SPIN_LATE_PRIOR_NS = 200_000
 SPIN_LEAD_NS = 100_000
 SPIN_LEAD_MAX_NS = 1_000_000

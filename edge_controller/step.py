@@ -1,10 +1,11 @@
 """One control step of the edge, and the decisions around it, with no clock, socket or bus.
 
 `ControlStep.step(measurement, t_x0_vehicle_s, mission, t0_vehicle_s)` gives the command and
-the records to log; the scheduler sends the command, then calls `committed(...)` with the
-stamps only it can know (send time, sequence number), which completes the `/edge/command`
-record and tells the estimator when the command will apply. A step reads no clock: the MPC
-times its own solve, and every other time is handed in.
+the records to log, in two parts a real-time scheduler takes apart: `command` (what the send
+waits for), then `details` (the records and the plan). The scheduler sends the command, then
+calls `committed(...)` with the stamps only it can know (send time, sequence number), which
+completes the `/edge/command` record and tells the estimator when the command will apply. A
+step reads no clock: the MPC times its own solve, and every other time is handed in.
 
 Clocks: `t_*_vehicle_s` and `time_boot_ms` are the vehicle's; `*_ns` are this process's
 CLOCK_MONOTONIC; mission time is vehicle time minus the mission's `t0_vehicle_s`.

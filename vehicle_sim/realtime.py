@@ -57,7 +57,7 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
 # interpreter (`python -m bench.micro`, row hand-over): before a tick that sends a state, the
 # wait polls for its last STATE_SPIN_NS and keeps the writer off for STATE_GUARD_NS before
 # that (CLOCK_MONOTONIC ns). Spinning costs STATE_SPIN_NS of a core per state.
-STATE_SPIN_NS = 300_000
+STATE_SPIN_NS = 150_000
 STATE_GUARD_NS = 1_000_000
 
 
