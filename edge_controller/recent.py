@@ -11,6 +11,22 @@ import collections
 import math
 
 
+def quantile(values, q: float) -> float:
+    """The q-quantile (0..1) of `values` by linear interpolation between order statistics, as
+    numpy's default; NaN when there are none. For the few values a window holds."""
+    return sorted_quantile(sorted(values), q)
+
+
+def sorted_quantile(s: list, q: float) -> float:
+    """The same of values already sorted."""
+    if not s:
+        return math.nan
+    pos = q * (len(s) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+
+
 class Recent:
     """The last `size` values; quantiles by linear interpolation between order statistics (as
     numpy's default)."""
@@ -28,15 +44,9 @@ class Recent:
 
     def quantile(self, q: float) -> float:
         """The q-quantile (0..1) of the values held; NaN when there are none."""
-        if not self._values:
-            return math.nan
         if self._sorted is None:
             self._sorted = sorted(self._values)
-        s = self._sorted
-        pos = q * (len(s) - 1)
-        lo = int(pos)
-        hi = min(lo + 1, len(s) - 1)
-        return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+        return sorted_quantile(self._sorted, q)
 
     def median(self) -> float:
         return self.quantile(0.5)
