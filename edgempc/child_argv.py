@@ -36,7 +36,9 @@ def child_process(command: str, **options: object) -> list[str]:
     return [*PYTHON_CLI, *command_line(command, **options)]
 
 
-def settings_child(command: str, settings_file: Path, connect: str, out: Path) -> list[str]:
-    """A child that flies what the parent resolved: the settings by file, where to talk and
-    where to log by flag."""
-    return child_process(command, settings=settings_file, connect=connect, out=out)
+def settings_child(
+    command: str, settings_file: Path, connect: str, out: Path, cpu: int | None = None
+) -> list[str]:
+    """A child that flies what the parent resolved: the settings by file, where to talk, where
+    to log and (if given) which CPU to run on by flag."""
+    return child_process(command, settings=settings_file, connect=connect, out=out, cpu=cpu)

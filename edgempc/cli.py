@@ -171,9 +171,11 @@ def _parser() -> argparse.ArgumentParser:
         help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765); "
         "the vehicle's on PORT+1 when it is its own process",
     )  # fmt: skip
+    from edgempc.cpus import add_cpu_argument, add_cpus_argument
     from edgempc.fleet import add_fleet_arguments, check_vehicle_count
 
     add_fleet_arguments(fly)
+    add_cpus_argument(fly)
 
     veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
     veh.add_argument(
@@ -209,6 +211,7 @@ def _parser() -> argparse.ArgumentParser:
         "--foxglove", type=PORT, nargs="?", const=8765, metavar="PORT",
         help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
     )  # fmt: skip
+    add_cpu_argument(veh)
     _add_settings_arg(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
@@ -236,6 +239,7 @@ def _parser() -> argparse.ArgumentParser:
     from edgempc.failover import add_edge_arguments as add_failover_arguments
 
     add_failover_arguments(edge)
+    add_cpu_argument(edge)
     _add_settings_arg(edge)
 
     from edgempc import record as record_tool

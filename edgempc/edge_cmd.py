@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from configs.loader import ConfigError
+from edgempc import cpus
 from edgempc.exit_codes import EXIT_FLIGHT
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
@@ -20,6 +21,7 @@ from edgempc.settings_io import as_metadata, boot_id, versions
 def main(args: argparse.Namespace) -> int:
     from edge_controller.mission_download import FROM_VEHICLE
 
+    cpus.pin(getattr(args, "cpu", None))  # first: the threads started later inherit it
     # from-vehicle[:TEMPLATE]: the vehicle's points, flown with the speed, acceptance and
     # timings of TEMPLATE (a mission name or file; default the waypoints mission).
     name, _, template = str(getattr(args, "mission", None) or "").partition(":")

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from configs.loader import ConfigError
+from edgempc import cpus
 from edgempc.child_argv import settings_child
 from edgempc.flag_types import flag
 from edgempc.json_out import dumps
@@ -118,6 +119,7 @@ def fly_fleet(
     quiet: bool = False,
     processes: str = "shared",
     tweak: Callable[[int, RunSettings], RunSettings] | None = None,
+    cpu_mode: str = "pinned",
 ) -> list[dict[str, Any]]:
     """Fly K vehicles at once from this host; the K summaries (vehicle i at index i - 1).
 
@@ -125,7 +127,9 @@ def fly_fleet(
     sysid), `port`, `run_dir` and `edge_rc`; a pair that left no logs gets
     `{"completed": False, "error": ...}`. `base_port` 0 picks free ports, else vehicle i uses
     `base_port + i - 1`. Vehicle i flies `pair_settings(settings, i)`, changed by `tweak(i, it)`
-    if given (a test's fault on one vehicle), written to its run folder. Ctrl-C stops every
+    if given (a test's fault on one vehicle), written to its run folder. `cpu_mode`: the edge
+    processes on one CPU and the vehicle processes on another (`edgempc.cpus`), or shared.
+    Ctrl-C stops every
     child (edges first) and still reports. Writes OUT/fleet.json and prints the fleet table to
     stderr unless `quiet`.
     """
@@ -141,6 +145,7 @@ def fly_fleet(
         ports = free_consecutive_udp_ports(k)
     else:
         ports = free_udp_ports(k)
+    edge_cpu, vehicle_cpu = cpus.pair(cpu_mode)
     pairs = []
     for i in range(k):
         sysid = i + 1
@@ -148,8 +153,12 @@ def fly_fleet(
         run_dir.mkdir(parents=True, exist_ok=True)
         mine = pair_settings(settings, sysid)
         path = write_settings(tweak(sysid, mine) if tweak else mine, run_dir)
-        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir)
-        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir)
+        edge_cmd = settings_child(
+            "edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir, cpu=edge_cpu
+        )
+        veh_cmd = settings_child(
+            "vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir, cpu=vehicle_cpu
+        )
         pairs.append((sysid, ports[i], run_dir, edge_cmd, veh_cmd))
 
     _progress(
@@ -159,8 +168,8 @@ def fly_fleet(
     )
     if processes == "shared":
         path = write_settings(settings, out)
-        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[0]}", out)
-        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[0]}", out)
+        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[0]}", out, edge_cpu)
+        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[0]}", out, vehicle_cpu)
         edge_cmd += ["--vehicles", str(k)]
         veh_cmd += ["--vehicles", str(k)]
         pairs = [(0, ports[0], out, edge_cmd, veh_cmd)]  # one "pair": the two processes
@@ -364,6 +373,7 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
         summaries = fly_fleet(
             k, out, settings, base_port=getattr(args, "port", 0) or 0,
             processes=getattr(args, "fleet_processes", "shared"),
+            cpu_mode=getattr(args, "cpus", "pinned"),
         )  # fmt: skip
     except KeyboardInterrupt:
         return 130

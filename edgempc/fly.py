@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgempc import cpus
 from edgempc.child_argv import settings_child
 from edgempc.exit_codes import EXIT_CONFIG, EXIT_FLIGHT, EXIT_OUTPUT, EXIT_PROCESS
 from edgempc.run_settings import DEFAULT_MISSION, check_flyable, from_args, write_settings
@@ -45,20 +46,6 @@ def free_udp_port() -> int:
 def default_run_dir(mission: str, horizon: int, rate_hz: float) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{stamp}_{Path(mission).stem}_N{horizon}_{rate_hz:g}hz"
-
-
-def _pin_apart(*pids: int) -> None:
-    """Lockstep: each process on a CPU of its own, for the whole run. The two take turns and
-    spin while they wait; left to the scheduler they are moved between CPUs and preempted by
-    each other's threads, and the slow periods that makes are a large part of a run's wall
-    time (`python -m bench.lockstep --processes two` prints that tail). Not done with fewer
-    CPUs than processes."""
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    if len(cpus) < len(pids):
-        return
-    for pid, cpu in zip(pids, cpus, strict=False):
-        with contextlib.suppress(OSError):  # exited already: its own error is what matters
-            os.sched_setaffinity(pid, {cpu})
 
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
@@ -89,8 +76,13 @@ def fly(args: argparse.Namespace) -> int:
         flight = _fly_in_process(settings, run_dir, settings_file, args.foxglove)
         return _report(run_dir, flight)
     port = args.port or free_udp_port()
-    edge_cmd = settings_child("edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir)
-    vehicle_cmd = settings_child("vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir)
+    edge_cpu, vehicle_cpu = cpus.pair(args.cpus)
+    edge_cmd = settings_child(
+        "edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir, cpu=edge_cpu
+    )
+    vehicle_cmd = settings_child(
+        "vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir, cpu=vehicle_cpu
+    )
     if args.foxglove is not None:  # one server each; the vehicle's next to the edge's
         edge_cmd += ["--foxglove", str(args.foxglove)]
         vehicle_cmd += ["--foxglove", str(args.foxglove + 1 if args.foxglove else 0)]
@@ -99,9 +91,7 @@ def fly(args: argparse.Namespace) -> int:
     landing_bound_s = _failsafe_landing_bound_s(
         settings.failsafe, settings.vehicle, settings.mission
     )
-    flight = _fly_children(
-        edge_cmd, vehicle_cmd, port, run_dir, settings.lockstep.enabled, landing_bound_s
-    )
+    flight = _fly_children(edge_cmd, vehicle_cmd, port, run_dir, landing_bound_s)
     return _report(run_dir, flight)
 
 
@@ -260,7 +250,6 @@ def _fly_children(
     vehicle_cmd: list[str],
     port: int,
     run_dir: Path,
-    lockstep: bool,
     landing_bound_s: float,
 ) -> _Flight:
     """Start the edge, then the vehicle; watch both until the flight is over.
@@ -283,8 +272,6 @@ def _fly_children(
         tee = _VehicleStderr(vehicle.stderr, run_dir / "vehicle.log")
         tee.start()
         say(f"vehicle pid {vehicle.pid}, edge pid {edge.pid}")
-        if lockstep:
-            _pin_apart(edge.pid, vehicle.pid)
         first = _wait_any({"edge": edge, "vehicle": vehicle}, None)
         t_s = time.monotonic() - t_start
         if first == "vehicle":

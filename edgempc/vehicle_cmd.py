@@ -8,12 +8,14 @@ import sys
 from pathlib import Path
 
 from configs.loader import ConfigError
+from edgempc import cpus
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
 from edgempc.settings_io import as_metadata, boot_id, versions
 
 
 def main(args: argparse.Namespace) -> int:
+    cpus.pin(getattr(args, "cpu", None))  # first: the threads started later inherit it
     k = getattr(args, "vehicles", None)
     if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         return run_vehicles(

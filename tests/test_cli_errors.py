@@ -79,6 +79,7 @@ CASES = [
     (["edge", "--settings", "missing.json"], ["missing.json: file not found"]),
     (["edge", "--settings", "latin1.toml"], ["latin1.toml: not a settings.json of edgempc"]),
     (["vehicle", "--settings", "empty.toml", "--seed", "3"], ["holds every setting", "--seed"]),
+    (["edge", "--cpu", "4096"], ["--cpu 4096: not a CPU this process may run on ("]),
 ]
 
 
