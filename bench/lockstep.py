@@ -14,9 +14,9 @@ truth model stepped in Python. Every cell is flown `--repeats` times; the table 
 median factor and the range, and the ratio of the medians to the two-process cell of the same
 rate, compensation and physics. Last, the floor under the targets, timed in the same run: a
 target of F x at R Hz leaves 1e6 / (F R) us for a whole period (edge, vehicle, codec, logs), and
-two parts of it that every period pays whatever else is made faster: the RTI's QP alone (HPIPM
-at N = 20, `bench.micro`'s row) and the MAVLink codec's share (pymavlink: the command and the
-state encoded, the two datagrams decoded). Beside them, where
+two parts of it that every period pays whatever else is made faster: the RTI's QP alone (the
+Riccati law's two passes at N = 20, `bench.micro`'s rows) and the MAVLink codec's share
+(pymavlink: the command and the state encoded, the two datagrams decoded). Beside them, where
 a period went (`period_parts`, medians over the cell's runs): the period's median and mean, the
 edge's share (state in -> command out), the command's trip, the vehicle's share (command in ->
 its next state at the edge), and the tail: the wall time spent beyond the median period.
@@ -43,11 +43,15 @@ PARTS = ("period_p50_us", "period_mean_us", "edge_p50_us", "uplink_p50_us", "veh
 
 
 def qp_floor_us(n: int = 1000) -> tuple[float, float]:
-    """(p50, p99) us of the RTI's QP alone at N = 20 on a circle point (bench.micro's row)."""
-    from bench.micro import qp_rows
+    """(p50, p99) us of the RTI's QP alone at N = 20 on a circle point, as the controller solves
+    it with no input bound active: the Riccati law's backward pass (prepared) and its feedback
+    (bench.micro's rows mpc prepare and mpc feedback; the linearisation left out)."""
+    from bench.micro import feedback_rows
 
-    buffered, _ = qp_rows(n)
-    return float(np.median(buffered)), float(np.percentile(buffered, 99))
+    (_, _, fb, _, _), (_, _, prep, _, lin) = feedback_rows(n, horizon=TARGET_N)
+    law = np.median(fb) + np.median(prep) - np.median(lin)
+    law_p99 = np.percentile(fb, 99) + np.percentile(prep, 99) - np.median(lin)
+    return float(law), float(law_p99)
 
 
 def codec_floor_us(n: int = 2000) -> tuple[float, float]:
