@@ -180,9 +180,12 @@ def test_ctrl_c_closes_both_logs_cleanly(tmp_path, mission):
     cmd = [sys.executable, "-m", "edgempc.cli", "fly", "--out", str(out), "--mission", mission]
     log = tmp_path / "fly.log"
     with log.open("w") as stderr:
+        # SIGINT as a terminal leaves it: a shell's background job inherits it ignored, and
+        # Python then keeps ignoring it (the vehicle and the edge set their own handlers).
         proc = subprocess.Popen(
-            cmd, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True
-        )
+            cmd, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )  # fmt: skip
         # Mid-flight: on the trajectory, some 150 commands in (take-off and hover flown).
         wait_for_line(log, r"edge: t=.* trajectory")
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
