@@ -51,8 +51,8 @@ class FleetEdge:
         try:
             for n in self.nodes:  # one after another: each takes the CPU for a while
                 n.guarded(n.warmup)
-            # What K warm-ups allocated out of the collector's sight too (as the start-up heap
-            # before them): a full collection walks every tracked object, in the loop's time.
+            # What K warm-ups allocated out of the collector's sight too, as the start-up heap
+            # before them (edgempc/heap.py): a full collection walks every tracked object.
             gc.collect()
             gc.freeze()
             self._fly(self._take_offs())
