@@ -29,7 +29,6 @@ class RtiFunctions:
     qp: casadi.Function  # HPIPM on that QP
     backward: casadi.Function  # (a, g, b) -> the feedback law's gains
     forward: casadi.Function  # (gains, a, b, dz0) -> the QP's step without the input boxes
-    layout: StageLayout
     lbw: np.ndarray  # the decision vector's bounds (inputs only)
     ubw: np.ndarray
 
@@ -141,4 +140,4 @@ def _build(model: ModelParams, settings: MpcSettings, disturbance: bool) -> RtiF
     lbw, ubw = lbw.ravel()[:nw], ubw.ravel()[:nw]
     backward = backward_function(layout, jac.sparsity())
     forward = forward_function(layout, jac.sparsity())
-    return RtiFunctions(qp_data, qp, backward, forward, layout, lbw, ubw)
+    return RtiFunctions(qp_data, qp, backward, forward, lbw, ubw)

@@ -31,7 +31,8 @@ from edge_controller.rti_functions import rti_functions
 
 
 class RtiHpipm:
-    """Gauss-Newton real-time iteration; the QP is built by one CasADi Function, solved by HPIPM.
+    """Gauss-Newton real-time iteration; the QP is built by one CasADi Function, solved by the
+    Riccati law where no input bound is active and by HPIPM where one is.
 
     Decision vector w = [z_0, u_0, z_1, u_1, ..., z_N], z_k = [x_k, u_{k-1}] (11), u_k (3).
     Dynamics gaps per stage: [F(x_k, u_k); u_k] - z_{k+1} = 0; z_0 fixed to [x0, u_prev] by its
@@ -49,7 +50,7 @@ class RtiHpipm:
         self.prepared_used = 0  # steps that solved a QP prepared before their state came
         self._prepared: tuple | None = None
         fns = rti_functions(model, settings, disturbance)
-        self.qp_data, self.qp, self.layout = fns.qp_data, fns.qp, fns.layout
+        self.qp_data, self.qp = fns.qp_data, fns.qp
         self._lbw, self._ubw = fns.lbw, fns.ubw
         self._bind_buffers()
         # The feedback law first (exact while no input bound is active), HPIPM otherwise;
