@@ -26,13 +26,19 @@ from mavlink_bridge.messages import (
     MSG_ID_LOCAL_POSITION_NED,
     PX4_MAIN_MODE_OFFBOARD,
     CommandLong,
+    Heartbeat,
     MavResult,
     SetAttitudeTarget,
+    px4_main_mode,
 )
 
 # In lockstep the motors idle on the ground this long in vehicle time (else on our clock), s.
 SETTLE_S = 0.3
 
+
+# SET_MESSAGE_INTERVAL is asked this many times before it is given up: nothing but its ACK
+# says it was taken, and at 30 % loss each way five tries all fail about 3 times in 100.
+STREAM_REQUEST_TRIES = 12
 
 # Dialling a listening vehicle: we speak first, this often, until it answers (s).
 ANNOUNCE_S = 0.05
@@ -90,12 +96,14 @@ class Handshake:
                 MAV_CMD_SET_MESSAGE_INTERVAL,
                 (float(msg_id), interval_us, 0, 0, 0, 0, 0),
                 f"{name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)",
+                tries=STREAM_REQUEST_TRIES,
             )
 
     def arm_and_offboard(self) -> None:
         self.command(
-            MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming", armed_after=True
-        )
+            MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), "arming",
+            confirmed_by=lambda hb: hb.armed,
+        )  # fmt: skip
         self.armed_ns = self.clock()
         self.request_offboard()
 
@@ -146,14 +154,15 @@ class Handshake:
         params: tuple[float, ...],
         what: str,
         tries: int = 5,
-        armed_after: bool | None = None,
+        confirmed_by: Callable[[Heartbeat], bool] | None = None,
         while_waiting: Callable[[], None] | None = None,
     ) -> None:
-        """COMMAND_LONG until its ACK. With `armed_after`, a HEARTBEAT sent after the first try
-        that shows that armed state counts as done too: on a lossy link every ACK can be lost
-        while the command itself got through (at 30 % loss each way, a few arm/disarms in a
-        hundred lose all five ACKs). `while_waiting` runs every 50 ms meanwhile (setpoints
-        that must keep streaming)."""
+        """COMMAND_LONG until its ACK. With `confirmed_by`, a HEARTBEAT sent after the first try
+        that shows the command's effect (armed, disarmed, the mode) counts as done too: on a
+        lossy link every ACK can be lost while the command itself got through (at 30 % loss
+        each way a command and its ACK both get through half the time: five tries all fail
+        for a few commands in a hundred). `while_waiting` runs every 50 ms meanwhile
+        (setpoints that must keep streaming)."""
         inbox = self.inbox
         msg = CommandLong(command, params, self.cfg.target_system, self.cfg.target_component)
         t_first_ns = self.clock()
@@ -166,9 +175,9 @@ class Handshake:
                 if while_waiting is not None:
                     while_waiting()
                 if (
-                    armed_after is not None
+                    confirmed_by is not None
                     and inbox.heartbeat_rx_ns > t_first_ns
-                    and inbox.heartbeat.armed == armed_after
+                    and confirmed_by(inbox.heartbeat)
                 ):
                     return
                 for ack in inbox.acks:
@@ -218,6 +227,7 @@ class Handshake:
         # would find the vehicle timed out of its offboard setpoints, and be refused.
         self.command(
             MAV_CMD_DO_SET_MODE, params, "OFFBOARD mode",
+            confirmed_by=lambda hb: px4_main_mode(hb.custom_mode) == PX4_MAIN_MODE_OFFBOARD,
             while_waiting=lambda: self._idle(self.inbox.pos.msg.time_boot_ms),
         )  # fmt: skip
         self.progress("edge: vehicle in OFFBOARD")
@@ -243,7 +253,7 @@ class Handshake:
             try:
                 self.command(
                     MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), "disarming",
-                    armed_after=False,
+                    confirmed_by=lambda hb: not hb.armed,
                 )  # fmt: skip
                 return
             except CommandRefused:
