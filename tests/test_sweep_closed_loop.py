@@ -10,23 +10,18 @@ import sys
 
 import pytest
 
-pytestmark = [pytest.mark.realtime]
+from tests.closed_loop_util import write_mission
 
-SHORT = """name = "short"
-kind = "circle"
-duration_s = 2.0
-takeoff_s = 2.0
-hover_s = 1.0
-brake_s = 0.5
-land_speed_mps = 0.8
-"""
+pytestmark = [pytest.mark.realtime]
 
 
 @pytest.fixture
 def mission(tmp_path):
-    p = tmp_path / "short.toml"
-    p.write_text(SHORT)
-    return str(p)
+    """The latency tests' short circle (2 s of trajectory)."""
+    return write_mission(
+        tmp_path / "short.toml", name="short", kind="circle", duration_s=2.0, takeoff_s=2.0,
+        hover_s=1.0, brake_s=0.5, land_speed_mps=0.8,
+    )  # fmt: skip
 
 
 def test_sweep_prints_both_tables(tmp_path, mission):
