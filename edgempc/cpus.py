@@ -14,6 +14,7 @@ process by hand.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 
 from configs.loader import ConfigError
@@ -28,8 +29,9 @@ def allowed() -> list[int]:
 
 
 def pin(cpu: int | None) -> None:
-    """Run this process, and the threads it starts from now on, on `cpu` only (None: as is).
-    A CPU it may not use is a ConfigError naming the ones it may."""
+    """Run this process on `cpu` only (None: as is): its threads so far, which an import may
+    have started (a native library's workers), and those it starts from now on. A CPU it may
+    not use is a ConfigError naming the ones it may."""
     if cpu is None:
         return
     cpus = allowed()
@@ -37,6 +39,17 @@ def pin(cpu: int | None) -> None:
         have = ", ".join(map(str, cpus)) or "none known"
         raise ConfigError(f"--cpu {cpu}: not a CPU this process may run on ({have})")
     os.sched_setaffinity(0, {cpu})
+    for tid in _threads():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setaffinity(tid, {cpu})
+
+
+def _threads() -> list[int]:
+    """This process's threads' ids (Linux: /proc/self/task; elsewhere none known)."""
+    try:
+        return [int(name) for name in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
 
 
 def pair(mode: str) -> tuple[int | None, int | None]:

@@ -9,6 +9,8 @@ import subprocess
 
 import pytest
 
+import edgempc  # noqa: F401  (first: one BLAS thread, as in the processes flown)
+
 
 class _Refused:
     def __init__(self, what: str) -> None:
