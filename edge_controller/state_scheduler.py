@@ -34,14 +34,17 @@ D1_WINDOW = 25
 # bench.micro`, row hand-over), as much as the step. The window spans the recent arrivals'
 # spread about their expected time (SPIN_SPREAD_PCT of them), from a lead before it: the sleep
 # before the window ends late by as much as the recent such sleeps did (SPIN_LATE_PCT of them;
-# before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns.
+# before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns. On a VM a
+# sleep ends 0.15 ms late at the median but 1-2 ms late one time in twenty: a lead from the
+# median woke after 5 % of the states had come, and those were read 1-3 ms late.
 SPIN_SPREAD_PCT = (5.0, 90.0)
-SPIN_LATE_PCT = 50.0
+SPIN_LATE_PCT = 95.0
 SPIN_LATE_PRIOR_NS = 200_000
 SPIN_LEAD_NS = 100_000
-SPIN_LEAD_MAX_NS = 1_000_000
-# After the spread: a state later still is waited for asleep (a late or lost one).
-SPIN_TAIL_NS = 200_000
+SPIN_LEAD_MAX_NS = 1_500_000
+# After the spread: a state later still is waited for asleep (a late or lost one); woken
+# by it, the edge reads it as late as a timer wake-up ends.
+SPIN_TAIL_NS = 500_000
 # The spread counted at most this wide: states spread more (a loaded host) come outside the
 # window, and a spin would only take a core from the vehicle: it spins only while the states
 # come inside their window.

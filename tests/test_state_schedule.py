@@ -183,7 +183,7 @@ def test_the_spin_window_spans_the_recent_arrivals_and_the_wake_up_before_them()
     start, end = spin_window(10_000_000, offsets, late)
     assert all(start <= 10_000_000 + o <= end for o in offsets)
     assert start == 10_000_000 + int(np.percentile(offsets, 5)) - 100_000 - SPIN_LEAD_NS
-    assert end - start < 700_000  # a spin of a fraction of a millisecond per state
+    assert end - start < 1_000_000  # a spin of under a millisecond per state
     # Sleeps that end later (a busier host) start the spin earlier, up to a bound.
     start_busy, _ = spin_window(10_000_000, offsets, [600_000] * 25)
     assert start_busy == start - 500_000
