@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge import codec_fast
+from mavlink_bridge.codec_fast import clamp_u32 as _clamp_u32
 from mavlink_bridge.codec_inbound import from_mavlink
 from mavlink_bridge.codec_trajectory import trajectory_encode
 from mavlink_bridge.messages import (
@@ -51,21 +53,20 @@ from mavlink_bridge.messages import (
 )
 from mavlink_bridge.signing import SigningKey, initial_timestamp, signature_valid
 
-_UINT32_MAX = 2**32 - 1
-
-
-def _clamp_u32(x: int) -> int:
-    return max(0, min(_UINT32_MAX, int(x)))
-
 
 class MavCodec:
     """Encodes and decodes our messages for one MAVLink system/component id.
 
-    Not thread-safe: one codec per sending thread (the sequence number lives here).
+    Not thread-safe: one codec per sending thread (the sequence number lives here). The loop's
+    own frames (state and command) go by mavlink_bridge/codec_fast.py unless `fast` is False.
     """
 
     def __init__(
-        self, system_id: int, component_id: int, signing: SigningKey | None = None
+        self,
+        system_id: int,
+        component_id: int,
+        signing: SigningKey | None = None,
+        fast: bool = True,
     ) -> None:
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"MAVLink ids out of range: sysid {system_id}, compid {component_id}")
@@ -85,12 +86,17 @@ class MavCodec:
         self.component_id = component_id
         self.stats = DecodeStats()
         self.last_seq = -1  # sequence number of the last frame encoded
+        self.fast = fast
+        self.fast_datagrams = 0  # datagrams parsed by codec_fast (the rest by pymavlink)
 
     # ---- encoding -------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
         """Our dataclass -> one MAVLink 2 frame (advances the sequence number)."""
-        mav_msg = self._to_mavlink(msg)
-        buf = mav_msg.pack(self._mav)
+        fast = codec_fast.payload_of(msg) if self.fast else None
+        if fast is not None:
+            buf = codec_fast.pack(self._mav, *fast)
+        else:
+            buf = self._to_mavlink(msg).pack(self._mav)
         self.last_seq = self._mav.seq
         self._mav.seq = (self._mav.seq + 1) % 256
         return bytes(buf)
@@ -259,6 +265,18 @@ class MavCodec:
 
         Never raises on bad bytes: everything unusable is counted in `self.stats.bad`.
         """
+        if self.fast and not self._mav.buf_len():
+            parsed = codec_fast.parse(self._mav, data)
+            if parsed is not None:
+                self.fast_datagrams += 1
+                stats = self.stats
+                stats.datagrams += 1
+                stats.datagrams_ok += 1
+                stats.messages += len(parsed)
+                return [
+                    Inbound(p.msg, p.sysid, p.compid, t_rx_ns, p.signed, p.seq, p.link_id)
+                    for p in parsed
+                ]
         bad_before = sum(self.stats.bad.values())
         out = self._parse(data, t_rx_ns)
         if self._mav.buf_len() > 0:
