@@ -59,8 +59,11 @@ class ClockSync:
         self.tolerance_frac = tolerance_frac  # ... or within this fraction of it, if larger
         self._pending: deque[int] = deque(maxlen=64)  # ts1 of requests not yet answered
         self.samples: deque[SyncSample] = deque(maxlen=window)
-        # The estimate changes only with a new sample; every state and command maps through it.
+        # The estimate changes only with a new sample; every state and command maps through it,
+        # and every step asks for the kept samples' smallest round trip.
         self._offset_ns: int | None = None
+        self._kept: list[SyncSample] | None = None
+        self._min_rtt_ns: int | None = None
 
     def request(self, now_ns: int) -> Timesync:
         self._pending.append(now_ns)
@@ -76,7 +79,7 @@ class ClockSync:
             return None
         sample = SyncSample(t_rx_ns, rtt, msg.tc1_ns - (msg.ts1_ns + t_rx_ns) // 2)
         self.samples.append(sample)
-        self._offset_ns = None
+        self._offset_ns = self._kept = None
         return sample
 
     def on_system_time(self, msg: SystemTime, wall_minus_mono_ns: int) -> int | None:
@@ -98,11 +101,19 @@ class ClockSync:
 
     def kept(self) -> list[SyncSample]:
         """The samples whose round trip is within the tolerance of the smallest recent one."""
-        if not self.samples:
-            return []
-        min_rtt = min(s.rtt_ns for s in self.samples)
-        limit = min_rtt + max(self.tolerance_ns, int(self.tolerance_frac * min_rtt))
-        return [s for s in self.samples if s.rtt_ns <= limit]
+        if self._kept is None:
+            if not self.samples:
+                return []
+            self._min_rtt_ns = min_rtt = min(s.rtt_ns for s in self.samples)
+            limit = min_rtt + max(self.tolerance_ns, int(self.tolerance_frac * min_rtt))
+            self._kept = [s for s in self.samples if s.rtt_ns <= limit]
+        return list(self._kept)
+
+    def min_rtt_ns(self) -> int | None:
+        """The smallest recent round trip (None before the first sample)."""
+        if self._kept is None:
+            self.kept()
+        return self._min_rtt_ns
 
     @property
     def offset_ns(self) -> int:

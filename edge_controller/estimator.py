@@ -3,7 +3,8 @@
 The paper (Section III) notes that the edge MPC acts on x(k - d1), a state already d1 old when
 it arrives, and that its command only takes effect at k + d2 + d_down. This module closes that
 gap: it fuses the delayed, time-stamped full-state measurements with an extended Kalman filter
-(filterpy's ``ExtendedKalmanFilter``) whose prediction is the paper's model integrated with RK4
+(filterpy's ``ExtendedKalmanFilter`` equations, written out in ``edge_controller.kalman``,
+equal to filterpy's bit for bit) whose prediction is the paper's model integrated with RK4
 through the commands the edge has already sent, and ``predict(t)`` then integrates the newest
 posterior forward to the vehicle time ``t`` at which the next command is expected to apply.
 
@@ -39,8 +40,8 @@ import bisect
 import math
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
+from edge_controller import kalman
 from edge_controller.disturbance import DisturbanceConfig
 from edge_controller.estimator_settings import EstimatorConfig, EstimatorCounters
 from edge_controller.model import D_NOMINAL, NU, NX, ModelParams
@@ -48,22 +49,6 @@ from edge_controller.propagation import Propagator
 
 # Two stamps closer than this are the same measurement (MAVLink stamps are 1 ms or 1 us).
 _STAMP_TOL_S = 1e-6
-_EYE = np.eye(NX)
-
-
-class _ModelEKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the state prediction supplied from outside.
-
-    filterpy's ``predict_x`` is the linear x = F x + B u; its docstring says to override it when
-    the next state is computed otherwise. Here it is the RK4 integration of the nonlinear model
-    (through piecewise-constant inputs), done before ``predict()``; ``F`` and ``Q`` are the
-    interval's transition Jacobian and accumulated process noise, which filterpy applies to P.
-    """
-
-    x_next: np.ndarray
-
-    def predict_x(self, u=0) -> None:
-        self.x = self.x_next
 
 
 class DelayedStateEstimator:
@@ -95,15 +80,12 @@ class DelayedStateEstimator:
         self._dist = disturbance if disturbance is not None and disturbance.enabled else None
         if self._dist is None:
             self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd)
-            self._h, self._hx = _identity_jacobian, _identity
+            self._hx = _identity
         else:
             self._prop = Propagator(model, cfg.accel_psd, cfg.att_psd, self._dist.psd)
-            h = np.hstack([_EYE, np.zeros((NX, self._prop.nx - NX))])
-            self._h, self._hx = (lambda _x: h), _measured
+            self._hx = _measured
         self.nx = self._prop.nx
         self._eye_nx = np.eye(self.nx)
-        self._ekf = _ModelEKF(dim_x=self.nx, dim_z=NX)
-        self._ekf.R = self._r.copy()
         self.reset()
 
     # ---------------------------------------------------------------- public API
@@ -266,23 +248,15 @@ class DelayedStateEstimator:
         self, x0: np.ndarray, p0: np.ndarray, t0: float, t1: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(prior state, Kalman gain, posterior covariance) of a measurement at t1 after the
-        posterior (x0, p0) at t0, from filterpy's EKF: none of it depends on the measurement
-        (H = I). The last one is remembered; its key holds all it depends on."""
+        posterior (x0, p0) at t0, by filterpy's EKF equations (edge_controller/kalman.py):
+        none of it depends on the measurement (H = [I 0]). The last one is remembered; its key
+        holds all it depends on."""
         key = (t0, t1, self._cmd_version, x0.tobytes(), p0.tobytes())
         if self._gain_memo is not None and self._gain_memo[0] == key:
             return self._gain_memo[1]
-        x_next, phi, qd = self._propagate(x0, t0, t1, with_cov=True)
-        ekf = self._ekf
-        ekf.x = x0.copy()
-        ekf.P = p0.copy()
-        ekf.x_next = x_next
-        ekf.F = phi
-        ekf.Q = qd
-        ekf.predict()
-        x_prior = ekf.x.copy()
-        # K and P do not depend on z: any z of the right shape.
-        ekf.update(x_prior[:NX], self._h, self._hx)
-        out = (x_prior, ekf.K.copy(), ekf.P.copy())
+        x_prior, phi, qd = self._propagate(x0, t0, t1, with_cov=True)
+        gain, p_post = kalman.full_state_gain(kalman.predict_cov(p0, phi, qd), self._r)
+        out = (x_prior, gain, p_post)
         self._gain_memo = (key, out)
         return out
 
@@ -341,11 +315,6 @@ class DelayedStateEstimator:
         if k > 0:
             del self._ct[:k], self._cu[:k]
             self._cmd_version += 1
-
-
-def _identity_jacobian(x: np.ndarray) -> np.ndarray:
-    """H = I: the measurement is the full state."""
-    return _EYE
 
 
 def _identity(x: np.ndarray) -> np.ndarray:

@@ -180,6 +180,15 @@ class Mission:
 
     def state_reference(self, t_mission_s: np.ndarray) -> np.ndarray:
         """Rows of the MPC's 8-state reference [p, v, roll 0, pitch 0] at each time."""
+        t = np.asarray(t_mission_s, dtype=float)
+        if (
+            self.config.kind in ("circle", "spiral")
+            and t.ndim == 1
+            and t.size
+            and t.min() >= self.t_traj_start_s
+            and t.max() < self.t_traj_end_s
+        ):  # every step of a lap: the rows written at once, the numbers of `reference`
+            return self._lap_rows(t - self.t_traj_start_s)
         pos, vel = self.reference(t_mission_s)
         return np.hstack([pos, vel, np.zeros((pos.shape[0], 2))])
 
@@ -197,6 +206,39 @@ class Mission:
         s = np.where(tau < r, inside, r * 0.5 + (tau - r))
         return s, _smoothstep(x)
 
+    def _lap(self) -> tuple[float, float, np.ndarray]:
+        """(omega, theta0, centre) of a circle or spiral."""
+        c = self.config
+        omega = 2 * math.pi / c.period_s * (-1.0 if c.clockwise else 1.0)
+        # The lap passes through the hover point heading north: centre r to the west (+y).
+        theta0 = -math.pi / 2 if not c.clockwise else math.pi / 2
+        centre = self.hover_m + np.array([0.0, c.radius_m if not c.clockwise else -c.radius_m, 0.0])
+        return omega, theta0, centre
+
+    def _lap_rows(self, tau: np.ndarray) -> np.ndarray:
+        """`_trajectory`'s circle or spiral as state rows, operation for operation (a product
+        by ds = 1 past the ramp is left out: it is exact), in a dozen array operations."""
+        c = self.config
+        omega, theta0, centre = self._lap()
+        r = c.ramp_s
+        ramped = r > 0 and tau.min() < r
+        s, ds = self._ramped_time(tau) if ramped or r <= 0 else (r * 0.5 + (tau - r), None)
+        theta = theta0 + omega * s
+        cos, sin = np.cos(theta), np.sin(theta)
+        out = np.zeros((tau.size, 8))
+        out[:, 0] = centre[0] + c.radius_m * cos
+        out[:, 1] = centre[1] + c.radius_m * sin
+        kx, ky = -c.radius_m * omega, c.radius_m * omega
+        out[:, 3] = (kx if ds is None else kx * ds) * sin
+        out[:, 4] = (ky if ds is None else ky * ds) * cos
+        if c.kind == "spiral":
+            climb = (c.z_end_m - self.hover_m[2]) / c.duration_s if c.duration_s > 0 else 0.0
+            out[:, 2] = self.hover_m[2] + climb * tau
+            out[:, 5] = climb
+        else:
+            out[:, 2] = self.hover_m[2]
+        return out
+
     def _trajectory(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         n = tau.size
@@ -205,10 +247,7 @@ class Mission:
         if c.kind == "waypoints":
             return self._waypoints(tau)
         s, ds = self._ramped_time(tau)
-        omega = 2 * math.pi / c.period_s * (-1.0 if c.clockwise else 1.0)
-        # The lap passes through the hover point heading north: centre r to the west (+y).
-        theta0 = -math.pi / 2 if not c.clockwise else math.pi / 2
-        centre = self.hover_m + np.array([0.0, c.radius_m if not c.clockwise else -c.radius_m, 0.0])
+        omega, theta0, centre = self._lap()
         theta = theta0 + omega * s
         pos = np.empty((n, 3))
         vel = np.zeros((n, 3))

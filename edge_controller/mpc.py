@@ -107,6 +107,7 @@ class Mpc:
         self._p = None  # [d, u_s] of the last step (disturbance model only)
         self._plan: _Plan | None = None
         self._next_guess: tuple | None = None  # (plan, its age, x_guess, u_guess) from prepare
+        self._targets_memo: tuple | None = None  # the last (key, x_ref, p, u_s) of _targets
 
     @property
     def prepared_used(self) -> int:
@@ -149,13 +150,21 @@ class Mpc:
         and ()."""
         if not self.disturbance:
             return x_ref, ()
+        # A step asks for what its preparation asked for (the same rows and estimate).
+        key = (x_ref.tobytes(), None if d is None else np.asarray(d, dtype=float).tobytes())
+        memo = self._targets_memo
+        if memo is not None and memo[0] == key:
+            self._u_hover = memo[3]
+            return memo[1], memo[2]
         d = dist.clipped(np.array(D_NOMINAL) if d is None else d)
         u_s, roll, pitch = dist.targets(self.model, d)
         x_ref = np.array(x_ref, dtype=float)
         x_ref[:, 6] += roll
         x_ref[:, 7] += pitch
         self._u_hover = u_s
-        return x_ref, (np.concatenate([d, u_s]),)
+        p = (np.concatenate([d, u_s]),)
+        self._targets_memo = (key, x_ref, p, u_s)
+        return x_ref, p
 
     def prepare(self, x_ref: np.ndarray, u_prev: np.ndarray, d: np.ndarray | None = None) -> bool:
         """The preparation phase of the next step: its linearisation, built now from the plan

@@ -19,6 +19,7 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
+from edge_controller.compiled import compiled
 from edge_controller.model import ND, NU, NX, ModelParams, f_casadi
 
 
@@ -106,7 +107,7 @@ class Propagator:
             results = (self._x_out, self._phi_out, self._qd_out)
         else:
             args, results = (self.x, self.u, self.h), (self._x_out,)
-        buf, evaluate = self._bind_function(n, with_cov).buffer()
+        buf, evaluate = compiled(self._bind_function(n, with_cov)).buffer()
         for i, arr in enumerate(args):
             buf.set_arg(i, memoryview(arr.reshape(-1, order="A")))
         for i, arr in enumerate(results):

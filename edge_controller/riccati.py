@@ -75,34 +75,77 @@ def _stage_dynamics(layout: StageLayout, a_sparsity, a: casadi.SX) -> list[casad
     return ms
 
 
+def _stage_pattern(layout: StageLayout, a_sparsity) -> tuple[np.ndarray, np.ndarray]:
+    """(index into a, flat position in [A_k B_k]) per stage: (N, m) arrays, the same m
+    entries (in the same places) in every stage, as the dynamics' Jacobian has them."""
+    nz, ns = layout.nz, layout.nz + layout.nu
+    rows, cols = (np.asarray(v) for v in a_sparsity.get_triplet())
+    idx, pos = [], []
+    for k in range(layout.n):
+        sel = np.flatnonzero((rows // nz == k) & (cols >= k * ns) & (cols < (k + 1) * ns))
+        idx.append(sel)
+        pos.append((cols[sel] - k * ns) * nz + rows[sel] % nz)  # column-major in (nz, ns)
+    if any(len(p) != len(pos[0]) or not np.array_equal(p, pos[0]) for p in pos):
+        raise ValueError("the stages' dynamics differ in pattern: no one stage function")
+    return np.array(idx), pos[0]
+
+
+def _backward_stage(layout: StageLayout, hess: np.ndarray, pos: np.ndarray) -> casadi.Function:
+    """One step of the recursion: (V_{k+1} = [vec P; p], the stage's Jacobian entries, its
+    gradient and right-hand side) -> (V_k, the stage's [K_k | kff_k] column by column)."""
+    nz, nu = layout.nz, layout.nu
+    ns = nz + nu
+    v = casadi.SX.sym("v", nz * nz + nz)
+    am = casadi.SX.sym("a", len(pos))
+    g = casadi.SX.sym("g", ns)
+    b = casadi.SX.sym("b", nz)
+    m = casadi.SX(nz, ns)
+    for i, at in enumerate(pos):
+        m[int(at) % nz, int(at) // nz] = am[i]
+    p_mat, p_vec = casadi.reshape(v[: nz * nz], nz, nz), v[nz * nz :]
+    c = -b  # dz_{k+1} = A dz_k + B du_k + c_k
+    big = casadi.SX(casadi.DM(hess)) + casadi.mtimes([m.T, p_mat, m])
+    vec = g + casadi.mtimes(m.T, casadi.mtimes(p_mat, c) + p_vec)
+    s_ur = big[nz:, :nz]  # [[Q, S'], [S, R]]
+    gain = -casadi.solve(big[nz:, nz:], casadi.horzcat(s_ur, vec[nz:]))
+    p_mat = big[:nz, :nz] + casadi.mtimes(s_ur.T, gain[:, :nz])
+    p_mat = 0.5 * (p_mat + p_mat.T)
+    p_vec = vec[:nz] + casadi.mtimes(s_ur.T, gain[:, nz])
+    v_out = casadi.densify(casadi.vertcat(casadi.vec(p_mat), p_vec))
+    return casadi.Function("rti_riccati_stage", [v, am, g, b], [v_out, casadi.densify(casadi.vec(gain))])
+
+
 def backward_function(layout: StageLayout, a_sparsity) -> casadi.Function:
-    """The backward recursion as one CasADi Function, unrolled over the stages:
-    (a, g, b) -> each stage's [K_k | kff_k] (3 x 12, column by column, stage after stage), so
-    that du_k = K_k dz_k + kff_k. V_{k+1}(dz) = 0.5 dz' P dz + p' dz is carried back from the
-    z_N block. a, b: the Jacobian's nonzeros and the right-hand side (jac dw = b); g: the
-    gradient. The constant Hessian's blocks and the dynamics' pattern are built in, so only
-    structural nonzeros are computed (numpy, stage by stage, spends tens of microseconds a
-    stage on call overhead alone)."""
+    """The backward recursion as one CasADi Function: (a, g, b) -> each stage's [K_k | kff_k]
+    (3 x 12, column by column, stage after stage), so that du_k = K_k dz_k + kff_k.
+    V_{k+1}(dz) = 0.5 dz' P dz + p' dz is carried back from the z_N block. a, b: the
+    Jacobian's nonzeros and the right-hand side (jac dw = b); g: the gradient.
+
+    One stage's step is an SX function with the constant Hessian block and the dynamics'
+    pattern built in (only structural nonzeros computed), run over stages N-1 .. 1 by
+    `mapaccum` (they share the Hessian block; stage 0's has no state cost) and once more for
+    stage 0: a loop over a small body, not the whole horizon unrolled, so its code (the
+    virtual machine's or compiled, edge_controller/compiled.py) stays in the CPU's caches
+    between control steps."""
     n, nz, nu = layout.n, layout.nz, layout.nu
     ns = nz + nu
-    a = casadi.SX.sym("a", a_sparsity.nnz())
-    g = casadi.SX.sym("g", n * ns + nz)
-    b = casadi.SX.sym("b", n * nz)
-    ms = _stage_dynamics(layout, a_sparsity, a)
-    p_mat = casadi.SX(casadi.DM(layout.hess_last))
-    p_vec = g[n * ns :]
-    gains = [None] * n
-    for k in range(n - 1, -1, -1):
-        m, c = ms[k], -b[k * nz : (k + 1) * nz]  # dz_{k+1} = A dz_k + B du_k + c_k
-        big = casadi.SX(casadi.DM(layout.hess[k])) + casadi.mtimes([m.T, p_mat, m])
-        vec = g[k * ns : (k + 1) * ns] + casadi.mtimes(m.T, casadi.mtimes(p_mat, c) + p_vec)
-        s_ur = big[nz:, :nz]  # [[Q, S'], [S, R]]
-        gain = -casadi.solve(big[nz:, nz:], casadi.horzcat(s_ur, vec[nz:]))
-        gains[k] = casadi.vec(gain)
-        p_mat = big[:nz, :nz] + casadi.mtimes(s_ur.T, gain[:, :nz])
-        p_mat = 0.5 * (p_mat + p_mat.T)
-        p_vec = vec[:nz] + casadi.mtimes(s_ur.T, gain[:, nz])
-    out = casadi.densify(casadi.vertcat(*gains))
+    if n < 2 or any(not np.array_equal(layout.hess[k], layout.hess[1]) for k in range(2, n)):
+        raise ValueError("stages 1..N-1 must share their Hessian block")
+    idx, pos = _stage_pattern(layout, a_sparsity)
+    a = casadi.MX.sym("a", a_sparsity.nnz())
+    g = casadi.MX.sym("g", n * ns + nz)
+    b = casadi.MX.sym("b", n * nz)
+    later = list(range(n - 1, 0, -1))  # the loop runs backward in k
+    a_st = casadi.reshape(a[casadi.DM(idx[later].T.ravel(order="F").tolist())], len(pos), n - 1)
+    g_st = casadi.horzcat(*[g[k * ns : (k + 1) * ns] for k in later])
+    b_st = casadi.horzcat(*[b[k * nz : (k + 1) * nz] for k in later])
+    v_last = casadi.vertcat(casadi.vec(casadi.DM(layout.hess_last)), g[n * ns :])
+    loop = _backward_stage(layout, layout.hess[1], pos).mapaccum("rti_riccati_loop", n - 1)
+    vs, gains_later = loop(v_last, a_st, g_st, b_st)
+    a0 = a[casadi.DM(idx[0].tolist())]
+    _, gain0 = _backward_stage(layout, layout.hess[0], pos)(vs[:, -1], a0, g[:ns], b[:nz])
+    gains = casadi.horzcat(gain0, *[gains_later[:, n - 1 - k] for k in range(1, n)])
+    out = casadi.vec(gains)
     return casadi.Function("rti_riccati_back", [a, g, b], [out], ["a", "g", "b"], ["gains"])
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
+from edge_controller.compiled import compiled
 from edge_controller.model import ND, NU, NX, ModelParams
 from edge_controller.mpc_problem import MpcSettings, SolveOut
 from edge_controller.rti_functions import NZ as _NZ
@@ -72,7 +73,7 @@ class RtiHpipm:
         self._data = {name: np.zeros(lin.nnz_out(name)) for name in ("h", "g", "a")}
         self._data["lbx"], self._data["ubx"] = np.zeros(self.nw), np.zeros(self.nw)
         self._data["lba"] = self._data["uba"] = np.zeros(lin.nnz_out("b"))  # jac dw = b exactly
-        self._lin_buf, self._lin_eval = lin.buffer()
+        self._lin_buf, self._lin_eval = compiled(lin).buffer()
         args = (self._w, self._x_ref, self._p) if self.disturbance else (self._w, self._x_ref)
         for i, arr in enumerate(args):
             self._lin_buf.set_arg(i, memoryview(arr))
@@ -98,11 +99,11 @@ class RtiHpipm:
         self._gains = np.zeros(backward.nnz_out(0))
         self._dz0 = np.zeros(_NZ)
         self._law_dw = np.zeros(self.nw)
-        self._back_buf, self._back_eval = backward.buffer()
+        self._back_buf, self._back_eval = compiled(backward).buffer()
         for i, arr in enumerate((d["a"], d["g"], d["lba"])):
             self._back_buf.set_arg(i, memoryview(arr))
         self._back_buf.set_res(0, memoryview(self._gains))
-        self._fwd_buf, self._fwd_eval = forward.buffer()
+        self._fwd_buf, self._fwd_eval = compiled(forward).buffer()
         for i, arr in enumerate((self._gains, d["a"], d["lba"], self._dz0)):
             self._fwd_buf.set_arg(i, memoryview(arr))
         self._fwd_buf.set_res(0, memoryview(self._law_dw))

@@ -226,8 +226,8 @@ class RealtimeScheduler:
 
     def expected_delays_s(self) -> tuple[float, float]:
         """(d2, d_down) the next command should expect: recent solve times, half the round trip."""
-        kept = self.sync.kept()
-        d_down = min(s.rtt_ns for s in kept) / 2e9 if kept else 0.0
+        min_rtt_ns = self.sync.min_rtt_ns()
+        d_down = min_rtt_ns / 2e9 if min_rtt_ns is not None else 0.0
         return self.runner.control.expected_d2_s(), d_down
 
     # A real-time scheduler is its decisions (`start`, `wake_ns`, `due`, `handle`) and a wait:
