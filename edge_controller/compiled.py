@@ -19,14 +19,23 @@ import os
 import shutil
 import subprocess
 import tempfile
+import warnings
 from pathlib import Path
 
 import casadi
 
 CACHE_ENV = "EDGEMPC_COMPILED_CACHE"  # a directory, or "off"
 DEFAULT_CACHE = Path.home() / ".cache" / "edgempc" / "compiled"
-# Same numbers as the virtual machine: no fast-math, no fused multiply-add.
-EXACT_FLAGS = ("-fno-fast-math", "-ffp-contract=off", "-shared", "-fPIC")
+# Same numbers as the virtual machine: no fast-math, no fused multiply-add. Only the functions
+# are exported: two libraries' helpers of one name (fns_copy, ...) never bind to each other.
+EXACT_FLAGS = (
+    "-fno-fast-math",
+    "-ffp-contract=off",
+    "-shared",
+    "-fPIC",
+    "-fvisibility=hidden",
+    '-DCASADI_SYMBOL_EXPORT=__attribute__((visibility("default")))',
+)
 # gcc -O1 on the horizon's unrolled Riccati pass (about a megabyte of C at N = 20) takes a
 # quarter of a minute; -O0 a tenth of that and still most of the gain.
 LARGE_C_CHARS = 300_000
@@ -41,23 +50,57 @@ def cache_dir() -> Path | None:
     return Path(env) if env else DEFAULT_CACHE
 
 
-def compiled(fn: casadi.Function) -> casadi.Function:
-    """`fn` compiled (from the cache, or compiled into it now), or `fn` itself if it cannot be."""
+# This process's: (the functions given, kept alive so their ids stay theirs, the answer).
+_LOADED: dict[tuple, tuple[tuple, list]] = {}
+
+
+def compiled(*fns: casadi.Function) -> list[casadi.Function]:
+    """`fns` compiled (into one library: one compiler run), or as given if they cannot be.
+    The same function objects again (a fleet's K vehicles share theirs): the same answer."""
     where, compiler = cache_dir(), shutil.which("gcc") or shutil.which("cc")
-    if where is None or compiler is None:
-        return fn
-    cg = casadi.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    cg.add(fn)
+    if where is None:
+        return list(fns)
+    if compiler is None:
+        _say_once("no C compiler (gcc, cc) on PATH")
+        return list(fns)
+    memo_key = (str(where), *map(id, fns))
+    if memo_key in _LOADED:
+        return list(_LOADED[memo_key][1])
+    out = _load(where, compiler, fns)
+    _LOADED[memo_key] = (fns, out)
+    return list(out)
+
+
+def _load(where: Path, compiler: str, fns: tuple) -> list[casadi.Function]:
+    cg = casadi.CodeGenerator("fns.c", {"with_header": False})
+    for fn in fns:
+        cg.add(fn)
     code = cg.dump()
     flags = ("-O0" if len(code) > LARGE_C_CHARS else "-O1", *EXACT_FLAGS)
     key = hashlib.sha256("\n".join((casadi.__version__, *flags, code)).encode()).hexdigest()
-    lib = where / f"{fn.name()}-{key[:24]}.so"
+    lib = where / f"{fns[0].name()}-{key[:24]}.so"
     try:
         if not lib.exists():
             _compile(compiler, flags, code, lib)
-        return casadi.external(fn.name(), str(lib))
-    except (OSError, RuntimeError, subprocess.SubprocessError):
-        return fn  # the same numbers, only slower
+        return [casadi.external(fn.name(), str(lib)) for fn in fns]
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        _say_once(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+        return list(fns)  # the same numbers, only slower
+
+
+_said: list[str] = []
+
+
+def _say_once(why: str) -> None:
+    """One line, once per process: the control path runs on CasADi's virtual machine (the
+    same numbers, several times slower)."""
+    if not _said:
+        _said.append(why)
+        warnings.warn(
+            f"edgempc: CasADi functions not compiled ({why}); {CACHE_ENV}=off silences this",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _compile(compiler: str, flags: tuple[str, ...], code: str, lib: Path) -> None:

@@ -181,14 +181,15 @@ class Mission:
     def state_reference(self, t_mission_s: np.ndarray) -> np.ndarray:
         """Rows of the MPC's 8-state reference [p, v, roll 0, pitch 0] at each time."""
         t = np.asarray(t_mission_s, dtype=float)
-        if (
-            self.config.kind in ("circle", "spiral")
-            and t.ndim == 1
-            and t.size
-            and t.min() >= self.t_traj_start_s
-            and t.max() < self.t_traj_end_s
-        ):  # every step of a lap: the rows written at once, the numbers of `reference`
-            return self._lap_rows(t - self.t_traj_start_s)
+        if t.ndim == 1 and t.size:  # a step's rows in one phase: written at once, same numbers
+            lo, hi = t.min(), t.max()
+            lap = self.config.kind in ("circle", "spiral")
+            if lap and lo >= self.t_traj_start_s and hi < self.t_traj_end_s:
+                return self._lap_rows(t - self.t_traj_start_s)
+            if lo >= self.config.takeoff_s and hi < self.t_traj_start_s:  # the hover
+                rows = np.zeros((t.size, 8))
+                rows[:, :3] = self.hover_m
+                return rows
         pos, vel = self.reference(t_mission_s)
         return np.hstack([pos, vel, np.zeros((pos.shape[0], 2))])
 

@@ -8,10 +8,10 @@ Per step of length h (A = df/dx at the step's start, CasADi's exact derivative o
     x   = RK4(x, u, h)
 With the disturbance model (edge_controller/disturbance.py) the state is augmented with
 d = [s, f_x, f_y] (11 states), constant in the prediction and a random walk in Q.
-Runs of 16, 8, 4, 2 and 1 steps are unrolled into SX functions, any n a sum of them, each
-evaluated through a CasADi FunctionBuffer bound to this object's arrays: a plain call converts
-every argument, which costs more than the steps themselves (`python -m bench.micro`, row
-propagate, times both).
+Runs of 16, 8, 4, 2 and 1 steps are one step's SX function folded (a loop), any n a sum of
+them, compiled (edge_controller/compiled.py), each evaluated through a CasADi FunctionBuffer
+bound to this object's arrays: a plain call converts every argument, which costs more than
+the steps themselves (`python -m bench.micro`, row propagate, times both).
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ def _q_step(
 
 
 BLOCKS = (16, 8, 4, 2, 1)  # steps per compiled function: any n is a sum of these
+_BUILT: dict[tuple, list[casadi.Function]] = {}  # the block functions of each model and noise
 
 
 class Propagator:
@@ -82,32 +83,56 @@ class Propagator:
         self._phi_out = np.zeros((nx, nx), order="F")
         self._qd_out = np.zeros((nx, nx), order="F")
         # All built now: building one (many control periods long) in flight would stall the loop.
-        self._built = {(n, cov): self._bind(n, cov) for n in BLOCKS for cov in (False, True)}
+        keys = [(n, cov) for n in BLOCKS for cov in (False, True)]
+        shared = (repr(model), self._psd, nx)  # a fleet's estimators share their functions
+        if shared not in _BUILT:
+            _BUILT[shared] = [self._bind_function(n, cov) for n, cov in keys]
+        fns = compiled(*_BUILT[shared])
+        self._built = {key: self._bind(fn, *key) for key, fn in zip(keys, fns, strict=True)}
+
+    def _step_function(self, with_cov: bool) -> casadi.Function:
+        """One step, the state (with the covariance's Phi and Qd, column by column) in one
+        vector: (v, u, h) -> v."""
+        nx = self.nx
+        v, u, h = (
+            casadi.SX.sym("v", nx + (2 * nx * nx if with_cov else 0)),
+            casadi.SX.sym("u", NU),
+            casadi.SX.sym("h"),
+        )
+        x = v[:nx]
+        if not with_cov:
+            return casadi.Function("step", [v, u, h], [self._rk4(x, u, h)])
+        phi = casadi.reshape(v[nx : nx + nx * nx], nx, nx)
+        qd = casadi.reshape(v[nx + nx * nx :], nx, nx)
+        q = _q_step(h, self._psd[0], self._psd[1], self._psd[2:])
+        tr = self._trans(x, u, h)
+        phi = tr @ phi
+        qd = tr @ qd @ tr.T + q
+        out = casadi.vertcat(self._rk4(x, u, h), casadi.vec(phi), casadi.vec(qd))
+        return casadi.Function("step_cov", [v, u, h], [casadi.densify(out)])
 
     def _bind_function(self, n: int, with_cov: bool) -> casadi.Function:
-        """The unrolled run of n steps: (x, u, h[, phi, qd]) -> (x[, phi, qd])."""
+        """The run of n steps, (x, u, h[, phi, qd]) -> (x[, phi, qd]): one step's function
+        folded n times (a loop over a small body, whose code stays in the CPU's caches)."""
         nx = self.nx
-        x0, u, h = casadi.SX.sym("x", nx), casadi.SX.sym("u", NU), casadi.SX.sym("h")
-        phi0, qd0 = casadi.SX.sym("phi", nx, nx), casadi.SX.sym("qd", nx, nx)
-        q = _q_step(h, self._psd[0], self._psd[1], self._psd[2:])
-        x, phi, qd = x0, phi0, qd0
-        for _ in range(n):
-            if with_cov:
-                tr = self._trans(x, u, h)
-                phi = tr @ phi
-                qd = tr @ qd @ tr.T + q
-            x = self._rk4(x, u, h)
+        x0, u, h = casadi.MX.sym("x", nx), casadi.MX.sym("u", NU), casadi.MX.sym("h")
+        phi0, qd0 = casadi.MX.sym("phi", nx, nx), casadi.MX.sym("qd", nx, nx)
+        v0 = casadi.vertcat(x0, casadi.vec(phi0), casadi.vec(qd0)) if with_cov else x0
+        run = self._step_function(with_cov).fold(n)
+        v = run(v0, casadi.repmat(u, 1, n), casadi.repmat(h, 1, n))
         if with_cov:
-            return casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [x, phi, qd])
-        return casadi.Function(f"stretch_{n}", [x0, u, h], [x])
+            phi = casadi.reshape(v[nx : nx + nx * nx], nx, nx)
+            qd = casadi.reshape(v[nx + nx * nx :], nx, nx)
+            return casadi.Function(f"stretch_cov_{n}", [x0, u, h, phi0, qd0], [v[:nx], phi, qd])
+        return casadi.Function(f"stretch_{n}", [x0, u, h], [v])
 
-    def _bind(self, n: int, with_cov: bool) -> tuple:
+    def _bind(self, fn: casadi.Function, n: int, with_cov: bool) -> tuple:
         if with_cov:
             args = (self.x, self.u, self.h, self.phi, self.qd)
             results = (self._x_out, self._phi_out, self._qd_out)
         else:
             args, results = (self.x, self.u, self.h), (self._x_out,)
-        buf, evaluate = compiled(self._bind_function(n, with_cov)).buffer()
+        buf, evaluate = fn.buffer()
         for i, arr in enumerate(args):
             buf.set_arg(i, memoryview(arr.reshape(-1, order="A")))
         for i, arr in enumerate(results):

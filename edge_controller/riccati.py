@@ -112,7 +112,8 @@ def _backward_stage(layout: StageLayout, hess: np.ndarray, pos: np.ndarray) -> c
     p_mat = 0.5 * (p_mat + p_mat.T)
     p_vec = vec[:nz] + casadi.mtimes(s_ur.T, gain[:, nz])
     v_out = casadi.densify(casadi.vertcat(casadi.vec(p_mat), p_vec))
-    return casadi.Function("rti_riccati_stage", [v, am, g, b], [v_out, casadi.densify(casadi.vec(gain))])
+    gain_out = casadi.densify(casadi.vec(gain))
+    return casadi.Function("rti_riccati_stage", [v, am, g, b], [v_out, gain_out])
 
 
 def backward_function(layout: StageLayout, a_sparsity) -> casadi.Function:

@@ -53,14 +53,16 @@ class RtiHpipm:
         fns = rti_functions(model, settings, disturbance)
         self.qp_data, self.qp = fns.qp_data, fns.qp
         self._lbw, self._ubw = fns.lbw, fns.ubw
-        self._bind_buffers()
+        # The linearisation and the law compiled (the same numbers, faster: compiled.py).
+        (lin_fn,), (backward, forward) = compiled(fns.qp_data), compiled(fns.backward, fns.forward)
+        self._bind_buffers(lin_fn)
         # The feedback law first (exact while no input bound is active), HPIPM otherwise;
         # False: HPIPM for every QP.
         self.riccati = True
         self.riccati_used = 0  # QPs the feedback law answered
-        self._bind_riccati(fns.backward, fns.forward)
+        self._bind_riccati(backward, forward)
 
-    def _bind_buffers(self) -> None:
+    def _bind_buffers(self, lin_fn: casadi.Function) -> None:
         """The QP's numbers live in numpy arrays bound to both compiled functions (CasADi's
         FunctionBuffer): the linearisation writes h, g, a and b where the QP reads them, and the
         QP writes its step where `solve` reads it. Through `Function.__call__` each call would
@@ -73,7 +75,7 @@ class RtiHpipm:
         self._data = {name: np.zeros(lin.nnz_out(name)) for name in ("h", "g", "a")}
         self._data["lbx"], self._data["ubx"] = np.zeros(self.nw), np.zeros(self.nw)
         self._data["lba"] = self._data["uba"] = np.zeros(lin.nnz_out("b"))  # jac dw = b exactly
-        self._lin_buf, self._lin_eval = compiled(lin).buffer()
+        self._lin_buf, self._lin_eval = lin_fn.buffer()
         args = (self._w, self._x_ref, self._p) if self.disturbance else (self._w, self._x_ref)
         for i, arr in enumerate(args):
             self._lin_buf.set_arg(i, memoryview(arr))
@@ -99,11 +101,11 @@ class RtiHpipm:
         self._gains = np.zeros(backward.nnz_out(0))
         self._dz0 = np.zeros(_NZ)
         self._law_dw = np.zeros(self.nw)
-        self._back_buf, self._back_eval = compiled(backward).buffer()
+        self._back_buf, self._back_eval = backward.buffer()
         for i, arr in enumerate((d["a"], d["g"], d["lba"])):
             self._back_buf.set_arg(i, memoryview(arr))
         self._back_buf.set_res(0, memoryview(self._gains))
-        self._fwd_buf, self._fwd_eval = compiled(forward).buffer()
+        self._fwd_buf, self._fwd_eval = forward.buffer()
         for i, arr in enumerate((self._gains, d["a"], d["lba"], self._dz0)):
             self._fwd_buf.set_arg(i, memoryview(arr))
         self._fwd_buf.set_res(0, memoryview(self._law_dw))

@@ -10,6 +10,7 @@ import subprocess
 import pytest
 
 import edgempc  # noqa: F401  (first: one BLAS thread, as in the processes flown)
+from edge_controller.compiled import CACHE_ENV
 
 
 class _Refused:
@@ -23,6 +24,9 @@ class _Refused:
 @pytest.fixture(autouse=True)
 def _fast_tier_guard(request, monkeypatch):
     if request.node.get_closest_marker("realtime") is None:
+        # No compiler runs: the control path on CasADi's virtual machine (the same numbers,
+        # tests/test_compiled.py).
+        monkeypatch.setenv(CACHE_ENV, "off")
         monkeypatch.setattr(socket, "socket", _Refused("opened a socket"))
         monkeypatch.setattr(subprocess, "Popen", _Refused("started a process"))
     yield

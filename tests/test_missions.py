@@ -121,12 +121,12 @@ def test_geofence_sees_a_corner_between_samples_and_the_take_off():
 @pytest.mark.parametrize("clockwise", [False, True])
 @pytest.mark.parametrize("ramp_s", [0.0, 2.0])
 def test_lap_rows_are_the_reference_bit_for_bit(name, clockwise, ramp_s):
-    """The MPC's rows of a lap (written at once) are `reference`'s numbers exactly, in the
-    speed ramp and after it; rows reaching past the lap take the general path."""
+    """The MPC's rows of a lap or the hover (written at once) are `reference`'s numbers
+    exactly, in the speed ramp and after it; rows across a phase take the general path."""
     cfg = MissionConfig(**{**vars(load_mission(name)), "clockwise": clockwise, "ramp_s": ramp_s})
     m = Mission(cfg, np.array([0.3, -0.2, 0.1]))
     offsets = 0.05 * np.arange(1, 21)
-    for t0 in np.linspace(m.t_traj_start_s, m.t_traj_end_s - 0.5, 400):
+    for t0 in np.linspace(0.0, m.t_traj_end_s - 0.5, 600):  # the hover's rows too
         t = t0 + offsets
         pos, vel = m.reference(t)
         assert np.array_equal(m.state_reference(t), np.hstack([pos, vel, np.zeros((20, 2))]))
