@@ -12,7 +12,7 @@
   chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
   propagate   the estimator's prediction over a 50 ms interval (10 RK4 steps) with its
               covariance: `Propagator.advance` through its buffers vs plain calls of the same
-              compiled blocks
+              compiled blocks (both compiled to C, edge_controller/compiled.py)
   mpc qp      the RTI's QP at N = 20 with its bounds and step (what `Mpc.step` solves once
               prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
               with numpy bounds (numpy -> DM -> dict -> numpy on every call)
@@ -21,10 +21,18 @@
   mpc prepare what each way costs before the state comes: linearisation + law vs the
               linearisation alone (the ratio below 1: the law moves work off the path)
 
+  step        one vehicle's whole edge step at N = 20, 50 Hz (bench/step_cost.py: fuse,
+              predict, solve, records, commit, the next step's preparation), in a closed loop
+              from take-off into the circle: the control path's functions compiled
+              (edge_controller/compiled.py) vs CasADi's virtual machine, two loops stepped
+              in turn (their numbers are the same bit for bit)
+
   fleet step  one physics tick of 25 vehicles (vehicle_sim.batch_step, what a process flying
               a fleet does): the compiled step mapped over the 25 vs 25 dynamics.step calls
   fleet lin   the RTI's linearisation of 25 vehicles at N = 20: 25 calls through each one's
-              buffers (chosen) vs one call of the function mapped over the 25 (`Function.map`)
+              buffers (chosen) vs one call of the function mapped over the 25 (`Function.map`),
+              both compiled
+  fleet back  the same for the feedback law's backward pass (the largest compiled call)
 
 Medians (p99 beside), microseconds, and the ratio alternative / chosen. The propagate and
 mpc qp rows call the two in turn, so that the machine's changes of speed fall on both.
@@ -36,6 +44,7 @@ import argparse
 import io
 import json
 import multiprocessing
+import os
 import socket
 import sys
 import time
@@ -46,10 +55,13 @@ import orjson
 from mcap.writer import CompressionType, Writer
 from pymavlink.generator import mavcrc
 
+from bench.step_cost import StepLoop
+from edge_controller.compiled import CACHE_ENV, compiled
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import ModelParams
 from edge_controller.mpc_problem import MpcSettings
 from edge_controller.propagation import BLOCKS, Propagator
+from edge_controller.rti_functions import rti_functions
 from edge_controller.rti_hpipm import RtiHpipm
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
@@ -127,7 +139,9 @@ def propagate_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     """(buffered, plain) times of ten covariance steps from hover, as the estimator runs them."""
     model = ModelParams()
     prop = Propagator(model, 0.5, 0.05)
-    blocks = {size: prop._bind_function(size, True) for size in BLOCKS}
+    # Both compiled, as the estimator's are: the row is the buffers' gain alone.
+    fns = compiled(*(prop._bind_function(size, True) for size in BLOCKS))
+    blocks = dict(zip(BLOCKS, fns, strict=True))
     x0, u, h = np.zeros(8), model.hover_input(), 0.005
 
     def buffered():
@@ -226,24 +240,48 @@ def fleet_rows(n: int, k: int = 25) -> list[tuple]:
 
     step_map, step_python = _paired_times_us(batch.run, python_tick, n)
     rtis = [RtiHpipm(ModelParams(), MpcSettings(horizon=20)) for _ in range(k)]
-    mapped = rtis[0].qp_data.map(k)
-    w, x_ref = np.zeros((k, rtis[0].nw)), np.zeros((k, rtis[0].n * 8))
-    outs = [np.zeros((k, mapped.nnz_out(i))) for i in range(mapped.n_out())]
-    buf, evaluate = mapped.buffer()
-    buf.set_arg(0, memoryview(w))
-    buf.set_arg(1, memoryview(x_ref))
-    for i, out in enumerate(outs):
-        buf.set_res(i, memoryview(out))
+    fns = rti_functions(ModelParams(), MpcSettings(horizon=20), False)
+    rows = [("fleet step", "map", step_map, "python", step_python)]
+    for what, fn, each in (
+        ("fleet lin", fns.qp_data, "_lin_eval"),
+        ("fleet back", fns.backward, "_back_eval"),
+    ):
+        (mapped,) = compiled(fn.map(k))
+        buf, evaluate = mapped.buffer()
+        ins = [np.random.default_rng(i).normal(size=(k, mapped.nnz_in(i)) ) * 1e-2
+               for i in range(mapped.n_in())]  # fmt: skip
+        outs = [np.zeros((k, mapped.nnz_out(i))) for i in range(mapped.n_out())]
+        for i, arr in enumerate(ins):
+            buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(outs):
+            buf.set_res(i, memoryview(arr))
 
-    def separate():
-        for r in rtis:
-            r._lin_eval()
+        def separate(each=each):
+            for r in rtis:
+                getattr(r, each)()
 
-    lin_separate, lin_map = _paired_times_us(separate, evaluate, n)
-    return [
-        ("fleet step", "map", step_map, "python", step_python),
-        ("fleet lin", "separate", lin_separate, "map", lin_map),
-    ]
+        sep, mapped_us = _paired_times_us(separate, evaluate, n)
+        rows.append((what, "separate", sep, "map", mapped_us))
+    return rows
+
+
+def step_rows(n: int) -> list[tuple]:
+    """A whole control step of one vehicle at N = 20: compiled vs the virtual machine, the
+    two closed loops stepped in turn."""
+    prior = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = "off"
+    try:
+        vm = StepLoop(20, 50.0)
+    finally:
+        os.environ.pop(CACHE_ENV)
+        if prior is not None:
+            os.environ[CACHE_ENV] = prior
+    fast = StepLoop(20, 50.0)
+    a, b = np.empty(n), np.empty(n)
+    for i in range(n):
+        a[i], b[i] = fast.step()[-1], vm.step()[-1]
+        assert np.array_equal(fast.x, vm.x)  # the same flight
+    return [("step N=20", "compiled", a[50:] * 1e6, "vm", b[50:] * 1e6)]
 
 
 def stranger_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -350,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
     rows.extend(feedback_rows(n // 4))
+    rows.extend(step_rows(max(300, n // 2)))
     rows.extend(fleet_rows(n // 4))
     drop, decode = stranger_rows(n)
     rows.append(("stranger", "dropped", drop, "decoded", decode))
