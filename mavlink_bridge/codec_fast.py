@@ -1,11 +1,12 @@
 """The loop's own frames packed and parsed with struct alone, beside pymavlink's generic codec.
 
 Every control period the vehicle sends its state (LOCAL_POSITION_NED and ATTITUDE) and the edge
-answers with SET_ATTITUDE_TARGET. pymavlink's parser walks a datagram byte-stage by byte-stage
-in Python: 130 µs for the state's two frames in flight, a sixth of the edge's whole step, and
-its packer half that again on the vehicle (`python -m bench.micro`, rows codec).
+answers with SET_ATTITUDE_TARGET, which the vehicle echoes as it applies it (ATTITUDE_TARGET).
+pymavlink's parser walks a datagram byte-stage by byte-stage in Python: 130 µs for the state's
+two frames in flight, a sixth of the edge's whole step, and its packer half that again on the
+vehicle (`python -m bench.micro`, rows codec).
 
-Here a datagram is taken only if every frame in it is one of those three, whole, with its CRC
+Here a datagram is taken only if every frame in it is one of those four, whole, with its CRC
 right and, where the codec has a key, signed with it on a timestamp pymavlink would accept;
 then the signing state moves on exactly as pymavlink moves it. Anything else (another
 message, a bad CRC or signature, a replay, a truncated frame, trailing bytes, a frame unsigned
@@ -25,7 +26,13 @@ from dataclasses import dataclass
 from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavlink_bridge.messages import Attitude, LocalPositionNed, Message, SetAttitudeTarget
+from mavlink_bridge.messages import (
+    Attitude,
+    AttitudeTarget,
+    LocalPositionNed,
+    Message,
+    SetAttitudeTarget,
+)
 
 _MAGIC = 0xFD
 _FLAG_SIGNED = 0x01
@@ -70,6 +77,17 @@ def _set_attitude_target(f: tuple) -> SetAttitudeTarget:
     )
 
 
+def _attitude_target(f: tuple) -> AttitudeTarget:
+    # wire order: time_boot_ms, q[4], body rates[3], thrust, type_mask
+    return AttitudeTarget(
+        time_boot_ms=f[0],
+        q_ned=(f[1], f[2], f[3], f[4]),
+        thrust_norm=f[8],
+        type_mask=f[9],
+        body_rates_frd_radps=(f[5], f[6], f[7]),
+    )
+
+
 def _kind(cls, build) -> _Kind:
     return _Kind(cls.id, cls.crc_extra, cls.unpacker, build)
 
@@ -80,6 +98,7 @@ KINDS = {
         _kind(mavlink2.MAVLink_local_position_ned_message, _local_position),
         _kind(mavlink2.MAVLink_attitude_message, _attitude),
         _kind(mavlink2.MAVLink_set_attitude_target_message, _set_attitude_target),
+        _kind(mavlink2.MAVLink_attitude_target_message, _attitude_target),
     )
 }
 
@@ -110,6 +129,13 @@ def payload_of(msg: Message) -> tuple[_Kind, bytes] | None:
                 clamp_u32(msg.time_boot_ms), *(float(c) for c in msg.q_ned),
                 *map(float, msg.body_rates_frd_radps), float(msg.thrust_norm),
                 msg.target_system, msg.target_component, int(msg.type_mask),
+            )  # fmt: skip
+        case AttitudeTarget():
+            kind = KINDS[83]
+            return kind, kind.payload.pack(
+                clamp_u32(msg.time_boot_ms), *(float(c) for c in msg.q_ned),
+                *map(float, msg.body_rates_frd_radps), float(msg.thrust_norm),
+                int(msg.type_mask),
             )  # fmt: skip
     return None
 

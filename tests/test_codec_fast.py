@@ -11,6 +11,7 @@ import pytest
 from mavlink_bridge.codec import MavCodec
 from mavlink_bridge.messages import (
     Attitude,
+    AttitudeTarget,
     Heartbeat,
     LocalPositionNed,
     SetAttitudeTarget,
@@ -33,7 +34,7 @@ def _message(rng: random.Random):
     v = [_value(rng) for _ in range(8)]
     if rng.random() < 0.3:
         v[-4:] = [0.0] * 4
-    match rng.randrange(4):
+    match rng.randrange(5):
         case 0:
             return LocalPositionNed(stamp, tuple(v[:3]), tuple(v[3:6]))
         case 1:
@@ -42,6 +43,11 @@ def _message(rng: random.Random):
             return SetAttitudeTarget(
                 stamp, tuple(v[:4]), v[4], type_mask=rng.choice([0, 7, 128, 255]),
                 target_system=rng.randrange(256), target_component=rng.choice([0, 1, 255]),
+                body_rates_frd_radps=tuple(v[5:8]),
+            )  # fmt: skip
+        case 3:
+            return AttitudeTarget(
+                stamp, tuple(v[:4]), v[4], type_mask=rng.choice([0, 7, 128, 255]),
                 body_rates_frd_radps=tuple(v[5:8]),
             )  # fmt: skip
         case _:
