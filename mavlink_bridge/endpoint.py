@@ -58,10 +58,9 @@ class MavEndpoint:
 
     @property
     def foreign_datagrams(self) -> int:
-        """Datagrams dropped for not coming from our peer (the locked one of a udpin link,
-        the one a udpout link sends to); 0 on other links."""
+        """Datagrams dropped for not coming from our peer (udpin); 0 on other links."""
         lock = self.peer_lock
-        return lock.foreign if lock is not None else getattr(self.link, "foreign", 0)
+        return lock.foreign if lock is not None else 0
 
     @property
     def peer_switches(self) -> int:

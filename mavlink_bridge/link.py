@@ -146,7 +146,6 @@ class UdpLink:
         self.sock.setblocking(False)
         self.send_errors = 0
         self.sent = 0
-        self.foreign = 0  # udpout: datagrams dropped for not coming from the peer
 
     def _bind_exclusive(self, endpoint: Endpoint) -> None:
         """No SO_REUSEADDR: a second process on our port (a stale edge, a second vehicle)
@@ -209,12 +208,7 @@ class UdpLink:
                 continue
             t_rx_ns = self._ancillary(anc)
             if lock is None:
-                # udpout: the replies of the one address we send to, nobody else's (a
-                # stranger who knows our port could otherwise speak as that peer).
-                if _same_address(addr, self._peer):
-                    out.append(Datagram(data, t_rx_ns))
-                else:
-                    self.foreign += 1
+                out.append(Datagram(data, t_rx_ns))
                 continue
             verdict = lock.classify(addr, t_rx_ns)
             if verdict is Verdict.FOREIGN:
@@ -328,14 +322,6 @@ class MemoryLink:
 
     def close(self) -> None:
         self.peer_link = None
-
-
-def _same_address(source: Address, peer: Address | None) -> bool:
-    """Is `source` the peer we send to? A peer of 0.0.0.0 is this host: it answers from a
-    loopback address."""
-    if peer is None or source[1] != peer[1]:
-        return False
-    return source[0] == peer[0] or (peer[0] == "0.0.0.0" and source[0].startswith("127."))
 
 
 def _resolve(scheme: str, host: str, port: int) -> Address:

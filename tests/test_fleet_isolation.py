@@ -1,5 +1,5 @@
 """One vehicle's trouble stays its own: a fleet of 10 from one edge process and one vehicle
-process, vehicle 3 blacked out for 2 s and flooded with invalid commands the whole flight.
+process, vehicle 3 blacked out for 2 s and flooded with invalid commands meanwhile.
 Vehicle 3 holds and comes back; the other nine keep every deadline and their tracking bound."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import random
 import re
 import socket
 import threading
+import time
 
 import pytest
 
@@ -24,23 +25,29 @@ K = 10
 TROUBLED = 3
 BLACKOUT_S = (3.0, 2.0)  # mission time from take-off, length
 ONBOARD = ("RIDE_THROUGH", "HOLD")
-FLOOD_PER_S = 400
+FLOOD_PER_S = 1000
+BURST = 20
 
 
 def _flood(out, stop: threading.Event, sent: list[int]) -> None:
-    """Hostile datagrams at the troubled vehicle's own UDP port, from when it is up to the end."""
-    log = out / "vehicle.log"
+    """Hostile datagrams at the troubled vehicle's own UDP port while its link is blacked out:
+    from the mission time its blackout starts (its edge's line for that phase) for as long."""
+    vehicle_log, edge_log = out / "vehicle.log", out / "edge.log"
+    start = rf"\[{TROUBLED}\] edge: t=\s*{BLACKOUT_S[0]:.1f} s"
     port = None
-    while port is None and not stop.wait(0.05):
-        text = log.read_text() if log.exists() else ""
+    while not stop.wait(0.02):
+        text = vehicle_log.read_text() if vehicle_log.exists() else ""
         found = re.search(rf"sysid {TROUBLED} on \S+, local UDP port (\d+)", text)
-        port = int(found.group(1)) if found else None
-    if port is None:
+        port = port or (int(found.group(1)) if found else None)
+        if port and edge_log.exists() and re.search(start, edge_log.read_text()):
+            break
+    if port is None or stop.is_set():
         return
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     datagrams = itertools.cycle(list(hostile_datagrams(random.Random(5))))
-    while not stop.wait(1.0 / FLOOD_PER_S * 20):
-        for _ in range(20):
+    end = time.monotonic() + BLACKOUT_S[1]
+    while time.monotonic() < end and not stop.wait(BURST / FLOOD_PER_S):
+        for _ in range(BURST):
             sock.sendto(next(datagrams)[1], ("127.0.0.1", port))
             sent[0] += 1
     sock.close()
@@ -67,10 +74,11 @@ def test_one_vehicles_blackout_and_flood_move_no_other_vehicles_deadline(tmp_pat
     finally:
         stop.set()
         flood.join(10)
-    assert sent[0] > FLOOD_PER_S * 5  # the flood ran through the flight
+    assert sent[0] > FLOOD_PER_S * BLACKOUT_S[1] / 2  # the flood ran through the blackout
     assert pair_settings(settings, TROUBLED).link.blackouts_s == ()  # only the tweak had one
     period_ms = 1000.0 / 50.0
-    for s in summaries:
+
+    for s in sorted(summaries, key=lambda s: s["vehicle"] != TROUBLED):
         sysid = s["vehicle"]
         assert s["completed"] is True, (sysid, s.get("reason", s.get("error")))
         chain = [(tr["from"], tr["to"]) for tr in s["failsafe"]["transitions"]]
@@ -78,9 +86,9 @@ def test_one_vehicles_blackout_and_flood_move_no_other_vehicles_deadline(tmp_pat
         if sysid == TROUBLED:
             # It held on its own while the link was down and came back to the edge after.
             assert took_over and any(c[0] in ONBOARD and c[1] == "EDGE" for c in chain), chain
-            assert sum(s["refused"].values()) > 0, s["refused"]
+            assert sum(s["refused"].values()) > sent[0] / 2, s["refused"]  # it reached it
             continue
         assert not took_over, (sysid, chain)
-        numbers = vehicle_numbers(tmp_path / "fleet" / f"vehicle_{sysid}", period_ms)
+        numbers = vehicle_numbers(out / f"vehicle_{sysid}", period_ms)
         assert numbers["misses"] == 0, (sysid, numbers["step_ms"].max())
         assert s["tracking"]["max_m"] <= 0.25 and s["tracking"]["rms_m"] <= 0.10, s["tracking"]

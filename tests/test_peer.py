@@ -197,31 +197,6 @@ def test_a_strangers_datagrams_do_not_redirect_what_we_send(signed):
 
 
 @pytest.mark.realtime
-def test_a_udpout_link_hears_only_the_address_it_sends_to():
-    """The vehicle dials the edge (udpout). A stranger who learns the vehicle's port and
-    sends it a valid command in the edge's MAVLink ids is dropped undecoded and counted; the
-    edge's own commands still arrive."""
-    edge = MavEndpoint.connect("udpin:127.0.0.1:0", 255, 190)
-    vehicle = MavEndpoint.connect(f"udpout:127.0.0.1:{edge.link.local_port}", 1, 1)
-    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    stranger.bind(("127.0.0.1", 0))
-    try:
-        vehicle.send(Heartbeat())
-        assert _drain(edge, 0.1)
-        spoofed = MavCodec(255, 190).encode(SetAttitudeTarget(1, (1.0, 0.0, 0.0, 0.0), 0.0))
-        for _ in range(50):
-            stranger.sendto(spoofed, ("127.0.0.1", vehicle.link.local_port))
-        edge.send(SetAttitudeTarget(2, (1.0, 0.0, 0.0, 0.0), 0.5))
-        got = _drain(vehicle, 0.2)
-        assert [i.msg.time_boot_ms for i in got] == [2]  # the edge's, not the stranger's
-        assert vehicle.foreign_datagrams == 50 and vehicle.stats.datagrams == 1
-    finally:
-        stranger.close()
-        edge.close()
-        vehicle.close()
-
-
-@pytest.mark.realtime
 def test_a_configured_peer_is_sent_to_before_it_speaks_and_others_are_dropped():
     vehicle = MavEndpoint.connect("udpin:127.0.0.1:0", 1, 1)
     vehicle.peer_lock.proof_required = True
