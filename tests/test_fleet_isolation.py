@@ -25,28 +25,29 @@ K = 10
 TROUBLED = 3
 BLACKOUT_S = (3.0, 2.0)  # mission time from take-off, length
 ONBOARD = ("RIDE_THROUGH", "HOLD")
-FLOOD_PER_S = 1000
-BURST = 20
+FLOOD_PER_S = 2000
+BURST = 200
+FLOOD_S = 1.5
 
 
 def _flood(out, stop: threading.Event, sent: list[int]) -> None:
     """Hostile datagrams at the troubled vehicle's own UDP port while its link is blacked out:
-    from the mission time its blackout starts (its edge's line for that phase) for as long."""
+    from when its edge says the vehicle went quiet, for FLOOD_S."""
     vehicle_log, edge_log = out / "vehicle.log", out / "edge.log"
-    start = rf"\[{TROUBLED}\] edge: t=\s*{BLACKOUT_S[0]:.1f} s"
+    quiet = rf"\[{TROUBLED}\] edge: no telemetry"  # a second into the blackout
+
+    def logged(pattern: str) -> bool:
+        return edge_log.exists() and re.search(pattern, edge_log.read_text()) is not None
+
     port = None
-    while not stop.wait(0.02):
+    while not stop.wait(0.02) and not (port and logged(quiet)):
         text = vehicle_log.read_text() if vehicle_log.exists() else ""
         found = re.search(rf"sysid {TROUBLED} on \S+, local UDP port (\d+)", text)
         port = port or (int(found.group(1)) if found else None)
-        if port and edge_log.exists() and re.search(start, edge_log.read_text()):
-            break
-    if port is None or stop.is_set():
-        return
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     datagrams = itertools.cycle(list(hostile_datagrams(random.Random(5))))
-    end = time.monotonic() + BLACKOUT_S[1]
-    while time.monotonic() < end and not stop.wait(BURST / FLOOD_PER_S):
+    end_s = time.monotonic() + FLOOD_S
+    while port and not stop.wait(BURST / FLOOD_PER_S) and time.monotonic() < end_s:
         for _ in range(BURST):
             sock.sendto(next(datagrams)[1], ("127.0.0.1", port))
             sent[0] += 1
@@ -74,7 +75,7 @@ def test_one_vehicles_blackout_and_flood_move_no_other_vehicles_deadline(tmp_pat
     finally:
         stop.set()
         flood.join(10)
-    assert sent[0] > FLOOD_PER_S * BLACKOUT_S[1] / 2  # the flood ran through the blackout
+    assert sent[0] >= 5 * BURST  # the flood ran while the link was down
     assert pair_settings(settings, TROUBLED).link.blackouts_s == ()  # only the tweak had one
     period_ms = 1000.0 / 50.0
 
