@@ -13,6 +13,11 @@ from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
 from edgempc.settings_io import as_metadata, boot_id, versions
 
+# A fleet's vehicles share one loop: a socket read hands it at most this many datagrams of one
+# vehicle, so a flood at one vehicle's port holds the loop for a few decodes between the
+# others' ticks, and the rest waits in (or overflows) that vehicle's own socket buffer.
+FLEET_READ_BATCH = 4
+
 
 def main(args: argparse.Namespace) -> int:
     cpus.pin(getattr(args, "cpu", None))  # first: the threads started later inherit it
@@ -53,7 +58,7 @@ def run_vehicles(
         sysid = i + 1
         mine = member_settings(settings, sysid, settings_file)
         conn = nth_connection(connect, i)
-        link = open_link(conn, max_batch=64)
+        link = open_link(conn, max_batch=FLEET_READ_BATCH)
         ep = MavEndpoint(link, sysid, mine.vehicle.component_id, vehicle_signing(mine))
         run_log = None
         if out:
