@@ -37,8 +37,15 @@ def child_process(command: str, **options: object) -> list[str]:
 
 
 def settings_child(
-    command: str, settings_file: Path, connect: str, out: Path, cpu: int | None = None
+    command: str,
+    settings_file: Path,
+    connect: str,
+    out: Path,
+    cpu: int | None = None,
+    priority: str | None = None,
 ) -> list[str]:
     """A child that flies what the parent resolved: the settings by file, where to talk, where
-    to log and (if given) which CPU to run on by flag."""
-    return child_process(command, settings=settings_file, connect=connect, out=out, cpu=cpu)
+    to log and (if given) which CPU to run on and at what priority, by flag."""
+    return child_process(
+        command, settings=settings_file, connect=connect, out=out, cpu=cpu, priority=priority
+    )

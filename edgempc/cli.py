@@ -173,9 +173,11 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     from edgempc.cpus import add_cpu_argument, add_cpus_argument
     from edgempc.fleet import add_fleet_arguments, check_vehicle_count
+    from edgempc.priority import add_priority_argument
 
     add_fleet_arguments(fly)
     add_cpus_argument(fly)
+    add_priority_argument(fly)
 
     veh = sub.add_parser("vehicle", help="run the simulated vehicle (a MAVLink endpoint)")
     veh.add_argument(
@@ -212,6 +214,7 @@ def _parser() -> argparse.ArgumentParser:
         help="serve the poses live to Foxglove (WebSocket, ws://127.0.0.1:PORT, default 8765)",
     )  # fmt: skip
     add_cpu_argument(veh)
+    add_priority_argument(veh)
     _add_settings_arg(veh)
 
     edge = sub.add_parser("edge", help="run the edge controller against a MAVLink vehicle")
@@ -240,6 +243,7 @@ def _parser() -> argparse.ArgumentParser:
 
     add_failover_arguments(edge)
     add_cpu_argument(edge)
+    add_priority_argument(edge)
     _add_settings_arg(edge)
 
     from edgempc import record as record_tool

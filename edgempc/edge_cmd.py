@@ -12,6 +12,7 @@ from pathlib import Path
 
 from configs.loader import ConfigError
 from edgempc import cpus
+from edgempc import priority as edgempc_priority
 from edgempc.exit_codes import EXIT_FLIGHT
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
@@ -29,17 +30,19 @@ def main(args: argparse.Namespace) -> int:
     if from_vehicle:
         args.mission = template or "waypoints"
     settings = settings_of(args)
+    priority = getattr(args, "priority", "normal")
     k = getattr(args, "vehicles", None)
     if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         if args.peer is not None:
             raise ConfigError("--peer names one vehicle's address: not with --vehicles")
         if args.standby:
             raise ConfigError("--standby follows one vehicle's edge: not with --vehicles")
-        return run_edges(settings, k, args.connect, args.out, args.settings)
+        return run_edges(settings, k, args.connect, args.out, args.settings, priority)
     role = Role(args.standby, args.edge_id, args.link_id)
     return run_edge(
         settings, args.connect, args.out, _peer_address(args.peer), args.settings, role,
         mission_from_vehicle=from_vehicle, foxglove_port=getattr(args, "foxglove", None),
+        priority=priority,
     )  # fmt: skip
 
 
@@ -101,6 +104,7 @@ def run_edge(
     role: Role = Role(),
     mission_from_vehicle: bool = False,
     foxglove_port: int | None = None,
+    priority: str = "normal",
 ) -> int:
     from edgempc import failover
     from edgempc.runs import ensure_dir
@@ -134,6 +138,7 @@ def run_edge(
     if role.standby or (settings.bus.enabled and bus is None):
         return failover.run_standby(settings, build, role.name, stop, _progress)
     node, close = build(bus)
+    edgempc_priority.apply(priority, "edge", settings.lockstep.enabled)
     freeze_heap()
     try:
         result = node.run()
@@ -238,6 +243,7 @@ def run_edges(
     connect: str,
     out: str | Path | None = None,
     settings_file: str | Path | None = None,
+    priority: str = "normal",
 ) -> int:
     """K vehicles from this process (edge_controller.fleet.FleetEdge): vehicle i (1-based)
     flies `run_settings.member_settings` (target system i, its own seeds) on the i-th port from
@@ -296,6 +302,7 @@ def run_edges(
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    edgempc_priority.apply(priority, "edge")
     freeze_heap()
     try:
         results = fleet.run()

@@ -120,6 +120,7 @@ def fly_fleet(
     processes: str = "shared",
     tweak: Callable[[int, RunSettings], RunSettings] | None = None,
     cpu_mode: str = "pinned",
+    priority: str | None = None,
 ) -> list[dict[str, Any]]:
     """Fly K vehicles at once from this host; the K summaries (vehicle i at index i - 1).
 
@@ -128,7 +129,8 @@ def fly_fleet(
     `{"completed": False, "error": ...}`. `base_port` 0 picks free ports, else vehicle i uses
     `base_port + i - 1`. Vehicle i flies `pair_settings(settings, i)`, changed by `tweak(i, it)`
     if given (a test's fault on one vehicle), written to its run folder. `cpu_mode`: the edge
-    processes on one CPU and the vehicle processes on another (`edgempc.cpus`), or shared.
+    processes on one CPU and the vehicle processes on another (`edgempc.cpus`), or shared;
+    `priority`: the children's `--priority` (None: their default, edgempc/priority.py).
     Ctrl-C stops every
     child (edges first) and still reports. Writes OUT/fleet.json and prints the fleet table to
     stderr unless `quiet`.
@@ -154,10 +156,10 @@ def fly_fleet(
         mine = pair_settings(settings, sysid)
         path = write_settings(tweak(sysid, mine) if tweak else mine, run_dir)
         edge_cmd = settings_child(
-            "edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir, cpu=edge_cpu
+            "edge", path, f"udpin:127.0.0.1:{ports[i]}", run_dir, edge_cpu, priority
         )
         veh_cmd = settings_child(
-            "vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir, cpu=vehicle_cpu
+            "vehicle", path, f"udpout:127.0.0.1:{ports[i]}", run_dir, vehicle_cpu, priority
         )
         pairs.append((sysid, ports[i], run_dir, edge_cmd, veh_cmd))
 
@@ -168,8 +170,12 @@ def fly_fleet(
     )
     if processes == "shared":
         path = write_settings(settings, out)
-        edge_cmd = settings_child("edge", path, f"udpin:127.0.0.1:{ports[0]}", out, edge_cpu)
-        veh_cmd = settings_child("vehicle", path, f"udpout:127.0.0.1:{ports[0]}", out, vehicle_cpu)
+        edge_cmd = settings_child(
+            "edge", path, f"udpin:127.0.0.1:{ports[0]}", out, edge_cpu, priority
+        )
+        veh_cmd = settings_child(
+            "vehicle", path, f"udpout:127.0.0.1:{ports[0]}", out, vehicle_cpu, priority
+        )
         edge_cmd += ["--vehicles", str(k)]
         veh_cmd += ["--vehicles", str(k)]
         pairs = [(0, ports[0], out, edge_cmd, veh_cmd)]  # one "pair": the two processes
@@ -373,7 +379,7 @@ def fly_fleet_from_args(args: argparse.Namespace) -> int:
         summaries = fly_fleet(
             k, out, settings, base_port=getattr(args, "port", 0) or 0,
             processes=getattr(args, "fleet_processes", "shared"),
-            cpu_mode=getattr(args, "cpus", "pinned"),
+            cpu_mode=getattr(args, "cpus", "pinned"), priority=getattr(args, "priority", None),
         )  # fmt: skip
     except KeyboardInterrupt:
         return 130

@@ -77,11 +77,12 @@ def fly(args: argparse.Namespace) -> int:
         return _report(run_dir, flight)
     port = args.port or free_udp_port()
     edge_cpu, vehicle_cpu = cpus.pair(args.cpus)
+    priority = getattr(args, "priority", None)
     edge_cmd = settings_child(
-        "edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir, cpu=edge_cpu
+        "edge", settings_file, f"udpin:127.0.0.1:{port}", run_dir, edge_cpu, priority
     )
     vehicle_cmd = settings_child(
-        "vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir, cpu=vehicle_cpu
+        "vehicle", settings_file, f"udpout:127.0.0.1:{port}", run_dir, vehicle_cpu, priority
     )
     if args.foxglove is not None:  # one server each; the vehicle's next to the edge's
         edge_cmd += ["--foxglove", str(args.foxglove)]

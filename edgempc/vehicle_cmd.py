@@ -9,6 +9,7 @@ from pathlib import Path
 
 from configs.loader import ConfigError
 from edgempc import cpus
+from edgempc import priority as edgempc_priority
 from edgempc.heap import freeze_heap
 from edgempc.run_settings import RunSettings, settings_of
 from edgempc.settings_io import as_metadata, boot_id, versions
@@ -22,13 +23,15 @@ FLEET_READ_BATCH = 4
 def main(args: argparse.Namespace) -> int:
     cpus.pin(getattr(args, "cpu", None))  # first: the threads started later inherit it
     k = getattr(args, "vehicles", None)
+    priority = getattr(args, "priority", "normal")
     if k is not None:  # a fleet's process, also of one vehicle: OUT/vehicle_<i> folders
         return run_vehicles(
-            settings_of(args), k, args.connect, args.out, args.max_sim_s, args.settings
-        )
+            settings_of(args), k, args.connect, args.out, args.max_sim_s, args.settings,
+            priority,
+        )  # fmt: skip
     return run_vehicle(
         settings_of(args), args.connect, args.out, args.max_sim_s, args.settings,
-        foxglove_port=getattr(args, "foxglove", None),
+        foxglove_port=getattr(args, "foxglove", None), priority=priority,
     )  # fmt: skip
 
 
@@ -39,6 +42,7 @@ def run_vehicles(
     out: str | Path | None = None,
     max_sim_s: float | None = None,
     settings_file: str | Path | None = None,
+    priority: str = "normal",
 ) -> int:
     """K vehicles in this process (vehicle_sim.realtime.VehicleFleet): vehicle i (1-based)
     flies `run_settings.member_settings` (system id i, its own seeds) on the i-th port from
@@ -76,6 +80,7 @@ def run_vehicles(
     stagger_streams([s.core for s in servers])
     # Helper threads (log writers, landings) hand the interpreter back within 1 ms, not 5.
     sys.setswitchinterval(0.001)
+    edgempc_priority.apply(priority, "vehicle")
     freeze_heap()
     serve(VehicleFleet(servers), max_sim_s=max_sim_s)
     for s in servers:
@@ -102,6 +107,7 @@ def run_vehicle(
     max_sim_s: float | None = None,
     settings_file: str | Path | None = None,
     foxglove_port: int | None = None,
+    priority: str = "normal",
 ) -> int:
     from edgempc.runs import ensure_dir
     from mavlink_bridge.endpoint import MavEndpoint
@@ -133,6 +139,7 @@ def run_vehicle(
         server = lockstep_vehicle(settings, ep, run_log)
     else:
         server = VehicleServer(cfg, fs_cfg, ep, run_log)
+    edgempc_priority.apply(priority, "vehicle", settings.lockstep.enabled)
     freeze_heap()
     serve(server, max_sim_s=max_sim_s)
     ep.close()
