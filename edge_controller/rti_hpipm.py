@@ -54,7 +54,8 @@ class RtiHpipm:
         self.qp_data, self.qp = fns.qp_data, fns.qp
         self._lbw, self._ubw = fns.lbw, fns.ubw
         # The linearisation and the law compiled (the same numbers, faster: compiled.py).
-        (lin_fn,), (backward, forward) = compiled(fns.qp_data), compiled(fns.backward, fns.forward)
+        # One library each: the unrolled ones are large (-O0), the backward loop small (-O1).
+        (lin_fn,), (backward,), (forward,) = map(compiled, (fns.qp_data, fns.backward, fns.forward))
         self._bind_buffers(lin_fn)
         # The feedback law first (exact while no input bound is active), HPIPM otherwise;
         # False: HPIPM for every QP.

@@ -68,7 +68,7 @@ def test_compiled_functions_give_the_virtual_machines_numbers(tmp_path, monkeypa
         warnings.simplefilter("error")  # a function left to the virtual machine is said
         cc_rti = RtiHpipm(MODEL, MpcSettings(horizon=20), disturbance=True)
         cc_prop = Propagator(MODEL, *PSD)
-    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".so"] * 3  # rti x2, propagation
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".so"] * 4  # rti x3, propagation
     want = _rti_steps(vm_rti)
     for a, b in zip(want, _rti_steps(cc_rti), strict=True):
         assert np.array_equal(a, b)
