@@ -241,3 +241,19 @@ def edge_steady(state: FailsafeState, t_s: float, invalid_streak: int, cfg: Fail
     return invalid_streak < cfg.max_invalid_streak and not (
         t_s - state.last_cmd_s > cfg.link_timeout_s
     )
+
+
+def edge_steady_until(
+    state: FailsafeState, k: int, dt_s: float, invalid_streak: int, cfg: FailsafeConfig
+) -> int:
+    """The first tick from k on (tick j at time j * dt_s) at which `edge_steady` is False:
+    time alone can only turn it False (the link timeout), so every tick before it is steady."""
+    if not edge_steady(state, k * dt_s, invalid_streak, cfg):
+        return k
+    # Start just short of the timeout, where the test flips, then find the flip exactly.
+    near = int((state.last_cmd_s + cfg.link_timeout_s) / dt_s) - 2
+    if near > k and edge_steady(state, near * dt_s, invalid_streak, cfg):
+        k = near
+    while edge_steady(state, (k + 1) * dt_s, invalid_streak, cfg):
+        k += 1
+    return k + 1

@@ -24,6 +24,7 @@ from mavlink_bridge.messages import (
 )
 from vehicle_sim.commands import Outcome, accepted, denied
 from vehicle_sim.settings import VehicleConfig
+from vehicle_sim.telemetry import next_due_per
 
 # MISSION_CURRENT: PX4 sends it at 1 Hz (and at once on a change); not a setting.
 MISSION_CURRENT_RATE_HZ = 1.0
@@ -96,20 +97,6 @@ def set_message_interval(
     return accepted()
 
 
-def _due(k: int, per: float) -> bool:
-    """telemetry.rate_due's test for `per` physics ticks a message."""
-    return int(k / per) != int((k - 1) / per)
-
-
-def _next_due(k: int, per: float) -> int:
-    """The first tick after k that a stream of `per` ticks a message falls due on."""
-    n = int(k / per) + 1
-    cand = max(k + 1, math.ceil(n * per) - 1)
-    while not _due(cand, per):  # a step or two: float rounding at the multiples
-        cand += 1
-    return cand
-
-
 class StreamRates:
     """The rate table, kept until the settings object or an interval changes, and the tick
     each slow stream falls due on next: every physics tick asks, so a tick with nothing due
@@ -144,7 +131,7 @@ class StreamRates:
         """The streams after the estimate that fall due on tick k (k counts up by one)."""
         self.table(cfg, override)
         if self._next is None:
-            self._next = {m: _next_due(k - 1, per) for m, per in self._periods if per}
+            self._next = {m: next_due_per(k - 1, per) for m, per in self._periods if per}
             self._soonest = min(self._next.values(), default=2**62)
         if k < self._soonest:
             return []
@@ -152,6 +139,11 @@ class StreamRates:
         for m, per in self._periods:
             if per and k >= self._next[m]:
                 out.append(m)
-                self._next[m] = _next_due(k, per)
+                self._next[m] = next_due_per(k, per)
         self._soonest = min(self._next.values(), default=2**62)
         return out
+
+    def next_due(self) -> int | None:
+        """The tick the soonest of these streams falls due on after the last `due` (None: not
+        known until `due` is asked again, after a change)."""
+        return None if self._next is None else self._soonest

@@ -6,6 +6,7 @@ Tick numbers count physics steps; times are the vehicle clock.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -112,6 +113,27 @@ def rate_due(k: int, rate_hz: float, physics_rate_hz: float) -> bool:
         return False
     per = physics_rate_hz / rate_hz
     return int(k / per) != int((k - 1) / per)
+
+
+def due_per(k: int, per: float) -> bool:
+    """`rate_due`'s test for a stream of `per` physics ticks a message."""
+    return int(k / per) != int((k - 1) / per)
+
+
+def next_due_per(k: int, per: float) -> int:
+    """The first tick after k on which a stream of `per` ticks a message falls due."""
+    n = int(k / per) + 1
+    cand = max(k + 1, math.ceil(n * per) - 1)
+    while not due_per(cand, per):  # a step or two: float rounding at the multiples
+        cand += 1
+    return cand
+
+
+def next_due_tick(k: int, rate_hz: float, physics_rate_hz: float) -> int | None:
+    """The first tick after k on which `rate_due` is True (None: the stream is off)."""
+    if rate_hz <= 0.0:
+        return None
+    return next_due_per(k, physics_rate_hz / rate_hz)
 
 
 def rates_due(ks: np.ndarray, rate_hz: float, physics_rate_hz: float) -> np.ndarray:
