@@ -30,9 +30,8 @@ from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import Message, SystemTime
 from runlog.writer import McapLog, NullLog
-from vehicle_sim import dynamics
-from vehicle_sim.batch_step import BatchStep
 from vehicle_sim.core import StepOutput, VehicleCore
+from vehicle_sim.fleet_tick import FleetTick
 from vehicle_sim.runner import Runner
 from vehicle_sim.settings import VehicleConfig
 
@@ -110,10 +109,13 @@ class VehicleServer(Runner):
         self.ep.send_many(msgs)
         self._log_state_sent(msgs[0].time_boot_ms, t_send_ns)
 
-    def _send_tick(self, out: StepOutput) -> None:
-        """The rest of a tick (other streams, what its decisions said) in one datagram."""
+    def _after_tick(self, out: StepOutput) -> None:
+        """The rest of a tick (other streams, what its decisions said) in one datagram, and
+        the counters when due (the link's numbers are ours)."""
         if out.messages:
             self.ep.send_many(out.messages)
+        if out.counters_due:
+            self.core.log_counters(link_counts(self.ep))
 
     def _log_state_sent(self, stamp_ms: int, t_send_ns: int) -> None:
         """How late a state left against its own stamp (this vehicle's clock): the part of d1
@@ -259,15 +261,18 @@ def wait_for_tick(now_ns: int, wake_ns: int, state_tick_ns: int | None) -> tuple
     return max(0, wait_ns) / 1e9, idle
 
 
-def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) -> None:
-    """Fly `servers` on the wall clock until each is done (or `max_sim_s` of sim time)."""
+def run_paced(
+    servers: Sequence[VehicleServer], max_sim_s: float | None = None, lazy: bool = True
+) -> None:
+    """Fly `servers` on the wall clock until each is done (or `max_sim_s` of sim time).
+    `lazy` False: every vehicle's own step on every tick (vehicle_sim/fleet_tick.py)."""
     active = list(servers)
     first = active[0].core
     period_ns = int(round(first.dt_s * 1e9))
     if any(int(round(s.core.dt_s * 1e9)) != period_ns for s in active):
         raise ValueError("vehicles flown by one process need one physics rate")
     max_behind_ns = int(first.cfg.max_catchup_s * 1e9)
-    batch = BatchStep([s.core.p for s in active])
+    fleet = FleetTick(active, lazy)
     waiter = _Waiter(active)
     boot_ns = time.monotonic_ns()
     next_tick_ns = boot_ns + period_ns
@@ -277,14 +282,23 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
         s._next_hb_ns = boot_ns + s._hb_period_ns
         s._log_clock("boot")
         s.ep.send(s.core.beat())
-    state_next = any(s.core.state_due(s.core.step_index + 1) for s in active)
+    next_hb_ns = min(s._next_hb_ns for s in active)
+    stops = [s._stop for s in active]
+    state_next = fleet.state_next()
     while active:
-        now = min(s._heartbeat_if_due() for s in active)
-        wake_ns = min(next_tick_ns, *(s._next_hb_ns for s in active))
+        now = time.monotonic_ns()
+        if now >= next_hb_ns:  # one look for the fleet, not one per vehicle
+            now = min(s._heartbeat_if_due() for s in active)
+            next_hb_ns = min(s._next_hb_ns for s in active)
+        wake_ns = min(next_tick_ns, next_hb_ns)
         wait_s, idle = wait_for_tick(now, wake_ns, next_tick_ns if state_next else None)
         for s, inbound in waiter.poll(wait_s, idle):
-            s._send(s.core.handle(s.to_vehicle_s(inbound.t_rx_ns), inbound))
+            i = fleet.index[id(s)]
+            core = fleet.sync(i)
+            s._send(core.handle(s.to_vehicle_s(inbound.t_rx_ns), inbound))
+            fleet.handled(i)
             s._heartbeat_if_due()  # a flood of requests must not delay it
+            next_hb_ns = min(next_hb_ns, s._next_hb_ns)
         now = time.monotonic_ns()
         if now < next_tick_ns:
             continue
@@ -292,56 +306,31 @@ def run_paced(servers: Sequence[VehicleServer], max_sim_s: float | None = None) 
             # Too far behind: let sim time slip rather than burst (the clock mapping moves).
             slip = now - next_tick_ns
             next_tick_ns += slip
+            fleet.sync_all()
             for s in active:
                 s.core.counters.overruns += 1
                 s.boot_ns += slip
                 s._log_clock("slip")
         busy_start = time.monotonic_ns()
-        _step_all(active, batch)
-        state_next = any(s.core.state_due(s.core.step_index + 1) for s in active)
-        busy_ns = (time.monotonic_ns() - busy_start) // len(active)
+        fleet.tick()
+        state_next = fleet.state_next()
+        fleet.add_busy((time.monotonic_ns() - busy_start) // len(active))
         next_tick_ns += period_ns
-        ended = max_sim_s is not None and first.t_sim_s >= max_sim_s
-        for s in list(active):
-            s.core.busy_ns += busy_ns
-            if ended or s.done():
+        ended = max_sim_s is not None and fleet.k * first.dt_s >= max_sim_s
+        # Only a vehicle looked at can have landed and disarmed; any may have been stopped.
+        maybe = range(len(active)) if any(e.is_set() for e in stops) else fleet.looked_at
+        gone = list(active) if ended else [active[i] for i in maybe if active[i].done()]
+        if gone:
+            fleet.sync_all()
+            for s in gone:
                 _finish(s, len(servers))
                 active.remove(s)
                 waiter.drop(s)
-                # A smaller batch for the rest (a vehicle done early is rare: rebuild).
-                if active:
-                    batch = BatchStep([m.core.p for m in active])
+            if active:  # a smaller fleet for the rest (a vehicle done early is rare)
+                fleet = FleetTick(active, lazy)
+                stops = [s._stop for s in active]
         if ended:
-            for s in active:
-                _finish(s, len(servers))
             return
-
-
-def _step_all(servers: Sequence[VehicleServer], batch: BatchStep) -> None:
-    """One physics tick of every vehicle: decide each, integrate the K in one compiled call,
-    then each one's tick (vehicle_sim/core.py `begin_step`, then `finish_step` in parts)."""
-    begun = []
-    unpacked = batch.unpacked
-    for i, s in enumerate(servers):
-        applied, wind = s.core.begin_step()
-        begun.append((applied, wind))
-        batch.x[i] = s.core.state
-        if unpacked[i] != applied:  # a steady step flies the command it flew last
-            qc, thrust = dynamics.unpack_cmd(applied)
-            batch.cmds[i, :4] = qc
-            batch.cmds[i, 4] = thrust
-            unpacked[i] = applied
-        batch.winds[i] = wind
-    flown = batch.run()
-    for i, s in enumerate(servers):  # every state out first: what the edges wait for
-        core = s.core
-        core.finish_physics(begun[i][1], flown[i])
-        s._send_state(core.state_messages(core.step_index))
-    for s in servers:
-        out = s.core.emit_after_state(s.core.step_index)
-        s._send_tick(out)
-        if out.counters_due:
-            s.core.log_counters(link_counts(s.ep))
 
 
 def _finish(s: VehicleServer, n_vehicles: int) -> None:
