@@ -83,26 +83,28 @@ def _handle(fleet: FleetTick, i: int, msg) -> None:
     fleet.handled(i)
 
 
-def _fly(lazy: bool, k: int = 4, ticks: int = 3600) -> tuple[list[Member], list[int]]:
+def _fly(lazy: bool, k: int = 5, ticks: int = 4800) -> tuple[list[Member], list[list[int]]]:
     """Arm, climb and fly on the edge's 50 Hz commands; vehicle 1 asks for a faster stream,
-    the last vehicle's edge goes quiet at 1.5 s. Returns the members and, per tick, how many
-    vehicles' own steps ran."""
+    vehicle 3 rests on the ground until it is armed at 1 s and commanded at 2 s, the last
+    vehicle's edge goes quiet at 1.5 s. Returns the members and, per tick, the vehicles whose
+    own steps ran."""
     members = _fleet(k)
     fleet = FleetTick(members, lazy)
     looked = []
     for t in range(ticks):
         for i, m in enumerate(members):
-            if t == 0:
+            if t == (1200 if i == 3 else 0):
                 _handle(fleet, i, ARM)
             if i == 1 and t == 900:
                 _handle(fleet, i, GPS_20HZ)
-            if t % 24 == 6 * i and not (i == k - 1 and t > 1800):
+            quiet = (i == k - 1 and t > 1800) or (i == 3 and t < 2400)
+            if t % 24 == (6 * i) % 24 and not quiet:
                 hover = m.core.p.hover_thrust
-                thrust = hover + 0.08 if t < 700 else hover
+                thrust = hover + 0.08 if t % 2400 < 700 else hover
                 stamp = int(round(fleet.sync(i).t_sim_s * 1000))
                 _handle(fleet, i, SetAttitudeTarget(stamp, LEVEL, thrust))
         fleet.tick()
-        looked.append(len(fleet.looked_at))
+        looked.append(list(fleet.looked_at))
     fleet.sync_all()
     return members, looked
 
@@ -110,13 +112,13 @@ def _fly(lazy: bool, k: int = 4, ticks: int = 3600) -> tuple[list[Member], list[
 def test_stepping_only_what_is_due_sends_logs_and_flies_what_stepping_all_does():
     lazy, looked = _fly(True)
     eager, every = _fly(False)
-    assert every == [4] * len(every)
+    assert all(len(v) == 5 for v in every)
     for a, b in zip(lazy, eager, strict=True):
         assert a.sent == b.sent
         assert a.core.log.records == b.core.log.records
         np.testing.assert_array_equal(a.core.state, b.core.state)
         assert a.core.counters == b.core.counters and a.core.hover == b.core.hover
-        assert a.core.step_index == b.core.step_index == 3600
+        assert a.core.step_index == b.core.step_index == 4800
     # What the flight went through: the ceiling's HOLD and hand-back, the quiet edge's LAND.
     taken = [
         [
@@ -129,8 +131,12 @@ def test_stepping_only_what_is_due_sends_logs_and_flies_what_stepping_all_does()
     assert ("HOLD", "left the geofence") in taken[0] and taken[0][-1][0] == "EDGE", taken[0]
     assert taken[1] == [("IDLE", "armed"), ("EDGE", "edge commands arriving")], taken[1]
     assert [to for to, _ in taken[-1]][-2:] == ["HOLD", "LAND"], taken[-1]
-    # In steady flight (after the climb's commands settle) most vehicle-ticks are skipped.
-    assert np.mean(looked[2000:]) < 2.0, np.mean(looked[2000:])
+    assert taken[3][:2] == [("IDLE", "armed"), ("EDGE", "edge commands arriving")], taken[3]
+    assert not lazy[3].core.landed
+    # Resting on the ground, and in steady flight, most vehicle-ticks are skipped.
+    resting = np.mean([3 in v for v in looked[100:1200]])
+    assert resting < 0.1, resting
+    assert np.mean([len(v) for v in looked[3500:]]) < 1.5
 
 
 def _last(m: Member, n: int) -> list[tuple[str, int]]:

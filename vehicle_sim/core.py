@@ -144,6 +144,7 @@ class VehicleCore(InboundHandlers, VehicleFace, Emitter):
         # flown by one process send on different ticks, not all at once (a real fleet's
         # clocks are not aligned either).
         self.stream_phase = 0
+        self._due_at: dict[str, tuple] = {}  # core_emit's next due ticks, remembered
         # Wall time the runner spent stepping (SYS_STATUS load): the runner's measurement.
         self.busy_ns = 0
         self._out: list[Message] = []
@@ -211,6 +212,21 @@ class VehicleCore(InboundHandlers, VehicleFace, Emitter):
         if self.landed or not self.armed or not self.quiet():
             return k
         return edge_steady_until(self.fs, k, self.dt_s, self.invalid_streak, self.fs_cfg)
+
+    def resting(self) -> bool:
+        """On the ground, disarmed or armed and waiting (IDLE), nothing asked, calm air, no
+        battery sag: nothing `decide` reads then moves on its own (not even the clock), so a
+        step that left the vehicle as it was leaves it so until something arrives."""
+        fs_ok = self.fs.mode is (Mode.IDLE if self.armed else Mode.DISARMED)
+        return (
+            self.landed
+            and fs_ok
+            and self.quiet()
+            and self.modes.requested is Requested.NONE
+            and self.auto is None
+            and self.wind.calm
+            and self.p.hover_thrust_drift_per_s == 0.0
+        )
 
     def finish_step(
         self, applied: Cmd, wind: np.ndarray, flown: np.ndarray | None = None

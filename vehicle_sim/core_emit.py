@@ -22,6 +22,7 @@ from mavlink_bridge.messages import (
 from runlog.schemas import FRAME_TRANSFORM, frame_transforms
 from vehicle_sim import dynamics, streams, telemetry
 from vehicle_sim.modes import Cmd
+from vehicle_sim.telemetry import NEVER
 
 
 @dataclass
@@ -138,32 +139,32 @@ class Emitter:
         )
 
     # ---- when something is next due (a runner that looks at a vehicle only then) ------------
-    def next_emit_tick(self, k: int) -> int:
-        """The first tick after k on which `emit` has anything due besides the truth record
-        (`next_truth_tick`): a stream, the counters, HEARTBEAT (lockstep). Asked after tick k
-        was emitted (the streams' own schedule is then up to date)."""
-        rate = self.p.physics_rate_hz
-        due = [telemetry.next_due_tick(k, 1.0, rate)]
+    def due_ticks(self, k: int) -> tuple[int, int, int]:
+        """After tick k was emitted: the first later tick on which `emit` has anything due
+        besides the truth record (a stream, the counters, HEARTBEAT in lockstep), the first
+        that sends the state, and the first that logs the truth record (NEVER: none)."""
+        ph = self.stream_phase
+        soonest = self._next_due("counters", k, 1.0, 0)
         if self.emission.heartbeat:
-            due.append(telemetry.next_due_tick(k, self.cfg.heartbeat_rate_hz, rate))
+            soonest = min(soonest, self._next_due("heartbeat", k, self.cfg.heartbeat_rate_hz, 0))
+        state = NEVER
         if self.emission.streams:
-            ph = self.stream_phase
-            for msg_id in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
-                t = telemetry.next_due_tick(k + ph, self.stream_rate_hz(msg_id), rate)
-                if t is not None:
-                    due.append(t - ph)
+            state = self._next_due("state", k, self.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED), ph)
+            attitude = self._next_due("attitude", k, self.stream_rate_hz(MSG_ID_ATTITUDE), ph)
             others = self.rates.next_due()
-            due.append(k + 1 if others is None else others - ph)
-        return min(t for t in due if t is not None)
+            soonest = min(soonest, state, attitude, k + 1 if others is None else others - ph)
+        return soonest, state, self.next_truth_tick(k)
 
-    def next_state_tick(self, k: int) -> int | None:
-        """The first tick after k that sends the state (None: never, as things stand)."""
-        if not self.emission.streams:
-            return None
-        ph, rate = self.stream_phase, self.stream_rate_hz(MSG_ID_LOCAL_POSITION_NED)
-        t = telemetry.next_due_tick(k + ph, rate, self.p.physics_rate_hz)
-        return None if t is None else t - ph
+    def next_truth_tick(self, k: int) -> int:
+        return self._next_due("truth", k, self.cfg.truth_log_rate_hz, 0)
 
-    def next_truth_tick(self, k: int) -> int | None:
-        """The first tick after k that logs the truth record."""
-        return telemetry.next_due_tick(k, self.cfg.truth_log_rate_hz, self.p.physics_rate_hz)
+    def _next_due(self, key: str, k: int, rate_hz: float, phase: int) -> int:
+        """`telemetry.next_due_tick` on the tick grid shifted by `phase`, remembered until
+        that tick, the rate or the phase changes (asked again and again between two dues)."""
+        hit = self._due_at.get(key)
+        if hit is not None and hit[0] == rate_hz and hit[1] == phase and hit[3] <= k < hit[2]:
+            return hit[2]
+        t = telemetry.next_due_tick(k + phase, rate_hz, self.p.physics_rate_hz)
+        t = NEVER if t is None else t - phase
+        self._due_at[key] = (rate_hz, phase, t, k)
+        return t

@@ -6,7 +6,9 @@ The physics of all K is one compiled call (vehicle_sim/batch_step.py). A vehicle
 a stream or the 1 Hz counters (`VehicleCore.next_emit_tick`), a message handled since the last
 tick (`handled`), a decision (anything but flying the edge's commands steadily in the air,
 `VehicleCore.steady`), the failsafe's next deadline (`VehicleCore.steady_until`), the fence's
-margin, a touch of the ground. On the other ticks its truth state lives in the batch's row, and
+margin, a touch of the ground. A vehicle resting on the ground (`VehicleCore.resting`) whose
+last step changed nothing is not stepped until something is due either. On the other ticks
+its truth state lives in the batch's row, and
 its clock, step count and busy time catch up when it is next looked at (`sync`); the truth
 record and the hover-thrust sample, due for every vehicle on the same ticks, are taken from
 the row without the rest of the step.
@@ -28,7 +30,6 @@ from vehicle_sim import dynamics
 from vehicle_sim.batch_step import BatchStep
 from vehicle_sim.core import StepOutput, VehicleCore
 
-NEVER = 2**62
 # The fence test on the rows is this much stricter than the core's own (`point_well_inside`,
 # 1 um): numpy's hypot and math's may round apart, so a row on the margin is decided.
 FENCE_MARGIN_M = 2e-6
@@ -68,6 +69,7 @@ class FleetTick:
         self.touch_at = np.zeros(n, dtype=np.int64)
         self.truth_at = np.zeros(n, dtype=np.int64)
         self.state_at = np.zeros(n, dtype=np.int64)
+        self.resting = np.zeros(n, dtype=bool)  # its last step was its own fixed point
         self._home = np.array([c.home_ned for c in self.cores], dtype=float)
         fences: dict = {}
         for i, c in enumerate(self.cores):
@@ -108,16 +110,18 @@ class FleetTick:
 
     def tick(self) -> None:
         b, cores, k = self.batch, self.cores, self.k
-        x = b.x
+        x, resting = b.x, self.resting
         if self.lazy:
-            due = (self.touch_at <= k + 1) | ~self._inside(x)
+            due = (self.touch_at <= k + 1) | ~(self._inside(x) | resting)
             full = np.flatnonzero(due).tolist()
         else:
             due, full = None, list(range(len(cores)))
-        winds = {}
+        winds, before = {}, {}
         unpacked = b.unpacked
         for i in full:
             c = self.sync(i)
+            if due is not None and c.resting():  # what the step must leave as it is
+                before[i] = (c.fs, c.state, unpacked[i])
             applied, winds[i] = c.begin_step()
             x[i] = c.state
             if unpacked[i] != applied:  # a steady step flies the command it flew last
@@ -131,15 +135,18 @@ class FleetTick:
                 b.winds[i] = cores[i].wind.step(cores[i].dt_s)
         flown = b.run()
         if due is not None:
-            # Not looked at, so steady in the air; a row that touched the ground (or came out
-            # not finite) is stepped by the core after all, with the contact rules.
+            # Not looked at, so steady in the air (or resting); a flying row that touched the
+            # ground (or came out not finite) is stepped by the core, with the contact rules.
             air = (x[:, dynamics.PZ] < 0.0) & (flown[:, dynamics.PZ] <= 0.0)
             air &= np.isfinite(flown).all(axis=1)
-            for i in np.flatnonzero(~(air | due)).tolist():
+            for i in np.flatnonzero(~(air | due | resting)).tolist():
                 self.sync(i)
                 winds[i] = b.winds[i].copy()
                 full.append(i)
-            x[:] = flown
+            if resting.any():  # a resting row stays as it is (the batch flew it regardless)
+                np.copyto(x, flown, where=~resting[:, None])
+            else:
+                x[:] = flown
         self.k = k + 1
         for i in full:  # every state out first: what the edges wait for
             c = cores[i]
@@ -151,6 +158,14 @@ class FleetTick:
             self.members[i]._after_tick(c.emit_after_state(c.step_index))
             self._synced[i] = self.k
             if due is not None:
+                was = before.get(i)
+                resting[i] = (
+                    was is not None
+                    and c.resting()
+                    and c.fs is was[0]
+                    and unpacked[i] == was[2]
+                    and np.array_equal(c.state, was[1])
+                )
                 self._plan(i)
         self.looked_at = full
         if due is not None:
@@ -159,25 +174,22 @@ class FleetTick:
     def _plan(self, i: int) -> None:
         """When core i (just stepped) next needs its own step, state and truth record."""
         c, k = self.cores[i], self.k
-        self.touch_at[i] = min(c.next_emit_tick(k), c.steady_until() + 1)
-        truth, state = c.next_truth_tick(k), c.next_state_tick(k)
-        self.truth_at[i] = NEVER if truth is None else truth
-        self.state_at[i] = NEVER if state is None else state
+        emit, self.state_at[i], self.truth_at[i] = c.due_ticks(k)
+        self.touch_at[i] = emit if self.resting[i] else min(emit, c.steady_until() + 1)
         self._home[i] = c.home_ned
 
     def _rows_due(self, due: np.ndarray, full: list[int]) -> None:
-        """The truth records and hover samples of the vehicles not looked at (in the air)."""
+        """The truth records and hover samples of the vehicles not looked at."""
         k, x = self.k, self.batch.x
         rest = ~due
         rest[full] = False
         if k % HOVER_EST_EVERY == 0:  # first: the truth record carries the estimate
             for i in np.flatnonzero(rest).tolist():
-                self.cores[i].sample_hover(k, x[i], False)
+                self.cores[i].sample_hover(k, x[i], self.cores[i].landed)
         for i in np.flatnonzero(rest & (self.truth_at <= k)).tolist():
             c = self.sync(i)
             c.log_truth(c.truth_snapshot())
-            t = c.next_truth_tick(k)
-            self.truth_at[i] = NEVER if t is None else t
+            self.truth_at[i] = c.next_truth_tick(k)
 
     def _inside(self, x: np.ndarray) -> np.ndarray:
         """Rows well inside their vehicle's fence (the core's test, with FENCE_MARGIN_M more)."""

@@ -115,6 +115,9 @@ def rate_due(k: int, rate_hz: float, physics_rate_hz: float) -> bool:
     return int(k / per) != int((k - 1) / per)
 
 
+NEVER = 2**62  # a tick no run reaches: "not due, as things stand"
+
+
 def due_per(k: int, per: float) -> bool:
     """`rate_due`'s test for a stream of `per` physics ticks a message."""
     return int(k / per) != int((k - 1) / per)
