@@ -70,11 +70,18 @@ class FleetTick:
         self.truth_at = np.zeros(n, dtype=np.int64)
         self.state_at = np.zeros(n, dtype=np.int64)
         self.resting = np.zeros(n, dtype=bool)  # its last step was its own fixed point
+        # Rows that cannot be skipped on the next tick whatever their schedule: outside their
+        # fence's margin, or not yet looked at (and not resting).
+        self._unsafe = np.ones(n, dtype=bool)
+        # At most the earliest of touch_at / truth_at / state_at (lowered as they are set,
+        # made exact when reached): most ticks need no look at the arrays.
+        self._soonest = {"touch": 0, "truth": 0, "state": 0}
         self._home = np.array([c.home_ned for c in self.cores], dtype=float)
         fences: dict = {}
         for i, c in enumerate(self.cores):
             fences.setdefault(c.fs_cfg.geofence, []).append(i)
         self._fences = [(f, np.array(idx)) for f, idx in fences.items()]
+        self._n_resting = 0
         self._gusty = [i for i, c in enumerate(self.cores) if not c.wind.calm]
         self.looked_at: list[int] = []  # the vehicles whose own step ran on the last tick
 
@@ -97,11 +104,12 @@ class FleetTick:
         """Core i (synced) handled a message: its own step runs on the next tick."""
         self.batch.x[i] = self.cores[i].state
         self.touch_at[i] = 0
+        self._soonest["touch"] = 0
 
     def state_next(self) -> bool:
         """Whether the next tick sends a state (the loop wakes on time for it)."""
         if self.lazy:
-            return bool(self.state_at.min() <= self.k + 1)
+            return self._reached("state", self.state_at, self.k + 1)
         return any(c.state_due(c.step_index + 1) for c in self.cores)
 
     def add_busy(self, ns_per_vehicle: int) -> None:
@@ -112,7 +120,9 @@ class FleetTick:
         b, cores, k = self.batch, self.cores, self.k
         x, resting = b.x, self.resting
         if self.lazy:
-            due = (self.touch_at <= k + 1) | ~(self._inside(x) | resting)
+            due = self._unsafe
+            if self._reached("touch", self.touch_at, k + 1):
+                due = due | (self.touch_at <= k + 1)
             full = np.flatnonzero(due).tolist()
         else:
             due, full = None, list(range(len(cores)))
@@ -138,12 +148,12 @@ class FleetTick:
             # Not looked at, so steady in the air (or resting); a flying row that touched the
             # ground (or came out not finite) is stepped by the core, with the contact rules.
             air = (x[:, dynamics.PZ] < 0.0) & (flown[:, dynamics.PZ] <= 0.0)
-            air &= np.isfinite(flown).all(axis=1)
+            air &= np.isfinite(flown.sum(axis=1))  # a NaN or an inf anywhere in the row
             for i in np.flatnonzero(~(air | due | resting)).tolist():
                 self.sync(i)
                 winds[i] = b.winds[i].copy()
                 full.append(i)
-            if resting.any():  # a resting row stays as it is (the batch flew it regardless)
+            if self._n_resting:  # a resting row stays as it is (the batch flew it regardless)
                 np.copyto(x, flown, where=~resting[:, None])
             else:
                 x[:] = flown
@@ -159,37 +169,60 @@ class FleetTick:
             self._synced[i] = self.k
             if due is not None:
                 was = before.get(i)
-                resting[i] = (
+                rests = (
                     was is not None
                     and c.resting()
                     and c.fs is was[0]
                     and unpacked[i] == was[2]
                     and np.array_equal(c.state, was[1])
                 )
+                if rests != resting[i]:
+                    resting[i] = rests
+                    self._n_resting += 1 if rests else -1
                 self._plan(i)
         self.looked_at = full
         if due is not None:
+            # The next tick's fence test on the states it starts from (a resting or grounded
+            # vehicle's own rules look at its fence: it is not skipped for the air alone).
+            self._unsafe = ~(self._inside(x) | resting)
             self._rows_due(due, full)
 
     def _plan(self, i: int) -> None:
         """When core i (just stepped) next needs its own step, state and truth record."""
         c, k = self.cores[i], self.k
-        emit, self.state_at[i], self.truth_at[i] = c.due_ticks(k)
-        self.touch_at[i] = emit if self.resting[i] else min(emit, c.steady_until() + 1)
+        emit, state, truth = c.due_ticks(k)
+        touch = emit if self.resting[i] else min(emit, c.steady_until() + 1)
+        self.touch_at[i], self.state_at[i], self.truth_at[i] = touch, state, truth
+        soon = self._soonest
+        soon["touch"], soon["state"] = min(soon["touch"], touch), min(soon["state"], state)
+        soon["truth"] = min(soon["truth"], truth)
         self._home[i] = c.home_ned
+
+    def _reached(self, key: str, ticks: np.ndarray, k: int) -> bool:
+        """Whether any of `ticks` is at or before tick k (the earliest kept up to date)."""
+        if k < self._soonest[key]:
+            return False
+        self._soonest[key] = int(ticks.min())
+        return k >= self._soonest[key]
 
     def _rows_due(self, due: np.ndarray, full: list[int]) -> None:
         """The truth records and hover samples of the vehicles not looked at."""
         k, x = self.k, self.batch.x
+        hover = k % HOVER_EST_EVERY == 0
+        truth = self._reached("truth", self.truth_at, k)
+        if not (hover or truth):
+            return
         rest = ~due
         rest[full] = False
-        if k % HOVER_EST_EVERY == 0:  # first: the truth record carries the estimate
+        if hover:  # first: the truth record carries the estimate
             for i in np.flatnonzero(rest).tolist():
                 self.cores[i].sample_hover(k, x[i], self.cores[i].landed)
-        for i in np.flatnonzero(rest & (self.truth_at <= k)).tolist():
-            c = self.sync(i)
-            c.log_truth(c.truth_snapshot())
-            self.truth_at[i] = c.next_truth_tick(k)
+        if truth:
+            for i in np.flatnonzero(rest & (self.truth_at <= k)).tolist():
+                c = self.sync(i)
+                c.log_truth(c.truth_snapshot())
+                self.truth_at[i] = t = c.next_truth_tick(k)
+                self._soonest["truth"] = min(self._soonest["truth"], t)
 
     def _inside(self, x: np.ndarray) -> np.ndarray:
         """Rows well inside their vehicle's fence (the core's test, with FENCE_MARGIN_M more)."""
