@@ -59,6 +59,10 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
 # a timer wake-up ends 0.7 ms late one time in a hundred here (with 0.15 ms, d1's p99 was 1 ms).
 STATE_SPIN_NS = 1_000_000
 STATE_GUARD_NS = 1_000_000
+# A fleet's process has a state tick every period / K: a millisecond's spin and guard before
+# each would, from K = 24 at 50 Hz, spin the whole time and never let the logs be written.
+FLEET_STATE_SPIN_NS = 150_000
+FLEET_STATE_GUARD_NS = 200_000
 
 
 class VehicleServer(Runner):
@@ -244,20 +248,26 @@ class _Waiter:
         return False
 
 
-def wait_for_tick(now_ns: int, wake_ns: int, state_tick_ns: int | None) -> tuple[float, bool]:
+def wait_for_tick(
+    now_ns: int,
+    wake_ns: int,
+    state_tick_ns: int | None,
+    spin_ns: int = STATE_SPIN_NS,
+    guard_ns: int = STATE_GUARD_NS,
+) -> tuple[float, bool]:
     """How long to wait for input before `wake_ns` (s), and whether the log may be written
-    meanwhile. Before a tick that sends a state (`state_tick_ns`), the last STATE_GUARD_NS
-    are waited without the writer and the last STATE_SPIN_NS by polling: the state goes out
-    on time, not a wake-up late."""
+    meanwhile. Before a tick that sends a state (`state_tick_ns`), the last `guard_ns` are
+    waited without the writer and the last `spin_ns` by polling: the state goes out on time,
+    not a wake-up late."""
     wait_ns, idle = wake_ns - now_ns, True
     if state_tick_ns is not None:
-        spin_from = state_tick_ns - STATE_SPIN_NS
+        spin_from = state_tick_ns - spin_ns
         if now_ns >= spin_from:
             wait_ns, idle = 0, False
-        elif now_ns >= spin_from - STATE_GUARD_NS:
+        elif now_ns >= spin_from - guard_ns:
             wait_ns, idle = min(wake_ns, spin_from) - now_ns, False
         else:
-            wait_ns = min(wake_ns, spin_from - STATE_GUARD_NS) - now_ns
+            wait_ns = min(wake_ns, spin_from - guard_ns) - now_ns
     return max(0, wait_ns) / 1e9, idle
 
 
@@ -285,13 +295,17 @@ def run_paced(
     next_hb_ns = min(s._next_hb_ns for s in active)
     stops = [s._stop for s in active]
     state_next = fleet.state_next()
+    alone = len(active) == 1
+    spin_ns = STATE_SPIN_NS if alone else FLEET_STATE_SPIN_NS
+    guard_ns = STATE_GUARD_NS if alone else FLEET_STATE_GUARD_NS
     while active:
         now = time.monotonic_ns()
         if now >= next_hb_ns:  # one look for the fleet, not one per vehicle
             now = min(s._heartbeat_if_due() for s in active)
             next_hb_ns = min(s._next_hb_ns for s in active)
         wake_ns = min(next_tick_ns, next_hb_ns)
-        wait_s, idle = wait_for_tick(now, wake_ns, next_tick_ns if state_next else None)
+        state_tick_ns = next_tick_ns if state_next else None
+        wait_s, idle = wait_for_tick(now, wake_ns, state_tick_ns, spin_ns, guard_ns)
         for s, inbound in waiter.poll(wait_s, idle):
             i = fleet.index[id(s)]
             core = fleet.sync(i)
