@@ -322,6 +322,26 @@ def stranger_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     return out
 
 
+def codec_rows(n: int) -> list[tuple]:
+    """The state's datagram (LOCAL_POSITION_NED and ATTITUDE) parsed, and the command packed,
+    by struct (mavlink_bridge/codec_fast.py) against pymavlink's codec, the same bytes."""
+    from mavlink_bridge.codec import MavCodec
+    from mavlink_bridge.messages import Attitude, LocalPositionNed, SetAttitudeTarget
+
+    vehicle = MavCodec(1, 1)
+    state = [LocalPositionNed(1234, (1.0, 2.0, -3.0), (0.1, 0.2, 0.3)),
+             Attitude(1234, 0.1, -0.2, 0.3, (0.01, 0.02, 0.03))]  # fmt: skip
+    datagram = b"".join(vehicle.encode(m) for m in state)
+    fast, slow = MavCodec(255, 191), MavCodec(255, 191, fast=False)
+    command = SetAttitudeTarget(1234, (1.0, 0.0, 0.0, 0.0), 0.5)
+    return [
+        ("codec state in", "struct", _times_us(lambda: fast.decode_datagram(datagram, 0), n),
+         "pymavlink", _times_us(lambda: slow.decode_datagram(datagram, 0), n)),
+        ("codec command out", "struct", _times_us(lambda: fast.encode(command), n),
+         "pymavlink", _times_us(lambda: slow.encode(command), n)),
+    ]  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.micro", description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=2000)
@@ -390,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     rows.extend(feedback_rows(n // 4))
     rows.extend(step_rows(max(300, n // 2)))
     rows.extend(fleet_rows(n // 4))
+    rows += codec_rows(n)
     drop, decode = stranger_rows(n)
     rows.append(("stranger", "dropped", drop, "decoded", decode))
 

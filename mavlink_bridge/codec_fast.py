@@ -2,9 +2,10 @@
 
 Every control period the vehicle sends its state (LOCAL_POSITION_NED and ATTITUDE) and the edge
 answers with SET_ATTITUDE_TARGET, which the vehicle echoes as it applies it (ATTITUDE_TARGET).
-pymavlink's parser walks a datagram byte-stage by byte-stage in Python: 130 µs for the state's
-two frames in flight, a sixth of the edge's whole step, and its packer half that again on the
-vehicle (`python -m bench.micro`, rows codec).
+pymavlink's parser walks a datagram byte-stage by byte-stage in Python, on the edge's path
+from a state's arrival to its command, and its packer on the vehicle's from a tick to its
+state; here each is a few struct calls (`python -m bench.micro`, rows `codec state in` and
+`codec command out`, struct against pymavlink in the same run).
 
 Here a datagram is taken only if every frame in it is one of those four, whole, with its CRC
 right and, where the codec has a key, signed with it on a timestamp pymavlink would accept;
