@@ -34,9 +34,9 @@ D1_WINDOW = 25
 # bench.micro`, row hand-over), as much as the step. The window spans the recent arrivals'
 # spread about their expected time (SPIN_SPREAD_PCT of them), from a lead before it: the sleep
 # before the window ends late by as much as the recent such sleeps did (SPIN_LATE_PCT of them;
-# before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns. On a VM a
-# sleep ends 0.15 ms late at the median but 1-2 ms late one time in twenty: a lead from the
-# median woke after 5 % of the states had come, and those were read 1-3 ms late.
+# before any, SPIN_LATE_PRIOR_NS), plus SPIN_LEAD_NS, at most SPIN_LEAD_MAX_NS. ns. A sleep's
+# lateness has a long tail (on a VM most of all): a lead from the median woke after a few in a
+# hundred states had come, and those were read milliseconds late (`python -m bench.latency`).
 SPIN_SPREAD_PCT = (5.0, 90.0)
 SPIN_LATE_PCT = 95.0
 SPIN_LATE_PRIOR_NS = 200_000

@@ -2,7 +2,7 @@
 
 One BLAS thread per process, set before anything imports numpy: the matrices here are at most
 a few dozen wide, too small for BLAS to split, yet each of OpenBLAS's idle workers spins after
-a call, and one took a fifth of a core in an edge flying at 50 Hz, on whichever CPU was free
+a call: in an edge flying at 50 Hz it took a large part of a core, on whichever CPU was free
 (the vehicle's, when pinned apart). Set in the environment, the variables win.
 """
 

@@ -56,7 +56,7 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
 # interpreter (`python -m bench.micro`, row hand-over): before a tick that sends a state, the
 # wait polls for its last STATE_SPIN_NS and keeps the writer off for STATE_GUARD_NS before
 # that (CLOCK_MONOTONIC ns). Spinning costs STATE_SPIN_NS of a core per state. A millisecond:
-# a timer wake-up ends 0.7 ms late one time in a hundred here (with 0.15 ms, d1's p99 was 1 ms).
+# a timer wake-up's lateness has a long tail, and a shorter spin left it in d1's p99.
 STATE_SPIN_NS = 1_000_000
 STATE_GUARD_NS = 1_000_000
 # A fleet's process has a state tick every period / K: a millisecond's spin and guard before
