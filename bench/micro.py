@@ -10,6 +10,8 @@
   period      the truth model over a 20 Hz period (20 steps): CasADi through a FunctionBuffer
               vs a plain CasADi call vs dynamics.step in Python
   chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
+  log message an MCAP add_message (truth-log messages, 64 kB chunks, their closes included):
+              runlog.mcap_lean's path vs the mcap writer's (the same file, byte for byte)
   propagate   the estimator's prediction over a 50 ms interval (10 RK4 steps) with its
               covariance: `Propagator.advance` through its buffers vs plain calls of the same
               compiled blocks (both compiled to C, edge_controller/compiled.py)
@@ -66,6 +68,7 @@ from edge_controller.rti_hpipm import RtiHpipm
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.link import open_link
 from mavlink_bridge.messages import Heartbeat
+from runlog.mcap_lean import LeanWriter
 from vehicle_sim import dynamics
 from vehicle_sim.batch_step import BatchStep
 from vehicle_sim.params import VehicleParams
@@ -403,6 +406,15 @@ def main(argv: list[str] | None = None) -> int:
         return np.sort(t)[-closes:]
 
     rows.append(("chunk", "64 kB", chunk_close_us(64 * 1024), "256 kB", chunk_close_us(256 * 1024)))
+
+    def message_us(cls) -> np.ndarray:
+        """add_message of truth-log messages into 64 kB chunks (their closes included)."""
+        w = cls(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        w.start()
+        ch = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b"{}"))
+        return _times_us(lambda: w.add_message(ch, 0, truth, 0, 0), 20_000)
+
+    rows.append(("log message", "lean", message_us(LeanWriter), "mcap", message_us(Writer)))
     prop_buffered, prop_plain = propagate_rows(n)
     rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
     qp_buffered, qp_plain = qp_rows(n)

@@ -91,6 +91,9 @@ class FleetEdge:
         active: list[EdgeNode] = []
         period_ns: dict[EdgeNode, int] = {}
         logs = _LogTurns(nodes)
+        # Each vehicle's wake time, as its scheduler set it in its last call: it moves only in
+        # `handle` (and `start`), so the loop need not ask all K schedulers on every turn.
+        wake_ns: dict[EdgeNode, int] = {}
         taking_off = True
         while (active or taking_off) and not self._stop.is_set():
             while taking_off:  # the vehicles that took off since: stepped from now on
@@ -105,24 +108,26 @@ class FleetEdge:
                 schedulers[n] = n.scheduler()
                 schedulers[n].start()
                 period_ns[n] = schedulers[n].period_ns
+                wake_ns[n] = schedulers[n].wake_ns
                 waiter.add(n)
                 active.append(n)
             if not active:
                 continue
             now = self.clock()
-            wake = min(schedulers[n].wake_ns for n in active)
             # Idle time writes the logs on this thread, a message at a time between looks at
             # the sockets: a writer thread holding the interpreter when a state comes in
             # would keep it for up to a switch interval (5 ms), a quarter of a period.
             busy = bool(preparations) or logs.write_one()
-            timeout_s = 0.0 if busy else max(0, wake - now) / 1e9
-            waiter.wait(timeout_s, active, self.clock)
+            timeout_s = 0.0 if busy else max(0, min(wake_ns.values()) - now) / 1e9
+            read = waiter.wait(timeout_s, self.clock)
             now = self.clock()
-            due = [n for n in active if schedulers[n].due(now)]
+            # Due: a vehicle with a new state (only a read brings one) or past its wake time.
+            due = [n for n in active if now >= wake_ns[n] or (n in read and schedulers[n].due(now))]
             due.sort(key=lambda n: n.inbox.pos.t_rx_ns if n.inbox.pos else 0)
             for n in due:
                 sent_before = n.result.commands_sent
                 done = schedulers[n].handle(self.clock())
+                wake_ns[n] = schedulers[n].wake_ns
                 if n.result.commands_sent > sent_before and n.inbox.pos is not None:
                     late_ns = self.clock() - n.inbox.pos.t_rx_ns
                     n.result.deadline_misses += late_ns > period_ns[n]
@@ -133,6 +138,7 @@ class FleetEdge:
                 if done is None:
                     continue
                 active.remove(n)
+                del wake_ns[n]
                 waiter.drop(n)
                 preparations.pop(n, None)
                 if done:  # landed: settle and disarm on its own thread, while the rest fly
@@ -172,28 +178,30 @@ class _Waiter:
 
     def __init__(self, nodes: Sequence[EdgeNode]) -> None:
         self._selector = selectors.DefaultSelector()
+        self._delaying: list[EdgeNode] = []  # links that hold datagrams back (fault injection)
         for n in nodes:
             if getattr(n.ep.link, "sock", None) is None:
                 raise ValueError("a fleet's edge needs UDP links to its vehicles")
 
     def add(self, node: EdgeNode) -> None:
         self._selector.register(node.ep.link.sock, selectors.EVENT_READ, node)
+        if getattr(node.ep.link, "next_release_ns", None) is not None:
+            self._delaying.append(node)
 
     def drop(self, node: EdgeNode) -> None:
         self._selector.unregister(node.ep.link.sock)
+        if node in self._delaying:
+            self._delaying.remove(node)
 
-    def wait(self, timeout_s: float, nodes: Sequence[EdgeNode], clock) -> None:
-        # A link holding delayed datagrams (fault injection) releases them at their time.
-        releases = [r for n in nodes if (r := _next_release_ns(n)) is not None]
-        if releases:
-            timeout_s = min(timeout_s, max(0, min(releases) - clock()) / 1e9)
+    def wait(self, timeout_s: float, clock) -> set[EdgeNode]:
+        """The vehicles whose links were read (after up to `timeout_s`)."""
+        # A link holding delayed datagrams releases them at their time.
+        held = [(n, r) for n in self._delaying if (r := n.ep.link.next_release_ns()) is not None]
+        if held:
+            timeout_s = min(timeout_s, max(0, min(r for _, r in held) - clock()) / 1e9)
         ready = self._selector.select(timeout_s)
         readers = {key.data for key, _ in ready}
-        readers.update(n for n in nodes if _next_release_ns(n) is not None)
+        readers.update(n for n, _ in held)
         for n in readers:
             n.inbox.pump(0.0)
-
-
-def _next_release_ns(node: EdgeNode) -> int | None:
-    release = getattr(node.ep.link, "next_release_ns", None)
-    return release() if release is not None else None
+        return readers

@@ -43,7 +43,9 @@ from typing import Any
 
 import orjson
 from mcap.opcode import Opcode
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
+
+from runlog.mcap_lean import LeanWriter
 
 _STOP = object()
 _CHUNK_OPCODE = bytes([Opcode.CHUNK])
@@ -120,7 +122,9 @@ class McapLog:
         self._handed = 0  # messages given to the mcap writer (in a chunk, or on the disk)
         self._fh = self.path.open("wb")  # a folder we cannot create a file in: fail before flying
         self._stream = _Stream(self._fh, self)
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = LeanWriter(
+            self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD
+        )
         try:
             self._writer.start(profile="", library="edgempc")
             for name, data in (metadata or {}).items():
@@ -163,6 +167,8 @@ class McapLog:
         True if it wrote one."""
         if self._closed or self.error is not None:  # the thread owns the file until finished
             return False
+        if not self._queue and time.monotonic() < self._next_flush:
+            return False  # nothing to do: asked of K logs on every turn of a fleet's loop
         with self._lock:
             if self.error is not None:
                 return False

@@ -1,0 +1,82 @@
+"""The mcap writer with a lean path for messages: the same file, byte for byte, without the
+per-message record objects.
+
+`mcap.writer.Writer.add_message` builds a Message record, and the chunk builder writes it
+field by field and patches its length afterwards; at the chunk's end each message's index
+entry is written the same way. That is a dozen Python calls a message, a large part of what
+logging costs a process that logs K vehicles (`python -m bench.micro`, rows log message).
+Here a message is one struct and one buffer write, and a chunk's index one struct per
+channel. The summary, chunks and compression stay the mcap writer's.
+
+Tied to mcap 1.6's private fields (pyproject pins it); `tests/test_mcap_lean.py` checks the
+file is the one mcap's own writer makes.
+"""
+
+from __future__ import annotations
+
+import struct
+
+from mcap._chunk_builder import ChunkBuilder
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
+from mcap.writer import Writer
+
+_MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log, publish
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8  # the record's length before its data
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries' bytes
+
+
+class _LeanIndex(MessageIndex):
+    """A chunk's index of one channel's messages, written as one record at once."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        flat = [v for entry in self.records for v in entry]
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n))
+        stream.write(struct.pack(f"<{2 * n}Q", *flat))
+
+
+class _LeanChunk(ChunkBuilder):
+    def add(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> int:
+        """ChunkBuilder.add_message without the record: returns the chunk's size after it."""
+        buf = self.record_writer._buffer  # replaced at each chunk's end: looked up each time
+        offset = buf.tell()
+        if self.num_messages == 0 or log_time < self.message_start_time:
+            self.message_start_time = log_time
+        if log_time > self.message_end_time:
+            self.message_end_time = log_time
+        index = self.message_indices.get(channel_id)
+        if index is None:
+            index = self.message_indices[channel_id] = _LeanIndex(channel_id, [])
+        index.records.append((log_time, offset))
+        self.num_messages += 1
+        size = _MESSAGE_FIELDS + len(data)
+        buf.write(_MESSAGE.pack(Opcode.MESSAGE, size, channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        return offset + 9 + size
+
+
+class LeanWriter(Writer):
+    """mcap's Writer (chunked) whose `add_message` takes the lean path."""
+
+    def __init__(self, output, **kwargs) -> None:
+        super().__init__(output, **kwargs)
+        self._chunk = _LeanChunk()
+        self._Writer__chunk_builder = self._chunk  # what the writer finalises and indexes
+        self._stats = self._Writer__statistics
+        self._max_chunk = self._Writer__chunk_size
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        st = self._stats
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if self._chunk.add(channel_id, log_time, data, publish_time, sequence) > self._max_chunk:
+            self._Writer__finalize_chunk()
