@@ -10,18 +10,31 @@ low real-time priority: above every ordinary task, below the kernel's interrupt 
 Only the calling thread (the loop) and the threads it starts afterwards get it: a log writer
 started before stays at normal priority, so it never keeps the loop from its CPU. Lockstep
 runs stay at normal priority: their two processes spin while they wait for each other, and a
-real-time spinner would starve the rest of the host. The kernel's real-time throttling (95 %
-of each second by default) still bounds what a busy real-time loop can take.
+real-time spinner would starve the rest of the host. The kernel still bounds what a busy
+real-time loop can take: a CPU that real-time threads keep busy is taken from all of them for
+some 50 ms once a second, for the ordinary threads (real-time throttling; the fair-share
+server in newer kernels).
+
+A real-time loop also keeps the host's CPUs out of their sleep states while it runs
+(`hold_cpus_awake`: the PM QoS request that rt-tests' cyclictest makes, a wake-up latency of
+0 us). A CPU that idles between states sleeps; on a virtual machine the virtual CPU halts and
+its host runs something else there, and the work on the next state starts with cold caches:
+in a fleet's edge every step cost a good part more (`python -m bench.fleet`, cpu columns).
+The CPUs poll instead while they idle, which costs power, not time: a task that becomes
+runnable is run at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import struct
 import sys
 
 PRIORITIES = ("realtime", "normal")
 FIFO_PRIORITY = 10  # low among real-time priorities: interrupt threads run at 50
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"  # Linux PM QoS: held while the file stays open
+_held: list[int] = []  # the open request (one per process)
 
 
 def apply(mode: str, who: str, lockstep: bool = False) -> str:
@@ -46,9 +59,30 @@ def apply(mode: str, who: str, lockstep: bool = False) -> str:
             flush=True,
         )
         return "normal"
-    print(f"{who}: control loop at real-time priority (SCHED_FIFO {FIFO_PRIORITY})",
+    awake = hold_cpus_awake()
+    print(f"{who}: control loop at real-time priority (SCHED_FIFO {FIFO_PRIORITY})"
+          + ("; CPUs kept out of sleep states" if awake else ""),
           file=sys.stderr, flush=True)  # fmt: skip
     return "realtime"
+
+
+def hold_cpus_awake(path: str = CPU_LATENCY_QOS) -> bool:
+    """Ask for a CPU wake-up latency of 0 us until this process exits (the kernel drops the
+    request with the file). True if held; False, quietly, where there is no such file or we
+    may not write it (the loop then runs as before)."""
+    if _held:
+        return True
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError:
+        return False
+    try:
+        os.write(fd, struct.pack("i", 0))
+    except OSError:
+        os.close(fd)
+        return False
+    _held.append(fd)
+    return True
 
 
 def add_priority_argument(p: argparse.ArgumentParser) -> None:

@@ -4,6 +4,7 @@ lockstep, a one-line notice where the OS refuses."""
 from __future__ import annotations
 
 import os
+import struct
 import threading
 
 import pytest
@@ -29,7 +30,8 @@ def _in_a_thread(fn):
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduling here")
-def test_realtime_puts_the_calling_thread_under_fifo_where_permitted():
+def test_realtime_puts_the_calling_thread_under_fifo_where_permitted(monkeypatch):
+    monkeypatch.setattr(priority, "hold_cpus_awake", lambda: False)  # not for the test run
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority.FIFO_PRIORITY))
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -42,6 +44,23 @@ def test_realtime_puts_the_calling_thread_under_fifo_where_permitted():
     assert got == "normal" and policy == os.SCHED_OTHER  # lockstep spins: never real time
     got, policy = _in_a_thread(lambda: priority.apply("normal", "edge"))
     assert got == "normal" and policy == os.SCHED_OTHER
+
+
+def test_realtime_holds_a_zero_wake_up_latency_request_while_the_process_lives(
+    monkeypatch, tmp_path
+):
+    request = tmp_path / "cpu_dma_latency"
+    request.write_bytes(b"")
+    monkeypatch.setattr(priority, "_held", [])
+    assert priority.hold_cpus_awake(str(request)) is True
+    assert request.read_bytes() == struct.pack("i", 0)  # 0 us, as cyclictest asks
+    fd = priority._held[0]
+    os.fstat(fd)  # still open: the kernel drops the request when it closes
+    assert priority.hold_cpus_awake(str(request)) is True and priority._held == [fd]  # once
+    os.close(fd)
+    monkeypatch.setattr(priority, "_held", [])
+    assert priority.hold_cpus_awake(str(tmp_path / "none")) is False  # no such file: as before
+    assert priority._held == []
 
 
 def test_a_refusal_is_one_line_and_the_flight_goes_on_at_normal_priority(monkeypatch, capsys):
