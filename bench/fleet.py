@@ -15,7 +15,9 @@ past the period (`solve_ms.misses`). Per K the table shows those misses, the ste
 (state in -> command out at the edge) pooled over the fleet and the spread of the vehicles' own
 medians (worst over best: no vehicle is always served last), L_total's p99 pooled, the worst
 vehicle's tracking, and the CPU seconds the fleet's processes used per vehicle-second of wall
-time (all of it, and the edge's and the vehicle process's own).
+time (all of it, and the edge's and the vehicle process's own, both over the whole run with
+its start and landing), and `edge busy`: the share of the flight the shared edge's loop did not
+wait for input (at 100 % it is at its capacity: one interpreter, one core).
 Each row is one real-time flight, as noisy as the host: `load` is the 1-minute load average
 when the K started; anything else running moves the result.
 """
@@ -40,8 +42,8 @@ from runlog.reader import read_log
 
 MAX_M, RMS_M = 0.25, 0.10  # the core tracking bounds
 HEADER = ("rate", "N", "K", "completed", "misses", "step p50 ms", "p99", "max", "spread",
-          "L_total p99", "worst rms m", "worst max m", "cpu s/veh-s", "edge", "vehicle", "holds",
-          "load")  # fmt: skip
+          "L_total p99", "worst rms m", "worst max m", "cpu s/veh-s", "edge", "vehicle",
+          "edge busy", "holds", "load")  # fmt: skip
 
 
 def _children_cpu_s() -> float:
@@ -63,6 +65,7 @@ def vehicle_numbers(run_dir: Path, period_ms: float) -> dict[str, Any]:
     )  # fmt: skip
     result = (edge.topic("/edge/result") or [{}])[-1]
     out["edge_cpu_s"] = result.get("process_cpu_s")
+    out["edge_busy"] = result.get("loop_busy")
     try:
         proc = read_log(run_dir / "vehicle.mcap").topic("/vehicle/process")
         out["vehicle_cpu_s"] = proc[-1]["cpu_s"] if proc else None
@@ -94,6 +97,7 @@ def fleet_row(
     for side in ("edge", "vehicle"):
         cpus = [p[f"{side}_cpu_s"] for p in per if p.get(f"{side}_cpu_s") is not None]
         sides[side] = max(cpus) / (k * wall_s) if cpus and wall_s > 0 else float("nan")
+    busy = [p["edge_busy"] for p in per if p.get("edge_busy") is not None]
 
     def pct(a: np.ndarray, q: float) -> float:
         return float(np.percentile(a, q)) if a.size else float("nan")
@@ -107,6 +111,7 @@ def fleet_row(
         "worst_rms_m": worst_rms, "worst_max_m": worst_max,
         "cpu_s_per_vehicle_s": cpu_s / (k * wall_s) if wall_s > 0 else float("nan"),
         "edge_cpu_s_per_vehicle_s": sides["edge"], "vehicle_cpu_s_per_vehicle_s": sides["vehicle"],
+        "edge_loop_busy": max(busy) if busy else float("nan"),
         "held": completed and misses == 0 and worst_max <= MAX_M and worst_rms <= RMS_M,
         "loadavg_before": load, "wall_s": wall_s,
         "per_vehicle": [
@@ -127,7 +132,8 @@ def _cells(r: dict) -> list[str]:
         f(r["step_max_ms"], ".2f"), f(r["spread"], ".2f"), f(r["L_total_p99_ms"], ".2f"),
         f(r["worst_rms_m"], ".3f"), f(r["worst_max_m"], ".3f"),
         f(r["cpu_s_per_vehicle_s"], ".3f"), f(r["edge_cpu_s_per_vehicle_s"], ".3f"),
-        f(r["vehicle_cpu_s_per_vehicle_s"], ".3f"), "yes" if r["held"] else "NO",
+        f(r["vehicle_cpu_s_per_vehicle_s"], ".3f"), f(r.get("edge_loop_busy"), ".0%"),
+        "yes" if r["held"] else "NO",
         f(r["loadavg_before"], ".2f"),
     ]  # fmt: skip
 

@@ -95,6 +95,7 @@ class FleetEdge:
         # `handle` (and `start`), so the loop need not ask all K schedulers on every turn.
         wake_ns: dict[EdgeNode, int] = {}
         taking_off = True
+        t_first_ns: int | None = None  # when the first vehicle was stepped
         while (active or taking_off) and not self._stop.is_set():
             while taking_off:  # the vehicles that took off since: stepped from now on
                 try:
@@ -113,6 +114,8 @@ class FleetEdge:
                 active.append(n)
             if not active:
                 continue
+            if t_first_ns is None:
+                t_first_ns = self.clock()
             now = self.clock()
             # Idle time writes the logs on this thread, a message at a time between looks at
             # the sockets: a writer thread holding the interpreter when a state comes in
@@ -149,6 +152,10 @@ class FleetEdge:
                     n.conclude(False)
             if not due and preparations:
                 preparations.pop(next(iter(preparations)))()
+        if t_first_ns is not None and self.clock() > t_first_ns:
+            busy_share = 1.0 - waiter.blocked_ns / (self.clock() - t_first_ns)
+            for n in self.nodes:
+                n.result.loop_busy = round(min(1.0, max(0.0, busy_share)), 4)
         for n in active:  # stopped
             n.conclude(False)
         for t in landings:
@@ -179,6 +186,7 @@ class _Waiter:
     def __init__(self, nodes: Sequence[EdgeNode]) -> None:
         self._selector = selectors.DefaultSelector()
         self._delaying: list[EdgeNode] = []  # links that hold datagrams back (fault injection)
+        self.blocked_ns = 0  # time spent asleep in the select, waiting for input
         for n in nodes:
             if getattr(n.ep.link, "sock", None) is None:
                 raise ValueError("a fleet's edge needs UDP links to its vehicles")
@@ -199,7 +207,12 @@ class _Waiter:
         held = [(n, r) for n in self._delaying if (r := n.ep.link.next_release_ns()) is not None]
         if held:
             timeout_s = min(timeout_s, max(0, min(r for _, r in held) - clock()) / 1e9)
-        ready = self._selector.select(timeout_s)
+        if timeout_s > 0:
+            t0 = clock()
+            ready = self._selector.select(timeout_s)
+            self.blocked_ns += clock() - t0
+        else:
+            ready = self._selector.select(0)
         readers = {key.data for key, _ in ready}
         readers.update(n for n, _ in held)
         for n in readers:

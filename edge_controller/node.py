@@ -54,6 +54,9 @@ class EdgeResult:
     fallback_steps: int = 0  # state schedule: steps on a fallback tick (no state in time)
     # One edge flying K vehicles: commands sent more than a period after their state arrived.
     deadline_misses: int = 0
+    # ... and the share of its loop's time, from the first vehicle stepped to the last, not spent
+    # waiting for input (1.0: the loop never waits, the edge is at its capacity).
+    loop_busy: float | None = None
     schedule: str = "tick"  # what stepped: "state" (lockstep too: one step per state) | "tick"
     t0_vehicle_s: float | None = None
     mission_cut_s: float | None = None

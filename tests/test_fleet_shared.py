@@ -115,3 +115,7 @@ def test_a_fleet_of_five_flies_from_one_edge_and_one_vehicle_process(tmp_path, s
         sysid = json.loads(vehicle.metadata["vehicle_config"]["json"])["system_id"]
         assert sysid == s["vehicle"]
         assert len(vehicle.topic("/vehicle/command")) > 100
+    # The shared loop sleeps while no vehicle is due: five vehicles are far from its capacity
+    # (a loop that polled without waiting would be busy all the time).
+    busy = read_log(out / "vehicle_1" / "edge.mcap").topic("/edge/result")[-1]["loop_busy"]
+    assert 0.0 < busy < 0.9, busy
