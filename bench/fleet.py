@@ -11,7 +11,9 @@ baseline). Each configuration RATE:N is swept on its own, stopping at its first 
 A K *holds* when every vehicle completed its mission within the core tracking bounds (max
 0.25 m, RMS 0.10 m) and no command missed its deadline: sent more than one control period after
 its state arrived (`/edge/command` t_send - t_state_rx), or fallen back because its solve ran
-past the period (`solve_ms.misses`). Per K the table shows those misses, the step latency
+past the period (`solve_ms.misses`). A fallback step, which stands in for a state that did not
+come in time, has no state to be late against: it is counted apart (`fallbacks`, the vehicle's
+or the link's lateness). Per K the table shows those misses, the step latency
 (state in -> command out at the edge) pooled over the fleet and the spread of the vehicles' own
 medians (worst over best: no vehicle is always served last), L_total's p99 pooled, the worst
 vehicle's tracking, and the CPU seconds the fleet's processes used per vehicle-second of wall
@@ -41,8 +43,8 @@ from edgempc.run_settings import resolve
 from runlog.reader import read_log
 
 MAX_M, RMS_M = 0.25, 0.10  # the core tracking bounds
-HEADER = ("rate", "N", "K", "completed", "misses", "step p50 ms", "p99", "max", "spread",
-          "L_total p99", "worst rms m", "worst max m", "cpu s/veh-s", "edge", "vehicle",
+HEADER = ("rate", "N", "K", "completed", "misses", "fallbacks", "step p50 ms", "p99", "max",
+          "spread", "L_total p99", "worst rms m", "worst max m", "cpu s/veh-s", "edge", "vehicle",
           "edge busy", "holds", "load")  # fmt: skip
 
 
@@ -59,10 +61,13 @@ def vehicle_numbers(run_dir: Path, period_ms: float) -> dict[str, Any]:
         _, series = summarise(run_dir)
     except Exception:  # a vehicle that left no logs: its summary says why
         return out
+    # A fallback step (no state in time) stands in for a state that did not come: its lateness
+    # is the vehicle's or the link's, counted as a fallback, not as a step of ours.
     step = np.array(
         [(c["t_send_ns"] - c["t_state_rx_ns"]) / 1e6 for c in edge.topic("/edge/command")
-         if c.get("t_state_rx_ns") and c.get("t_send_ns")]
+         if c.get("t_state_rx_ns") and c.get("t_send_ns") and not c.get("fallback")]
     )  # fmt: skip
+    out["fallback_steps"] = sum(1 for c in edge.topic("/edge/command") if c.get("fallback"))
     result = (edge.topic("/edge/result") or [{}])[-1]
     out["edge_cpu_s"] = result.get("process_cpu_s")
     out["edge_busy"] = result.get("loop_busy")
@@ -104,7 +109,8 @@ def fleet_row(
 
     return {
         "rate_hz": rate_hz, "horizon": horizon, "k": k, "completed_all": completed,
-        "misses": misses, "step_p50_ms": pct(steps, 50), "step_p99_ms": pct(steps, 99),
+        "misses": misses, "fallback_steps": sum(p.get("fallback_steps", 0) for p in per),
+        "step_p50_ms": pct(steps, 50), "step_p99_ms": pct(steps, 99),
         "step_max_ms": float(steps.max()) if steps.size else float("nan"),
         "spread": max(medians) / min(medians) if medians and min(medians) > 0 else float("nan"),
         "vehicle_step_medians_ms": medians, "L_total_p99_ms": pct(lt, 99),
@@ -128,8 +134,9 @@ def _cells(r: dict) -> list[str]:
 
     return [
         f"{r['rate_hz']:g}", str(r["horizon"]), str(r["k"]), "yes" if r["completed_all"] else "NO",
-        str(r["misses"]), f(r["step_p50_ms"], ".2f"), f(r["step_p99_ms"], ".2f"),
-        f(r["step_max_ms"], ".2f"), f(r["spread"], ".2f"), f(r["L_total_p99_ms"], ".2f"),
+        str(r["misses"]), str(r.get("fallback_steps", "-")), f(r["step_p50_ms"], ".2f"),
+        f(r["step_p99_ms"], ".2f"), f(r["step_max_ms"], ".2f"), f(r["spread"], ".2f"),
+        f(r["L_total_p99_ms"], ".2f"),
         f(r["worst_rms_m"], ".3f"), f(r["worst_max_m"], ".3f"),
         f(r["cpu_s_per_vehicle_s"], ".3f"), f(r["edge_cpu_s_per_vehicle_s"], ".3f"),
         f(r["vehicle_cpu_s_per_vehicle_s"], ".3f"), f(r.get("edge_loop_busy"), ".0%"),

@@ -32,14 +32,20 @@ from edge_controller.node import EdgeNode, EdgeResult
 
 class FleetEdge:
     def __init__(
-        self, nodes: Sequence[EdgeNode], clock: Callable[[], int] = time.monotonic_ns
+        self,
+        nodes: Sequence[EdgeNode],
+        clock: Callable[[], int] = time.monotonic_ns,
+        helper_start: Callable[[], None] = lambda: None,
     ) -> None:
+        """`helper_start` runs first on each take-off and landing thread (its priority:
+        edgempc.priority.as_helper)."""
         if not nodes:
             raise ValueError("a fleet needs at least one vehicle")
         if any(n.lockstep_delays_s is not None for n in nodes):
             raise ValueError("a fleet flies in real time (lockstep pairs one edge, one vehicle)")
         self.nodes = list(nodes)
         self.clock = clock
+        self._helper_start = helper_start
         self._stop = threading.Event()
 
     def stop(self) -> None:
@@ -70,6 +76,7 @@ class FleetEdge:
         lock = threading.Lock()
 
         def take_off(n: EdgeNode) -> None:
+            self._helper_start()
             if n.guarded(n.take_off):
                 ready.put(n)
             with lock:
@@ -96,6 +103,7 @@ class FleetEdge:
         wake_ns: dict[EdgeNode, int] = {}
         taking_off = True
         t_first_ns: int | None = None  # when the first vehicle was stepped
+        joined: set[EdgeNode] = set()  # added since the last turn
         while (active or taking_off) and not self._stop.is_set():
             while taking_off:  # the vehicles that took off since: stepped from now on
                 try:
@@ -112,6 +120,7 @@ class FleetEdge:
                 wake_ns[n] = schedulers[n].wake_ns
                 waiter.add(n)
                 active.append(n)
+                joined.add(n)  # its take-off may have read a state already: asked on this turn
             if not active:
                 continue
             if t_first_ns is None:
@@ -121,8 +130,9 @@ class FleetEdge:
             # the sockets: a writer thread holding the interpreter when a state comes in
             # would keep it for up to a switch interval (5 ms), a quarter of a period.
             busy = bool(preparations) or logs.write_one()
-            timeout_s = 0.0 if busy else max(0, min(wake_ns.values()) - now) / 1e9
-            read = waiter.wait(timeout_s, self.clock)
+            timeout_s = 0.0 if busy or joined else max(0, min(wake_ns.values()) - now) / 1e9
+            read = waiter.wait(timeout_s, self.clock) | joined
+            joined.clear()
             now = self.clock()
             # Due: a vehicle with a new state (only a read brings one) or past its wake time.
             due = [n for n in active if now >= wake_ns[n] or (n in read and schedulers[n].due(now))]
@@ -131,7 +141,9 @@ class FleetEdge:
                 sent_before = n.result.commands_sent
                 done = schedulers[n].handle(self.clock())
                 wake_ns[n] = schedulers[n].wake_ns
-                if n.result.commands_sent > sent_before and n.inbox.pos is not None:
+                # A fallback step stands in for a state that did not come: no state, no deadline.
+                on_state = getattr(schedulers[n], "stepped_on_state", True)
+                if n.result.commands_sent > sent_before and n.inbox.pos is not None and on_state:
                     late_ns = self.clock() - n.inbox.pos.t_rx_ns
                     n.result.deadline_misses += late_ns > period_ns[n]
                 prepare = schedulers[n].preparation()
@@ -145,7 +157,7 @@ class FleetEdge:
                 waiter.drop(n)
                 preparations.pop(n, None)
                 if done:  # landed: settle and disarm on its own thread, while the rest fly
-                    t = threading.Thread(target=n.guarded, args=(lambda n=n: n.conclude(True),))
+                    t = threading.Thread(target=self._land, args=(n,))
                     t.start()
                     landings.append(t)
                 else:
@@ -160,6 +172,10 @@ class FleetEdge:
             n.conclude(False)
         for t in landings:
             t.join()
+
+    def _land(self, node: EdgeNode) -> None:
+        self._helper_start()
+        node.guarded(lambda: node.conclude(True))
 
 
 class _LogTurns:

@@ -98,9 +98,12 @@ class StepRunner:
         t_x0_vehicle_s: float,
         d_down_s: float,
         send_time_vehicle: Callable[[int], float],
+        on_state: bool = True,
     ) -> bool | None:
         """Step on `m` for a command acting at `t_x0_vehicle_s`; `send_time_vehicle(t_send_ns)`
-        maps our send time onto the vehicle clock. True when landed, False to give up."""
+        maps our send time onto the vehicle clock. `on_state` False: a fallback step, standing
+        in for a state that did not come (`m` is the latest one), and so recorded. True when
+        landed, False to give up."""
         t_step_ns = self.clock()
         self.idle_tasks.clear()  # preparation for this step that did not get done: not needed
         self._bus_mission(m)  # a mission from the bus is flown from this step on
@@ -125,6 +128,8 @@ class StepRunner:
         self.telemetry.flush_states()
         t_apply = send_time_vehicle(t_send) + d_down_s
         control.committed(out, t_send, t_apply, seq, self._last_step_ns / 1e6)
+        if not on_state:
+            out.command["fallback"] = True  # (absent otherwise: the records of a state's step)
         self.telemetry.step_records(out.command, out.pose, out.prediction, t_send, m.t_rx_ns)
         self._last_step_ns = self.clock() - t_step_ns
         return None

@@ -113,6 +113,7 @@ class StateScheduler(RealtimeScheduler):
         self.wake_late_ns: collections.deque[int] = collections.deque(maxlen=D1_WINDOW)
         self._expected_by_fallback = False  # expected_rx_ns is a fallback's guess, not a d1's
         self.spin = False  # the last state came inside its spin window: poll for the next
+        self.stepped_on_state = True  # the last step was on its state, not a fallback
 
     def expected_d1_s(self, m: Measurement) -> float:
         """d1 expected of the next state: the median of the recent ones (this one's before)."""
@@ -131,6 +132,11 @@ class StateScheduler(RealtimeScheduler):
         self.fell_back_ms = -1  # the latest stamp a fallback step stood in for
         self.fallback_ns = self.clock() + self.period_ns
         self._to_prepare: tuple[int, Measurement] | None = None
+        # A state the take-off read more than half a period ago is not stepped on: its command
+        # would leave late, and the next state is due within the period.
+        m = self.new_state()
+        if m is not None and self.clock() - m.t_rx_ns > self.period_ns // 2:
+            self.last_stamp = m.time_boot_ms
 
     @property
     def wake_ns(self) -> int:
@@ -205,7 +211,8 @@ class StateScheduler(RealtimeScheduler):
             result.fallback_steps += 1
             d2_s, d_down_s = self.expected_delays_s()
             t_x0 = self.sync.to_vehicle_s(now) + d2_s + d_down_s
-        done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s)
+        self.stepped_on_state = stepped_on_state
+        done = runner.run_step(m, t_x0, d_down_s, self.sync.to_vehicle_s, stepped_on_state)
         if done is not None:
             return done
         if stepped_on_state:  # the fallback deadline set after the step: off the path

@@ -74,6 +74,9 @@ def test_the_fallback_step_keeps_the_commands_coming_through_uplink_loss(tmp_pat
     assert s["completed"], s["reason"]
     assert s["schedule"] == "state"
     assert 0.2 * s["commands"] < s["fallback_steps"] < 0.4 * s["commands"]
+    # Each fallback step's record says so (a fleet's deadlines count only steps on a state).
+    commands = read_log(tmp_path / "run" / "edge.mcap").topic("/edge/command")
+    assert sum(1 for c in commands if c.get("fallback")) == s["fallback_steps"]
     assert not [t for t in s["failsafe"]["transitions"] if t["to"] == "HOLD"]
     interval = s["latency_ms"]["inter_command"]
     assert interval["median"] < 1.25 * 20.0 and interval["p75"] < 1.5 * 20.0, interval
