@@ -32,20 +32,14 @@ from edge_controller.node import EdgeNode, EdgeResult
 
 class FleetEdge:
     def __init__(
-        self,
-        nodes: Sequence[EdgeNode],
-        clock: Callable[[], int] = time.monotonic_ns,
-        helper_start: Callable[[], None] = lambda: None,
+        self, nodes: Sequence[EdgeNode], clock: Callable[[], int] = time.monotonic_ns
     ) -> None:
-        """`helper_start` runs first on each take-off and landing thread (its priority:
-        edgempc.priority.as_helper)."""
         if not nodes:
             raise ValueError("a fleet needs at least one vehicle")
         if any(n.lockstep_delays_s is not None for n in nodes):
             raise ValueError("a fleet flies in real time (lockstep pairs one edge, one vehicle)")
         self.nodes = list(nodes)
         self.clock = clock
-        self._helper_start = helper_start
         self._stop = threading.Event()
 
     def stop(self) -> None:
@@ -76,7 +70,6 @@ class FleetEdge:
         lock = threading.Lock()
 
         def take_off(n: EdgeNode) -> None:
-            self._helper_start()
             if n.guarded(n.take_off):
                 ready.put(n)
             with lock:
@@ -157,7 +150,7 @@ class FleetEdge:
                 waiter.drop(n)
                 preparations.pop(n, None)
                 if done:  # landed: settle and disarm on its own thread, while the rest fly
-                    t = threading.Thread(target=self._land, args=(n,))
+                    t = threading.Thread(target=n.guarded, args=(lambda n=n: n.conclude(True),))
                     t.start()
                     landings.append(t)
                 else:
@@ -172,10 +165,6 @@ class FleetEdge:
             n.conclude(False)
         for t in landings:
             t.join()
-
-    def _land(self, node: EdgeNode) -> None:
-        self._helper_start()
-        node.guarded(lambda: node.conclude(True))
 
 
 class _LogTurns:

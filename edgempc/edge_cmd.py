@@ -295,7 +295,7 @@ def run_edges(
         )
     # Helper threads (log writers, landings) hand the interpreter back within 1 ms, not 5.
     sys.setswitchinterval(0.001)
-    fleet = FleetEdge(nodes, helper_start=edgempc_priority.as_helper)
+    fleet = FleetEdge(nodes)
 
     def _on_signal(signum: int, _frame: object) -> None:
         fleet.stop()

@@ -27,7 +27,6 @@ runnable is run at once.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import struct
 import sys
@@ -65,19 +64,6 @@ def apply(mode: str, who: str, lockstep: bool = False) -> str:
           + ("; CPUs kept out of sleep states" if awake else ""),
           file=sys.stderr, flush=True)  # fmt: skip
     return "realtime"
-
-
-def as_helper() -> None:
-    """The calling thread at normal priority: a helper of a real-time loop (a vehicle's
-    take-off or landing beside a fleet's loop). A thread inherits its creator's real-time
-    policy, and the loop does not preempt one of its own priority: nine take-offs ending
-    together held a fleet's first steps a period late."""
-    setter = getattr(os, "sched_setscheduler", None)
-    if setter is None:
-        return
-    with contextlib.suppress(OSError):
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            setter(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def hold_cpus_awake(path: str = CPU_LATENCY_QOS) -> bool:

@@ -81,20 +81,3 @@ def test_fly_passes_the_priority_to_its_children_and_they_parse_it(tmp_path):
     assert build_parser().parse_args(argv[3:]).priority == "normal"
     argv = settings_child("vehicle", tmp_path / "s.json", "udpout:127.0.0.1:1", tmp_path)
     assert "--priority" not in argv and build_parser().parse_args(argv[3:]).priority == "realtime"
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no POSIX scheduling here")
-def test_a_helper_thread_of_a_real_time_loop_runs_at_normal_priority():
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority.FIFO_PRIORITY))
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except PermissionError:
-        pytest.skip("this user may not use real-time scheduling")
-
-    def helper_of_a_loop():
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority.FIFO_PRIORITY))
-        assert os.sched_getscheduler(0) == os.SCHED_FIFO  # as a thread the loop starts is
-        priority.as_helper()
-
-    _, policy = _in_a_thread(helper_of_a_loop)
-    assert policy == os.SCHED_OTHER
