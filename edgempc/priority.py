@@ -19,9 +19,9 @@ A real-time loop also keeps the host's CPUs out of their sleep states while it r
 (`hold_cpus_awake`: the PM QoS request that rt-tests' cyclictest makes, a wake-up latency of
 0 us). A CPU that idles between states sleeps; on a virtual machine the virtual CPU halts and
 its host runs something else there, and the work on the next state starts with cold caches:
-in a fleet's edge every step cost a good part more (`python -m bench.fleet`, cpu columns).
-The CPUs poll instead while they idle, which costs power, not time: a task that becomes
-runnable is run at once.
+every step then costs a good part more (`python -m bench.latency`, d2; `python -m
+bench.fleet`, edge busy). The CPUs poll instead while they idle, which costs power, not time:
+a task that becomes runnable is run at once.
 """
 
 from __future__ import annotations
