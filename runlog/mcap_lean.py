@@ -19,7 +19,7 @@ import struct
 from mcap._chunk_builder import ChunkBuilder
 from mcap.opcode import Opcode
 from mcap.records import MessageIndex
-from mcap.writer import Writer
+from mcap.writer import CompressionType, Writer
 
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log, publish
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8  # the record's length before its data
@@ -59,10 +59,10 @@ class _LeanChunk(ChunkBuilder):
 
 
 class LeanWriter(Writer):
-    """mcap's Writer (chunked) whose `add_message` takes the lean path."""
+    """mcap's Writer, chunked, whose `add_message` takes the lean path."""
 
-    def __init__(self, output, **kwargs) -> None:
-        super().__init__(output, **kwargs)
+    def __init__(self, output, chunk_size: int, compression: CompressionType) -> None:
+        super().__init__(output, chunk_size=chunk_size, compression=compression)
         self._chunk = _LeanChunk()
         self._Writer__chunk_builder = self._chunk  # what the writer finalises and indexes
         self._stats = self._Writer__statistics
