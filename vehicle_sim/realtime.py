@@ -60,8 +60,11 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
 STATE_SPIN_NS = 1_000_000
 STATE_GUARD_NS = 1_000_000
 # A fleet's process has a state tick every period / K: a millisecond's spin and guard before
-# each would, from K = 24 at 50 Hz, spin the whole time and never let the logs be written.
-FLEET_STATE_SPIN_NS = 150_000
+# each would, from K = 24 at 50 Hz, spin the whole time and never let the logs be written. It
+# does not spin at all: even a short spin before each of 20 vehicles' ticks left its states
+# tens of milliseconds late and the edge's loop busier (`python -m bench.fleet`), where a timer
+# wake-up, its CPU held awake (edgempc/priority.py), comes on time.
+FLEET_STATE_SPIN_NS = 0
 FLEET_STATE_GUARD_NS = 200_000
 
 
