@@ -66,6 +66,11 @@ def apply(mode: str, who: str, lockstep: bool = False) -> str:
     return "realtime"
 
 
+def cpus_awake() -> bool:
+    """Whether this process holds the CPUs out of their sleep states (`hold_cpus_awake`)."""
+    return bool(_held)
+
+
 def hold_cpus_awake(path: str = CPU_LATENCY_QOS) -> bool:
     """Ask for a CPU wake-up latency of 0 us until this process exits (the kernel drops the
     request with the file). True if held; False, quietly, where there is no such file or we

@@ -140,6 +140,8 @@ def run_vehicle(
     else:
         server = VehicleServer(cfg, fs_cfg, ep, run_log)
     edgempc_priority.apply(priority, "vehicle", settings.lockstep.enabled)
+    if isinstance(server, VehicleServer):
+        server.spin_before_states = not edgempc_priority.cpus_awake()
     freeze_heap()
     serve(server, max_sim_s=max_sim_s)
     ep.close()

@@ -52,7 +52,9 @@ def test_realtime_holds_a_zero_wake_up_latency_request_while_the_process_lives(
     request = tmp_path / "cpu_dma_latency"
     request.write_bytes(b"")
     monkeypatch.setattr(priority, "_held", [])
+    assert priority.cpus_awake() is False
     assert priority.hold_cpus_awake(str(request)) is True
+    assert priority.cpus_awake() is True  # the vehicle then wakes by its timer, not spinning
     assert request.read_bytes() == struct.pack("i", 0)  # 0 us, as cyclictest asks
     fd = priority._held[0]
     os.fstat(fd)  # still open: the kernel drops the request when it closes

@@ -59,6 +59,9 @@ def link_counts(ep: MavEndpoint) -> dict[str, Any]:
 # a timer wake-up's lateness has a long tail, and a shorter spin left it in d1's p99.
 STATE_SPIN_NS = 1_000_000
 STATE_GUARD_NS = 1_000_000
+# Not where the CPUs are held out of their sleep states (`VehicleServer.spin_before_states`
+# False, edgempc/priority.py): a timer wake-up then comes on time, and the spin only slowed the
+# edge's work on the state on its own CPU (`python -m bench.latency`, d2).
 # A fleet's process has a state tick every period / K: a millisecond's spin and guard before
 # each would, from K = 24 at 50 Hz, spin the whole time and never let the logs be written. It
 # does not spin at all: even a short spin before each of 20 vehicles' ticks left its states
@@ -83,6 +86,7 @@ class VehicleServer(Runner):
         signing = endpoint.codec.signing is not None
         self.core = VehicleCore(cfg, fs_cfg, signing=signing, log_sink=self.log)
         self.boot_ns = time.monotonic_ns()  # CLOCK_MONOTONIC at vehicle time 0
+        self.spin_before_states = True  # poll the last STATE_SPIN_NS before a state tick
         self._hb_period_ns = 1_000_000_000
         self._next_hb_ns = 0
 
@@ -300,6 +304,8 @@ def run_paced(
     state_next = fleet.state_next()
     alone = len(active) == 1
     spin_ns = STATE_SPIN_NS if alone else FLEET_STATE_SPIN_NS
+    if not all(s.spin_before_states for s in active):
+        spin_ns = 0
     guard_ns = STATE_GUARD_NS if alone else FLEET_STATE_GUARD_NS
     while active:
         now = time.monotonic_ns()
