@@ -61,7 +61,7 @@ STATE_SPIN_NS = 1_000_000
 STATE_GUARD_NS = 1_000_000
 # Not where the CPUs are held out of their sleep states (`VehicleServer.spin_before_states`
 # False, edgempc/priority.py): a timer wake-up then comes on time, and the spin only slowed the
-# edge's work on the state on its own CPU (`python -m bench.latency`, d2).
+# edge's work on the state, on the other CPU (`python -m bench.latency`, d2).
 # A fleet's process has a state tick every period / K: a millisecond's spin and guard before
 # each would, from K = 24 at 50 Hz, spin the whole time and never let the logs be written. It
 # does not spin at all: even a short spin before each of 20 vehicles' ticks left its states
