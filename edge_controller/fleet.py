@@ -135,7 +135,7 @@ class FleetEdge:
                 done = schedulers[n].handle(self.clock())
                 wake_ns[n] = schedulers[n].wake_ns
                 # A fallback step stands in for a state that did not come: no state, no deadline.
-                on_state = getattr(schedulers[n], "stepped_on_state", True)
+                on_state = schedulers[n].stepped_on_state
                 if n.result.commands_sent > sent_before and n.inbox.pos is not None and on_state:
                     late_ns = self.clock() - n.inbox.pos.t_rx_ns
                     n.result.deadline_misses += late_ns > period_ns[n]

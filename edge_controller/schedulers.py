@@ -228,6 +228,9 @@ class RealtimeScheduler:
         self.period_ns = int(round(1e9 / self.cfg.rate_hz))
         self._out_of_offboard_ns = 0  # since when the vehicle's heartbeat shows another mode
         self._quiet_said = False  # "no telemetry" said, and not yet "back"
+        # The last step was on a state, not a fallback standing in for one (a tick steps on
+        # the latest state; the state schedule sets it per step).
+        self.stepped_on_state = True
 
     def expected_delays_s(self) -> tuple[float, float]:
         """(d2, d_down) the next command should expect: recent solve times, half the round trip."""

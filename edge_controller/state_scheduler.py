@@ -113,7 +113,6 @@ class StateScheduler(RealtimeScheduler):
         self.wake_late_ns: collections.deque[int] = collections.deque(maxlen=D1_WINDOW)
         self._expected_by_fallback = False  # expected_rx_ns is a fallback's guess, not a d1's
         self.spin = False  # the last state came inside its spin window: poll for the next
-        self.stepped_on_state = True  # the last step was on its state, not a fallback
 
     def expected_d1_s(self, m: Measurement) -> float:
         """d1 expected of the next state: the median of the recent ones (this one's before)."""

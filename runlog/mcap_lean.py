@@ -4,7 +4,7 @@ per-message record objects.
 `mcap.writer.Writer.add_message` builds a Message record, and the chunk builder writes it
 field by field and patches its length afterwards; at the chunk's end each message's index
 entry is written the same way. That is a dozen Python calls a message, a large part of what
-logging costs a process that logs K vehicles (`python -m bench.micro`, rows log message).
+logging costs a process that logs K vehicles (`python -m bench.micro`, row log message).
 Here a message is one struct and one buffer write, and a chunk's index one struct per
 channel. The summary, chunks and compression stay the mcap writer's.
 
