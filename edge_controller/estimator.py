@@ -3,8 +3,8 @@
 The paper (Section III) notes that the edge MPC acts on x(k - d1), a state already d1 old when
 it arrives, and that its command only takes effect at k + d2 + d_down. This module closes that
 gap: it fuses the delayed, time-stamped full-state measurements with an extended Kalman filter
-(filterpy's ``ExtendedKalmanFilter`` equations, written out in ``edge_controller.kalman``,
-equal to filterpy's bit for bit) whose prediction is the paper's model integrated with RK4
+(filterpy's ``ExtendedKalmanFilter`` equations, compiled in ``edge_controller.kalman``,
+equal to filterpy's within rounding) whose prediction is the paper's model integrated with RK4
 through the commands the edge has already sent, and ``predict(t)`` then integrates the newest
 posterior forward to the vehicle time ``t`` at which the next command is expected to apply.
 
@@ -86,6 +86,7 @@ class DelayedStateEstimator:
             self._hx = _measured
         self.nx = self._prop.nx
         self._eye_nx = np.eye(self.nx)
+        self._update = kalman.FullStateUpdate(self.nx, self._r)
         self.reset()
 
     # ---------------------------------------------------------------- public API
@@ -255,7 +256,7 @@ class DelayedStateEstimator:
         if self._gain_memo is not None and self._gain_memo[0] == key:
             return self._gain_memo[1]
         x_prior, phi, qd = self._propagate(x0, t0, t1, with_cov=True)
-        gain, p_post = kalman.full_state_gain(kalman.predict_cov(p0, phi, qd), self._r)
+        gain, p_post = self._update(p0, phi, qd)
         out = (x_prior, gain, p_post)
         self._gain_memo = (key, out)
         return out

@@ -1,4 +1,4 @@
-"""The estimator's written-out EKF covariance steps against filterpy's own filter."""
+"""The estimator's compiled EKF covariance steps against filterpy's own filter."""
 
 from __future__ import annotations
 
@@ -10,14 +10,15 @@ from edge_controller import kalman
 
 
 @pytest.mark.parametrize("nx", [8, 11])
-def test_the_gain_and_posterior_are_filterpys_bit_for_bit(nx):
+def test_the_gain_and_posterior_are_filterpys(nx):
     rng = np.random.default_rng(nx)
+    r = np.diag(rng.uniform(1e-4, 1e-2, 8))
+    update = kalman.FullStateUpdate(nx, r)
     for _ in range(20):
         a = rng.normal(size=(nx, nx))
         p0 = a @ a.T * 1e-3 + np.eye(nx) * 1e-4
         f = np.eye(nx) + 0.02 * rng.normal(size=(nx, nx))
         q = np.diag(rng.uniform(1e-6, 1e-3, nx))
-        r = np.diag(rng.uniform(1e-4, 1e-2, 8))
         x_prior, z = rng.normal(size=nx), rng.normal(size=8)
         h = np.hstack([np.eye(8), np.zeros((8, nx - 8))])
 
@@ -27,9 +28,20 @@ def test_the_gain_and_posterior_are_filterpys_bit_for_bit(nx):
         ekf.predict()
         ekf.update(z, lambda _x, h=h: h, lambda x: x[:8])
 
-        p_prior = kalman.predict_cov(p0, f, q)
-        gain, p_post = kalman.full_state_gain(p_prior, r)
-        assert np.array_equal(p_prior, ekf.P_prior)
-        assert np.array_equal(gain, ekf.K)
-        assert np.array_equal(p_post, ekf.P)
-        assert np.array_equal(x_prior + np.dot(gain, z - x_prior[:8]), ekf.x)
+        gain, p_post = update(p0, f, q)
+        # Rounding apart: filterpy inverts S, the compiled update solves with it.
+        for ours, theirs in ((gain, ekf.K), (p_post, ekf.P)):
+            np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-13 * np.abs(theirs).max())
+        x_post = x_prior + np.dot(gain, z - x_prior[:8])
+        np.testing.assert_allclose(x_post, ekf.x, rtol=0, atol=1e-12)
+
+
+def test_an_update_leaves_its_inputs_and_earlier_results_alone():
+    r = np.diag([1e-3] * 8)
+    update = kalman.FullStateUpdate(8, r)
+    p0, f, q = np.eye(8) * 1e-2, np.eye(8), np.eye(8) * 1e-4
+    first = update(p0, f, q)
+    kept = [a.copy() for a in first]
+    update(p0 * 2, f, q)
+    assert all(np.array_equal(a, b) for a, b in zip(first, kept, strict=True))
+    assert np.array_equal(p0, np.eye(8) * 1e-2)
