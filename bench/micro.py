@@ -10,11 +10,16 @@
   period      the truth model over a 20 Hz period (20 steps): CasADi through a FunctionBuffer
               vs a plain CasADi call vs dynamics.step in Python
   chunk       an MCAP add_message that closes a chunk (truth-log messages): 64 vs 256 kB
+  chunk close the same 64 kB chunk's close: runlog.mcap_lean's (one zstd context for the file)
+              vs the mcap writer's (zstandard.compress, a context per chunk); the same bytes
   log message an MCAP add_message (truth-log messages, 64 kB chunks, their closes included):
               runlog.mcap_lean's path vs the mcap writer's (the same file, byte for byte)
   propagate   the estimator's prediction over a 50 ms interval (10 RK4 steps) with its
               covariance: `Propagator.advance` through its buffers vs plain calls of the same
               compiled blocks (both compiled to C, edge_controller/compiled.py)
+  ekf update  the estimator's covariance update of one measurement (prior, gain, Joseph
+              posterior; 8 states): edge_controller.kalman's compiled function vs the same
+              equations written out in numpy (what it replaced)
   mpc qp      the RTI's QP at N = 20 with its bounds and step (what `Mpc.step` solves once
               prepared): through FunctionBuffers bound to numpy arrays vs `Function.__call__`
               with numpy bounds (numpy -> DM -> dict -> numpy on every call)
@@ -54,11 +59,13 @@ from collections.abc import Callable
 
 import numpy as np
 import orjson
+import scipy.linalg
 from mcap.writer import CompressionType, Writer
 from pymavlink.generator import mavcrc
 
 from bench.step_cost import StepLoop
 from edge_controller.compiled import CACHE_ENV, compiled
+from edge_controller.kalman import FullStateUpdate
 from edge_controller.missions import Mission, load_mission
 from edge_controller.model import ModelParams
 from edge_controller.mpc_problem import MpcSettings
@@ -161,6 +168,30 @@ def propagate_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
 
     assert np.allclose(buffered(), plain(), rtol=0.0, atol=1e-12)
     return _paired_times_us(buffered, plain, n // 2)
+
+
+def _numpy_update(p0, phi, qd, r):
+    """The update as numpy calls (filterpy's equations, as the estimator had them)."""
+    p = np.dot(phi, p0).dot(phi.T) + qd
+    nx, nz = p.shape[0], r.shape[0]
+    pht = np.ascontiguousarray(p[:, :nz])
+    k = pht.dot(scipy.linalg.inv(pht[:nz] + r, check_finite=False))
+    i_kh = np.eye(nx)
+    i_kh[:, :nz] -= k
+    return k, np.dot(i_kh, p).dot(i_kh.T) + np.dot(k, r).dot(k.T)
+
+
+def ekf_update_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(compiled, numpy) times of one measurement's covariance update."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(8, 8))
+    p0 = a @ a.T * 1e-3 + np.eye(8) * 1e-4
+    phi, qd = np.eye(8) + 0.02 * rng.normal(size=(8, 8)), np.diag(rng.uniform(1e-6, 1e-3, 8))
+    r = np.diag(rng.uniform(1e-4, 1e-2, 8))
+    update = FullStateUpdate(8, r)
+    for ours, theirs in zip(update(p0, phi, qd), _numpy_update(p0, phi, qd, r), strict=True):
+        assert np.allclose(ours, theirs, rtol=0.0, atol=1e-12)
+    return _paired_times_us(lambda: update(p0, phi, qd), lambda: _numpy_update(p0, phi, qd, r), n)
 
 
 def qp_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -396,9 +427,9 @@ def main(argv: list[str] | None = None) -> int:
          "omega_frd_radps": [0.0, 0.0, 0.0], "thrust_cmd_norm": 0.5, "landed": False}
     )  # fmt: skip
 
-    def chunk_close_us(chunk: int) -> np.ndarray:
+    def chunk_close_us(chunk: int, cls=Writer) -> np.ndarray:
         """The slowest add_message calls, one per chunk closed (truth-log-sized messages)."""
-        w = Writer(io.BytesIO(), chunk_size=chunk, compression=CompressionType.ZSTD)
+        w = cls(io.BytesIO(), chunk_size=chunk, compression=CompressionType.ZSTD)
         w.start()
         ch = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b"{}"))
         t = _times_us(lambda: w.add_message(ch, 0, truth, 0, 0), 40_000)
@@ -406,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
         return np.sort(t)[-closes:]
 
     rows.append(("chunk", "64 kB", chunk_close_us(64 * 1024), "256 kB", chunk_close_us(256 * 1024)))
+    lean_close, mcap_close = chunk_close_us(64 * 1024, LeanWriter), chunk_close_us(64 * 1024)
+    rows.append(("chunk close", "lean", lean_close, "mcap", mcap_close))
 
     def message_us(cls) -> np.ndarray:
         """add_message of truth-log messages into 64 kB chunks (their closes included)."""
@@ -417,6 +450,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("log message", "lean", message_us(LeanWriter), "mcap", message_us(Writer)))
     prop_buffered, prop_plain = propagate_rows(n)
     rows.append(("propagate", "buffer", prop_buffered, "call", prop_plain))
+    upd_compiled, upd_numpy = ekf_update_rows(n)
+    rows.append(("ekf update", "compiled", upd_compiled, "numpy", upd_numpy))
     qp_buffered, qp_plain = qp_rows(n)
     rows.append(("mpc qp", "buffer", qp_buffered, "call", qp_plain))
     rows.extend(feedback_rows(n // 4))

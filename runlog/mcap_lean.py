@@ -6,7 +6,9 @@ field by field and patches its length afterwards; at the chunk's end each messag
 entry is written the same way. That is a dozen Python calls a message, a large part of what
 logging costs a process that logs K vehicles (`python -m bench.micro`, row log message).
 Here a message is one struct and one buffer write, and a chunk's index one struct per
-channel. The summary, chunks and compression stay the mcap writer's.
+channel. A chunk is compressed by one zstd context kept for the file, where mcap's calls
+`zstandard.compress`, which sets one up per chunk (bench.micro row chunk close). The records,
+the summary and the compressed bytes stay the mcap writer's.
 
 Tied to mcap 1.6's private fields (pyproject pins it); `tests/test_mcap_lean.py` checks the
 file is the one mcap's own writer makes.
@@ -15,11 +17,13 @@ file is the one mcap's own writer makes.
 from __future__ import annotations
 
 import struct
+import zlib
 
+import zstandard
 from mcap._chunk_builder import ChunkBuilder
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.writer import CompressionType, Writer
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
 
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log, publish
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8  # the record's length before its data
@@ -67,6 +71,7 @@ class LeanWriter(Writer):
         self._Writer__chunk_builder = self._chunk  # what the writer finalises and indexes
         self._stats = self._Writer__statistics
         self._max_chunk = self._Writer__chunk_size
+        self._zstd: zstandard.ZstdCompressor | None = None
 
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
@@ -80,3 +85,53 @@ class LeanWriter(Writer):
         st.message_count += 1
         if self._chunk.add(channel_id, log_time, data, publish_time, sequence) > self._max_chunk:
             self._Writer__finalize_chunk()
+
+    def _finalize_chunk(self) -> None:
+        """mcap 1.6's `Writer.__finalize_chunk`, its zstd context kept (the same bytes)."""
+        builder = self._chunk
+        if builder.num_messages == 0:
+            return
+        self._stats.chunk_count += 1
+        chunk_data = builder.end()
+        compression, compressed = "", chunk_data
+        if self._Writer__compression == CompressionType.ZSTD:
+            if self._zstd is None:
+                self._zstd = zstandard.ZstdCompressor()  # level 3, as zstandard.compress
+            compression, compressed = "zstd", self._zstd.compress(chunk_data)
+        elif self._Writer__compression != CompressionType.NONE:
+            return super()._Writer__finalize_chunk()  # (lz4: mcap's own)
+        chunk = Chunk(
+            compression=compression,
+            data=compressed,
+            message_start_time=builder.message_start_time,
+            message_end_time=builder.message_end_time,
+            uncompressed_crc=zlib.crc32(chunk_data) if self._Writer__enable_crcs else 0,
+            uncompressed_size=len(chunk_data),
+        )
+        records, flush = self._Writer__record_builder, self._Writer__flush
+        flush()
+        start = self._Writer__stream.tell()
+        chunk.write(records)
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=records.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=len(compressed),
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        flush()
+        index_start = self._Writer__stream.tell()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            for channel_id, entries in builder.message_indices.items():
+                index.message_index_offsets[channel_id] = index_start + records.count
+                entries.write(records)
+        index.message_index_length = records.count
+        flush()
+        self._Writer__chunk_indices.append(index)
+        builder.reset()
+
+    _Writer__finalize_chunk = _finalize_chunk  # what the writer's own calls reach
