@@ -29,6 +29,10 @@ from collections.abc import Callable, Sequence
 
 from edge_controller.node import EdgeNode, EdgeResult
 
+# How long the loop writes logs before it looks at the sockets again: a state that comes
+# meanwhile waits at most this (and a message), and each look costs a turn of the loop.
+LOG_TURN_S = 0.0002
+
 
 class FleetEdge:
     def __init__(
@@ -119,10 +123,10 @@ class FleetEdge:
             if t_first_ns is None:
                 t_first_ns = self.clock()
             now = self.clock()
-            # Idle time writes the logs on this thread, a message at a time between looks at
+            # Idle time writes the logs on this thread, LOG_TURN_S at a time between looks at
             # the sockets: a writer thread holding the interpreter when a state comes in
             # would keep it for up to a switch interval (5 ms), a quarter of a period.
-            busy = bool(preparations) or logs.write_one()
+            busy = bool(preparations) or logs.write(LOG_TURN_S)
             timeout_s = 0.0 if busy or joined else max(0, min(wake_ns.values()) - now) / 1e9
             read = waiter.wait(timeout_s, self.clock) | joined
             joined.clear()
@@ -168,20 +172,24 @@ class FleetEdge:
 
 
 class _LogTurns:
-    """The vehicles' logs written a message at a time, in turn (McapLog.write_some)."""
+    """The vehicles' logs written on the loop's thread, in turn (McapLog.write_some)."""
 
     def __init__(self, nodes: Sequence[EdgeNode]) -> None:
         self._logs = list({id(n.log): n.log for n in nodes}.values())
         self._next = 0
 
-    def write_one(self) -> bool:
-        """One message (or a due flush) of the next log that has one; False if none has."""
+    def write(self, budget_s: float) -> bool:
+        """Queued messages (and due flushes), the next log's first, for about `budget_s`
+        (one message at least); False if no log had any."""
+        until_s = time.monotonic() + budget_s
+        wrote = False
         for _ in range(len(self._logs)):
             log = self._logs[self._next]
             self._next = (self._next + 1) % len(self._logs)
-            if log.write_some():
-                return True
-        return False
+            wrote = log.write_some(until_s) or wrote
+            if wrote and time.monotonic() >= until_s:
+                break
+        return wrote
 
 
 class _Waiter:

@@ -161,24 +161,28 @@ class McapLog:
         else:
             self._idle.clear()
 
-    def write_some(self) -> bool:
-        """Write one queued message now, on the caller's thread: for an owner with time to
-        spare that should not hand the interpreter to the writer thread (a spinning wait).
-        True if it wrote one."""
+    def write_some(self, until_s: float = 0.0) -> bool:
+        """Write queued messages now, on the caller's thread: for an owner with time to spare
+        that should not hand the interpreter to the writer thread (a spinning wait). One, and
+        more until the queue is empty or time.monotonic() reaches `until_s`. True if it wrote
+        any (or flushed)."""
         if self._closed or self.error is not None:  # the thread owns the file until finished
             return False
         if not self._queue and time.monotonic() < self._next_flush:
             return False  # nothing to do: asked of K logs on every turn of a fleet's loop
+        wrote = False
         with self._lock:
-            if self.error is not None:
-                return False
-            if time.monotonic() >= self._next_flush:
-                self._flush()  # here too: a spinning owner may never let the thread run
-                return True
-            if not self._queue or self._queue[0] is _STOP:
-                return False
-            self._write(self._queue.popleft())
-        return True
+            while self.error is None:
+                if time.monotonic() >= self._next_flush:
+                    self._flush()  # here too: a spinning owner may never let the thread run
+                elif not self._queue or self._queue[0] is _STOP:
+                    break
+                else:
+                    self._write(self._queue.popleft())
+                wrote = True
+                if time.monotonic() >= until_s:
+                    break
+        return wrote
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._queue.append(("__metadata__", {k: str(v) for k, v in data.items()}, 0, 0, name))
@@ -367,7 +371,7 @@ class NullLog:
     def set_idle(self, idle: bool) -> None:
         pass
 
-    def write_some(self) -> bool:
+    def write_some(self, until_s: float = 0.0) -> bool:
         return False
 
     def log(self, topic: str, payload: dict[str, Any], publish_time_ns: int, schema=None) -> None:
