@@ -69,6 +69,9 @@ STATE_GUARD_NS = 1_000_000
 # wake-up, its CPU held awake (edgempc/priority.py), comes on time.
 FLEET_STATE_SPIN_NS = 0
 FLEET_STATE_GUARD_NS = 200_000
+# A fleet's process writes its logs for up to this long between looks at its sockets, not a
+# message at a time (each look is a system call), s.
+LOG_TURN_S = 0.0002
 
 
 class VehicleServer(Runner):
@@ -232,11 +235,11 @@ class _Waiter:
         if not idle:
             ready = self._selector.select(timeout_s)
             return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
-        # Time to spare writes the logs on this thread, a message at a time between looks at
+        # Time to spare writes the logs on this thread, LOG_TURN_S at a time between looks at
         # the sockets (a writer thread holding the interpreter when a tick is due would keep
         # it for up to a switch interval, several ticks).
         end = time.monotonic() + timeout_s - 0.0003
-        while time.monotonic() < end and self._write_one():
+        while (now := time.monotonic()) < end and self._write(min(end, now + LOG_TURN_S)):
             if self._selector.select(0):
                 timeout_s = 0.0  # something came: read it now
                 break
@@ -245,14 +248,17 @@ class _Waiter:
         ready = self._selector.select(timeout_s)
         return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
 
-    def _write_one(self) -> bool:
-        logs = self._logs
+    def _write(self, until_s: float) -> bool:
+        """Queued log messages, the next log's first, until time.monotonic() reaches
+        `until_s` (one at least); False if no log had any."""
+        logs, wrote = self._logs, False
         for _ in range(len(logs)):
             log = logs[self._next_log]
             self._next_log = (self._next_log + 1) % len(logs)
-            if log.write_some():
-                return True
-        return False
+            wrote = log.write_some(until_s) or wrote
+            if wrote and time.monotonic() >= until_s:
+                break
+        return wrote
 
 
 def wait_for_tick(
