@@ -179,6 +179,11 @@ class Mpc:
         self._solver.prepare(_checked("u_prev", u_prev, (NU,)), x_ref, x_guess, u_guess, *p)
         return True
 
+    def warm(self, x0: np.ndarray, u_prev: np.ndarray) -> None:
+        """The prepared feedback law at x0, its answer dropped (`ControlStep.warm`)."""
+        if isinstance(self._solver, RtiHpipm):
+            self._solver.warm(x0, u_prev)
+
     def _guess(self, x0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         n = self.settings.horizon
         if self._plan is None:

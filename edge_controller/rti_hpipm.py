@@ -181,6 +181,12 @@ class RtiHpipm:
             raise RuntimeError(f"rti_riccati_fwd failed (return code {self._fwd_buf.ret()})")
         return self._law_dw
 
+    def warm(self, x0: np.ndarray, u_prev: np.ndarray) -> None:
+        """The prepared law's step from x0 and its box check, into scratch arrays that a solve
+        writes before it reads: nothing of the preparation or the next solve changes."""
+        if self._prepared is not None and self.riccati:
+            self._within_boxes(self._law_step(self._w, x0, u_prev))
+
     def _take_prepared(self, x_guess, u_guess, u_prev, x_ref, p=None) -> bool:
         """True if the bound arrays hold the QP (and the law) prepared for exactly these
         arguments (the guess: the same arrays)."""

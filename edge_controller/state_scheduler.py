@@ -247,6 +247,7 @@ class StateScheduler(RealtimeScheduler):
         is here, or None at `wake_ns`. Asleep in the socket, but polling it around the
         expected arrival."""
         inbox, clock = self.runner.inbox, self.clock
+        warmed = False
         while not self.stop.is_set():
             m = inbox.current()
             if m is not None and m.time_boot_ms > last_stamp:
@@ -269,8 +270,19 @@ class StateScheduler(RealtimeScheduler):
                 if late_ns >= 0:  # woken by the timeout (not by a datagram): this late
                     self.wake_late_ns.append(late_ns)
             else:
+                if not warmed:  # once, as the spin begins: the state is not due before
+                    warmed = True
+                    self._warm()
                 inbox.pump(0.0)  # no log work in between: nothing stands between us and it
         return None
+
+    def _warm(self) -> None:
+        """The expected state's prediction and feedback law run dry (`ControlStep.warm`): on
+        this VM a CPU that waited finds its caches cold, and the step on the state ran its
+        parts at 2-4 times their warm cost (`python -m bench.latency`, d2)."""
+        plan = self.plan
+        if plan is not None and plan.stamp_ms == self.expected_ms:
+            self.runner.control.warm(plan.t_x0_vehicle_s)
 
     def plan_for(self, stamp_ms: int, m: Measurement) -> Plan:
         """The step for the state of `stamp_ms` by the delays expected now."""

@@ -190,6 +190,13 @@ class ControlStep:
         """The next step's linearisation, from the reference it will most likely ask for."""
         self.mpc.prepare(self.reference_at(mission, t_ref_s), self.u_prev, self.d)
 
+    def warm(self, t_x0_vehicle_s: float) -> None:
+        """The next step's prediction and feedback law run dry, their answers dropped: called
+        while a state is about to arrive, so that its step finds their code and data in the
+        CPU's caches. Changes nothing a step reads (tests/test_control_step.py)."""
+        if self.cfg.estimator.enabled and self.estimator.ready:
+            self.mpc.warm(self.estimator.predict(t_x0_vehicle_s), self.u_prev)
+
     def hover_thrust_est(self) -> float | None:
         """The hover thrust the disturbance estimate implies (None: the model is off)."""
         return None if self.d is None else hover_thrust_estimate(self.cfg.hover_thrust, self.d)

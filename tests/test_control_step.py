@@ -231,6 +231,41 @@ def test_a_whole_mission_through_the_step_alone():
     assert control.mpc.failures == 0
 
 
+def test_warming_the_next_step_changes_none_of_its_numbers():
+    """Two controls in one closed loop, prepared as the state schedule prepares them; one runs
+    the next step's prediction and law dry before each state (`ControlStep.warm`, as the
+    wait's spin does). Every command, state and plan is the other's, bit for bit."""
+    cfg = _cfg(enabled=True, horizon=20)
+    params = VehicleParams()
+    mission = Mission(MissionConfig("circle", "circle"), np.zeros(3), cut_s=3.0)
+    plain, warmed = _control(cfg), _control(cfg)
+    period_s, delay_s, physics_dt = 0.02, 0.010, 1.0 / 400.0
+    state = dynamics.make_state()
+    for k in range(1, 300):  # take-off, hover, into the circle
+        t_s = k * period_s
+        m = _telemetry(state, t_s, 0)
+        outs = []
+        for c in (plain, warmed):
+            if c is warmed and k > 1:
+                assert c.mpc._solver._prepared is not None  # the law it warms is there
+                c.warm(t_s + delay_s)
+            c.observe(m)
+            out = c.step(m, t_s + delay_s, mission, 0.0)
+            c.committed(out, 0, t_s + delay_s, seq=k, prev_step_ms=0.0)
+            c.prepare(mission, t_s + period_s + delay_s)
+            c.estimator.prepare(t_s + period_s)
+            outs.append(out)
+        a, b = outs
+        assert a.decision == b.decision == "fly"
+        assert np.array_equal(a.u_sent, b.u_sent) and np.array_equal(a.work.x0, b.work.x0)
+        assert np.array_equal(a.work.res.x_plan, b.work.res.x_plan)
+        cmd = dynamics.AttitudeCmd(tuple(a.q_ned), a.thrust_norm)
+        for _ in range(round(period_s / physics_dt)):
+            state, _ = dynamics.step(state, cmd, params, physics_dt)
+    for c in (plain, warmed):  # the preparations were used, and the law flew
+        assert c.mpc._solver.prepared_used > 250 and c.mpc._solver.riccati_used > 250
+
+
 def _imports(path) -> set[str]:
     tree = ast.parse(path.read_text())
     names = set()
