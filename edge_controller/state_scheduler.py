@@ -264,15 +264,15 @@ class StateScheduler(RealtimeScheduler):
             elif now < start - SPIN_GUARD_NS:
                 inbox.pump((min(wake_ns, start - SPIN_GUARD_NS) - now) / 1e9)
             elif now < start:  # the log writer kept off: this wake-up must be on time
+                if not warmed:  # once, before the window: no state is due during it
+                    warmed = True
+                    self._warm()
                 until = min(wake_ns, start)
                 inbox.pump((until - now) / 1e9, idle=False)
                 late_ns = clock() - until
                 if late_ns >= 0:  # woken by the timeout (not by a datagram): this late
                     self.wake_late_ns.append(late_ns)
             else:
-                if not warmed:  # once, as the spin begins: the state is not due before
-                    warmed = True
-                    self._warm()
                 inbox.pump(0.0)  # no log work in between: nothing stands between us and it
         return None
 
