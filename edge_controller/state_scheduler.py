@@ -267,6 +267,7 @@ class StateScheduler(RealtimeScheduler):
                 if not warmed:  # once, before the window: no state is due during it
                     warmed = True
                     self._warm()
+                    continue  # it took a while: look at the clock again
                 until = min(wake_ns, start)
                 inbox.pump((until - now) / 1e9, idle=False)
                 late_ns = clock() - until
