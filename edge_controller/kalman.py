@@ -6,9 +6,8 @@ Written out in numpy they were a dozen calls on 8 x 8 matrices, each paying nump
 (`python -m bench.micro`, row `ekf update`, times both). The function is built of MX matrix
 operations, so its C is a few loops (about 15 kB); built of scalars (SX) it is some 400 kB of
 straight-line code, which a fleet's loop, each vehicle's step in turn, runs from cold caches:
-slower there than numpy.
-tests/test_kalman.py holds the results to filterpy's within rounding (the gain is a linear
-solve here, an inverse there).
+slower there than numpy. tests/test_kalman.py holds the results to filterpy's within rounding
+(the gain is a linear solve here, an inverse there).
 
 The measurement is the first nz states (H = [I 0]): the products with H are slices.
 """

@@ -70,6 +70,16 @@ def test_write_some_writes_one_message_on_the_callers_thread(tmp_path):
     assert _indices(tmp_path / "spin.mcap") == [0, 1, 2, 0, 1]
 
 
+def test_write_some_until_a_time_writes_on_until_then_or_the_queue_is_empty(tmp_path):
+    log = McapLog(tmp_path / "turn.mcap", flush_s=10.0)
+    _log_many(log, 5)
+    assert log.write_some(until_s=0.0) and len(log._queue) == 4  # a time past: one message
+    assert log.write_some(until_s=time.monotonic() + 60.0) and not log._queue
+    assert not log.write_some(until_s=time.monotonic() + 60.0)
+    log.close()
+    assert _indices(tmp_path / "turn.mcap") == list(range(5))
+
+
 def test_a_full_queue_drops_and_counts(tmp_path):
     log = McapLog(tmp_path / "full.mcap", flush_s=10.0, max_queue=100)
     _log_many(log, 150)  # the thread does not write: the owner is neither idle nor spinning
