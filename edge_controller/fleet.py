@@ -28,10 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from edge_controller.node import EdgeNode, EdgeResult
-
-# How long the loop writes logs before it looks at the sockets again: a state that comes
-# meanwhile waits at most this (and a message), and each look costs a turn of the loop.
-LOG_TURN_S = 0.0002
+from runlog.writer import LOG_TURN_S, LogTurns
 
 
 class FleetEdge:
@@ -94,7 +91,7 @@ class FleetEdge:
         preparations: dict[EdgeNode, Callable[[], object]] = {}
         active: list[EdgeNode] = []
         period_ns: dict[EdgeNode, int] = {}
-        logs = _LogTurns(nodes)
+        logs = LogTurns(n.log for n in nodes)
         # Each vehicle's wake time, as its scheduler set it in its last call: it moves only in
         # `handle` (and `start`), so the loop need not ask all K schedulers on every turn.
         wake_ns: dict[EdgeNode, int] = {}
@@ -110,7 +107,7 @@ class FleetEdge:
                 if n is None:
                     taking_off = False
                     break
-                n.ep.on_wait = None  # the loop writes the logs itself (`_LogTurns`)
+                n.ep.on_wait = None  # the loop writes the logs itself (`LogTurns`)
                 schedulers[n] = n.scheduler()
                 schedulers[n].start()
                 period_ns[n] = schedulers[n].period_ns
@@ -126,7 +123,7 @@ class FleetEdge:
             # Idle time writes the logs on this thread, LOG_TURN_S at a time between looks at
             # the sockets: a writer thread holding the interpreter when a state comes in
             # would keep it for up to a switch interval (5 ms), a quarter of a period.
-            busy = bool(preparations) or logs.write(LOG_TURN_S)
+            busy = bool(preparations) or logs.write(time.monotonic() + LOG_TURN_S)
             timeout_s = 0.0 if busy or joined else max(0, min(wake_ns.values()) - now) / 1e9
             read = waiter.wait(timeout_s, self.clock) | joined
             joined.clear()
@@ -169,27 +166,6 @@ class FleetEdge:
             n.conclude(False)
         for t in landings:
             t.join()
-
-
-class _LogTurns:
-    """The vehicles' logs written on the loop's thread, in turn (McapLog.write_some)."""
-
-    def __init__(self, nodes: Sequence[EdgeNode]) -> None:
-        self._logs = list({id(n.log): n.log for n in nodes}.values())
-        self._next = 0
-
-    def write(self, budget_s: float) -> bool:
-        """Queued messages (and due flushes), the next log's first, for about `budget_s`
-        (one message at least); False if no log had any."""
-        until_s = time.monotonic() + budget_s
-        wrote = False
-        for _ in range(len(self._logs)):
-            log = self._logs[self._next]
-            self._next = (self._next + 1) % len(self._logs)
-            wrote = log.write_some(until_s) or wrote
-            if wrote and time.monotonic() >= until_s:
-                break
-        return wrote
 
 
 class _Waiter:

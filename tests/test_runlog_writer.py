@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from runlog.reader import read_log
-from runlog.writer import LogGroup, McapLog
+from runlog.writer import LogGroup, LogTurns, McapLog
 from tests.full_disk import small_tmpfs
 
 
@@ -78,6 +78,19 @@ def test_write_some_until_a_time_writes_on_until_then_or_the_queue_is_empty(tmp_
     assert not log.write_some(until_s=time.monotonic() + 60.0)
     log.close()
     assert _indices(tmp_path / "turn.mcap") == list(range(5))
+
+
+def test_log_turns_take_the_logs_in_turn_and_each_once(tmp_path):
+    a, b = McapLog(tmp_path / "a.mcap", flush_s=10.0), McapLog(tmp_path / "b.mcap", flush_s=10.0)
+    _log_many(a, 3)
+    _log_many(b, 3)
+    turns = LogTurns([a, b, a])  # a log twice is taken once
+    assert turns.write(until_s=0.0) and (len(a._queue), len(b._queue)) == (2, 3)
+    assert turns.write(until_s=0.0) and (len(a._queue), len(b._queue)) == (2, 2)
+    assert turns.write(until_s=time.monotonic() + 60.0) and not a._queue and not b._queue
+    assert not turns.write(until_s=time.monotonic() + 60.0)
+    a.close()
+    b.close()
 
 
 def test_a_full_queue_drops_and_counts(tmp_path):

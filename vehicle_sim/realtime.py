@@ -29,7 +29,7 @@ from typing import Any
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import Message, SystemTime
-from runlog.writer import McapLog, NullLog
+from runlog.writer import LOG_TURN_S, LogTurns, McapLog, NullLog
 from vehicle_sim.core import StepOutput, VehicleCore
 from vehicle_sim.fleet_tick import FleetTick
 from vehicle_sim.runner import Runner
@@ -69,9 +69,6 @@ STATE_GUARD_NS = 1_000_000
 # wake-up, its CPU held awake (edgempc/priority.py), comes on time.
 FLEET_STATE_SPIN_NS = 0
 FLEET_STATE_GUARD_NS = 200_000
-# A fleet's process writes its logs for up to this long between looks at its sockets, not a
-# message at a time (each look is a system call), s.
-LOG_TURN_S = 0.0002
 
 
 class VehicleServer(Runner):
@@ -219,8 +216,7 @@ class _Waiter:
                 if sock is None:
                     raise ValueError("a fleet of vehicles in one process needs UDP links")
                 self._selector.register(sock, selectors.EVENT_READ, s)
-        self._logs = list({id(s.log): s.log for s in servers}.values())
-        self._next_log = 0
+        self._logs = LogTurns(s.log for s in servers)
 
     def drop(self, server: VehicleServer) -> None:
         if self._selector is not None:
@@ -239,7 +235,7 @@ class _Waiter:
         # the sockets (a writer thread holding the interpreter when a tick is due would keep
         # it for up to a switch interval, several ticks).
         end = time.monotonic() + timeout_s - 0.0003
-        while (now := time.monotonic()) < end and self._write(min(end, now + LOG_TURN_S)):
+        while (now := time.monotonic()) < end and self._logs.write(min(end, now + LOG_TURN_S)):
             if self._selector.select(0):
                 timeout_s = 0.0  # something came: read it now
                 break
@@ -247,18 +243,6 @@ class _Waiter:
             timeout_s = max(0.0, end + 0.0003 - time.monotonic())
         ready = self._selector.select(timeout_s)
         return [(key.data, inbound) for key, _ in ready for inbound in key.data.ep.poll(0.0)]
-
-    def _write(self, until_s: float) -> bool:
-        """Queued log messages, the next log's first, until time.monotonic() reaches
-        `until_s` (one at least); False if no log had any."""
-        logs, wrote = self._logs, False
-        for _ in range(len(logs)):
-            log = logs[self._next_log]
-            self._next_log = (self._next_log + 1) % len(logs)
-            wrote = log.write_some(until_s) or wrote
-            if wrote and time.monotonic() >= until_s:
-                break
-        return wrote
 
 
 def wait_for_tick(
