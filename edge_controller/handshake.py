@@ -95,8 +95,7 @@ class Handshake:
 
     def request_state_stream(self, rate_hz: float) -> None:
         """LOCAL_POSITION_NED and ATTITUDE at `rate_hz`, by SET_MESSAGE_INTERVAL (as PX4 takes
-        it): the state schedule steps on each one. A refusal is an EdgeError naming it. Then
-        ATTITUDE_TARGET at ECHO_RATE_HZ, which may be refused (it is said, and flown with)."""
+        it): the state schedule steps on each one. A refusal is an EdgeError naming it."""
         for msg_id, name in ((MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
                              (MSG_ID_ATTITUDE, "ATTITUDE")):  # fmt: skip
             self._stream_rate(msg_id, name, rate_hz)
