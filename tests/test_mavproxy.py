@@ -54,8 +54,9 @@ class Console:
         self.proc.stdin.flush()  # type: ignore[union-attr]
         return time.monotonic()
 
-    def expect(self, text: str, timeout_s: float) -> float:
-        """Until a line containing `text`; the time it came (monotonic)."""
+    def expect(self, text: str | tuple[str, ...], timeout_s: float) -> float:
+        """Until a line containing `text` (or one of several); the time it came (monotonic)."""
+        texts = (text,) if isinstance(text, str) else text
         end = time.monotonic() + timeout_s
         while (left := end - time.monotonic()) > 0:
             try:
@@ -63,7 +64,7 @@ class Console:
             except queue.Empty:
                 break
             self.seen.append((time.monotonic(), line))
-            if text in line:
+            if any(t in line for t in texts):
                 return time.monotonic()
         tail = "\n".join(line for _, line in self.seen[-15:])
         raise AssertionError(f"MAVProxy never said {text!r} in {timeout_s} s; last lines:\n{tail}")
@@ -95,7 +96,9 @@ def test_mavproxy_scripted_detects_fetches_lists_arms_takes_off_and_lands(tmp_pa
         con.expect("COMPONENT_ARM_DISARM: ACCEPTED", 5)
         con.send("takeoff 1.5")
         con.expect("NAV_TAKEOFF: ACCEPTED", 5)
-        con.expect("Mode TAKEOFF", 5)
+        # MAVProxy says the new mode, or (when another line races it) only shows it in its
+        # prompt: seen in CI, "TAKEOFF> fence present" and no "Mode TAKEOFF" line.
+        con.expect(("Mode TAKEOFF", "TAKEOFF>"), 5)
         con.expect("Takeoff complete", 10)
         # MAVProxy's `mode NAME` hands pymavlink PX4's (base, main, sub) tuple as one number
         # and fails with any PX4; its generic command sends the same DO_SET_MODE PX4 expects.
