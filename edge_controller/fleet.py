@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from edge_controller.node import EdgeNode, EdgeResult
-from runlog.writer import LOG_TURN_S, LogTurns
+from runlog.log_turns import LOG_TURN_S, LogTurns
 
 
 class FleetEdge:

@@ -9,8 +9,9 @@ import time
 import numpy as np
 import pytest
 
+from runlog.log_turns import LogTurns
 from runlog.reader import read_log
-from runlog.writer import LogGroup, LogTurns, McapLog
+from runlog.writer import LogGroup, McapLog
 from tests.full_disk import small_tmpfs
 
 

@@ -29,7 +29,8 @@ from typing import Any
 from failsafe.monitor import FailsafeConfig
 from mavlink_bridge.endpoint import MavEndpoint
 from mavlink_bridge.messages import Message, SystemTime
-from runlog.writer import LOG_TURN_S, LogTurns, McapLog, NullLog
+from runlog.log_turns import LOG_TURN_S, LogTurns
+from runlog.writer import McapLog, NullLog
 from vehicle_sim.core import StepOutput, VehicleCore
 from vehicle_sim.fleet_tick import FleetTick
 from vehicle_sim.runner import Runner
