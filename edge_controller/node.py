@@ -227,10 +227,13 @@ class EdgeNode:
         self.handshake.connect()
         if self.state_schedule:
             self.handshake.request_state_stream(self.cfg.rate_hz)
+        # In lockstep the vehicle's time stands still until it is armed: its state then is the
+        # one before arming, whether or not its first period's state came in with the ACK.
+        at_rest = self.inbox.measurement if self.lockstep_delays_s is not None else None
         self.handshake.arm_and_offboard()
         self.progress("edge: armed; taking off")
         # Take-off from the latest full state: the mission's start and its t0.
-        here = self.inbox.measurement or self._first_measurement()
+        here = at_rest or self.inbox.measurement or self._first_measurement()
         start_m = here.z[:3].copy()
         mission = Mission(self.mission_cfg, start_m, cut_s=self.cut_s)
         t0 = here.t_vehicle_s

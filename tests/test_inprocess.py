@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from edge_controller.handshake import Handshake
 from edgempc.inprocess import fly_in_process
 from edgempc.report import tracking
 from edgempc.run_settings import resolve
@@ -47,6 +48,32 @@ def test_a_flight_in_one_process_opens_no_socket_and_tracks(tmp_path, mission):
     # Every message went through the codec both ways: the vehicle decoded the edge's commands.
     counters = vehicle.topic("/vehicle/counters")[-1]
     assert counters["messages"] >= flight.result.commands_sent > 200
+
+
+def test_the_take_off_is_from_the_state_at_arming_whatever_came_with_the_ack(
+    tmp_path, mission, monkeypatch
+):
+    """In two processes the vehicle's first period's state can come in the same read as the
+    arming ACK (a loaded machine): the flight is the one that reads the ACK alone. Here the
+    edge reads on after its ACK until that state is in, and flies the same commands."""
+    settings = resolve(lockstep=True, mission=mission, seed=3, sensor_noise=True)
+    plain = fly_in_process(settings, tmp_path / "plain")
+    arm = Handshake.arm_and_offboard
+    seen: list[int] = []
+
+    def arm_and_read_on(self):
+        arm(self)
+        while self.inbox.measurement.time_boot_ms == 0:
+            self.inbox.pump(0.0)  # one process: the vehicle's turn, its first period
+        seen.append(self.inbox.measurement.time_boot_ms)
+
+    monkeypatch.setattr(Handshake, "arm_and_offboard", arm_and_read_on)
+    raced = fly_in_process(settings, tmp_path / "raced")
+    assert plain.result.completed and raced.result.completed and seen and seen[0] > 0
+    assert raced.result.t0_vehicle_s == plain.result.t0_vehicle_s == 0.0
+    commands = [_records(read_log(tmp_path / d / "edge.mcap"), "/edge/command") for d in
+                ("plain", "raced")]  # fmt: skip
+    assert len(commands[0]) > 200 and commands[0] == commands[1]
 
 
 def _fly(out: Path, mission: str, processes: str) -> dict:
