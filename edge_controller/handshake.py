@@ -23,6 +23,7 @@ from mavlink_bridge.messages import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
     MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
     MSG_ID_LOCAL_POSITION_NED,
     PX4_MAIN_MODE_OFFBOARD,
     CommandLong,
@@ -39,6 +40,12 @@ SETTLE_S = 0.3
 # SET_MESSAGE_INTERVAL is asked this many times before it is given up: nothing but its ACK
 # says it was taken, and at 30 % loss each way five tries all fail about 3 times in 100.
 STREAM_REQUEST_TRIES = 12
+
+# ATTITUDE_TARGET, the vehicle's echo of the command it applies, goes out at its telemetry rate
+# in a datagram of its own right after each state, and the edge never reads it: asked down to
+# this rate (Hz), a ground tool still sees it, and each state costs the edge one read, parse and
+# wake-up fewer, and the vehicle one send (a fleet's edge: 2.1 datagrams read per state).
+ECHO_RATE_HZ = 5.0
 
 # Dialling a listening vehicle: we speak first, this often, until it answers (s).
 ANNOUNCE_S = 0.05
@@ -89,15 +96,21 @@ class Handshake:
     def request_state_stream(self, rate_hz: float) -> None:
         """LOCAL_POSITION_NED and ATTITUDE at `rate_hz`, by SET_MESSAGE_INTERVAL (as PX4 takes
         it): the state schedule steps on each one. A refusal is an EdgeError naming it."""
-        interval_us = float(round(1e6 / rate_hz))
         for msg_id, name in ((MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED"),
                              (MSG_ID_ATTITUDE, "ATTITUDE")):  # fmt: skip
-            self.command(
-                MAV_CMD_SET_MESSAGE_INTERVAL,
-                (float(msg_id), interval_us, 0, 0, 0, 0, 0),
-                f"{name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)",
-                tries=STREAM_REQUEST_TRIES,
-            )
+            self._stream_rate(msg_id, name, rate_hz)
+        try:  # the echo's rate is ours to save, not a reason to give up the flight
+            self._stream_rate(MSG_ID_ATTITUDE_TARGET, "ATTITUDE_TARGET", ECHO_RATE_HZ)
+        except EdgeError as exc:
+            self.progress(f"edge: {exc}; ATTITUDE_TARGET stays at the vehicle's rate")
+
+    def _stream_rate(self, msg_id: int, name: str, rate_hz: float) -> None:
+        self.command(
+            MAV_CMD_SET_MESSAGE_INTERVAL,
+            (float(msg_id), float(round(1e6 / rate_hz)), 0, 0, 0, 0, 0),
+            f"{name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)",
+            tries=STREAM_REQUEST_TRIES,
+        )
 
     def arm_and_offboard(self) -> None:
         self.command(

@@ -11,7 +11,14 @@ import pytest
 from edge_controller import handshake as hs
 from edge_controller.handshake import CommandRefused, EdgeError, Handshake
 from edge_controller.settings import ControllerConfig
-from mavlink_bridge.messages import MAV_CMD_DO_SET_MODE, Heartbeat
+from mavlink_bridge.messages import (
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MSG_ID_ATTITUDE,
+    MSG_ID_ATTITUDE_TARGET,
+    MSG_ID_LOCAL_POSITION_NED,
+    Heartbeat,
+)
 
 
 def scripted(monkeypatch, answers, lockstep=False):
@@ -51,6 +58,42 @@ def test_silence_is_not_retried(monkeypatch):
     with pytest.raises(EdgeError, match="no COMMAND_ACK"):
         h.settle_and_disarm()
     assert asked == ["disarming"]
+
+
+def _stream_requests(monkeypatch, refuse: str | None = None):
+    """The (message id, interval us) each SET_MESSAGE_INTERVAL of request_state_stream asks;
+    the one whose description starts with `refuse` gets no ACK."""
+    said: list[str] = []
+    h = Handshake(ControllerConfig(), None, None, None, threading.Event(), False, said.append)
+    asked = []
+
+    def command(cmd, params, what, **kwargs):
+        assert cmd == MAV_CMD_SET_MESSAGE_INTERVAL
+        asked.append((int(params[0]), params[1]))
+        if refuse is not None and what.startswith(refuse):
+            raise EdgeError(f"{what}: no COMMAND_ACK after 12 tries")
+
+    monkeypatch.setattr(h, "command", command)
+    return h, asked, said
+
+
+def test_the_state_streams_at_the_control_rate_and_the_echo_slowed(monkeypatch):
+    h, asked, _ = _stream_requests(monkeypatch)
+    h.request_state_stream(100.0)
+    assert asked == [
+        (MSG_ID_LOCAL_POSITION_NED, 10_000.0),
+        (MSG_ID_ATTITUDE, 10_000.0),
+        (MSG_ID_ATTITUDE_TARGET, 1e6 / hs.ECHO_RATE_HZ),
+    ]
+
+
+def test_an_echo_rate_not_taken_is_said_and_flown_with(monkeypatch):
+    h, asked, said = _stream_requests(monkeypatch, refuse="ATTITUDE_TARGET")
+    h.request_state_stream(50.0)
+    assert len(asked) == 3 and any("ATTITUDE_TARGET stays" in line for line in said)
+    h, _, _ = _stream_requests(monkeypatch, refuse="ATTITUDE ")  # the state's own: an error
+    with pytest.raises(EdgeError, match="ATTITUDE at 50 Hz"):
+        h.request_state_stream(50.0)
 
 
 class _LossyLink:
