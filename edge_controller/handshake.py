@@ -44,7 +44,7 @@ STREAM_REQUEST_TRIES = 12
 # ATTITUDE_TARGET, the vehicle's echo of the command it applies, goes out at its telemetry rate
 # in a datagram of its own right after each state, and the edge never reads it: asked down to
 # this rate (Hz), a ground tool still sees it, and each state costs the edge one read, parse and
-# wake-up fewer, and the vehicle one send (a fleet's edge: 2.1 datagrams read per state).
+# wake-up fewer, and the vehicle one send (`python -m bench.fleet`: a fleet's edge is less busy).
 ECHO_RATE_HZ = 5.0
 
 # Dialling a listening vehicle: we speak first, this often, until it answers (s).

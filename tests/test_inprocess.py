@@ -63,8 +63,10 @@ def test_the_take_off_is_from_the_state_at_arming_whatever_came_with_the_ack(
 
     def arm_and_read_on(self):
         arm(self)
-        while self.inbox.measurement.time_boot_ms == 0:
-            self.inbox.pump(0.0)  # one process: the vehicle's turn, its first period
+        for _ in range(100):  # one process: each pump is the vehicle's turn, its first period
+            if self.inbox.measurement.time_boot_ms > 0:
+                break
+            self.inbox.pump(0.0)
         seen.append(self.inbox.measurement.time_boot_ms)
 
     monkeypatch.setattr(Handshake, "arm_and_offboard", arm_and_read_on)
