@@ -209,8 +209,9 @@ class LockstepVehicle(CompiledPeriods, Runner):
                 if not self._take_answer():
                     return True
             elif not core.armed:
-                # Armed here or not, the turn ends: the edge takes off from what it has when
-                # its arming is acknowledged, not from a first period's state sent with it.
+                # Armed here or not, the turn ends: in one process the edge reads its ACK
+                # before the first period's state. Either way it takes off from the state
+                # before arming (EdgeNode.take_off): in two, both may come in one read.
                 self._preflight()
                 return True
             elif max_sim_s is not None and core.t_sim_s >= max_sim_s:
