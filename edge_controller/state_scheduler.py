@@ -278,9 +278,9 @@ class StateScheduler(RealtimeScheduler):
         return None
 
     def _warm(self) -> None:
-        """The expected state's prediction and feedback law run dry (`ControlStep.warm`): on
-        this VM a CPU that waited finds its caches cold, and the step on the state ran its
-        parts at 2-4 times their warm cost (`python -m bench.latency`, d2)."""
+        """The expected state's prediction and feedback law run dry (`ControlStep.warm`): a CPU
+        that waited finds its caches cold, and the step on the state would run its parts
+        slower than warm (`python -m bench.latency`, d2; the README's state schedule)."""
         plan = self.plan
         if plan is not None and plan.stamp_ms == self.expected_ms:
             self.runner.control.warm(plan.t_x0_vehicle_s)
